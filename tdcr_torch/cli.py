@@ -1,0 +1,141 @@
+"""The ``tdcr`` command line.
+
+    tdcr fk   --robot FILE --q 1,0,5,0,0 [--nodes S] [--float32]
+    tdcr ik   --robot FILE --target x,y,z [--q0 ...] [--tol 1e-5]
+    tdcr demo [--robot FILE]          # the quick-start job: FK + IK on the paper robot, with timing
+
+``FILE`` is a project YAML, a lab TOML, or a shipped name (``paper_plane``, ``paper_pleural``).
+Results are printed as JSON. Bad input prints one line ``tdcr: error: ...`` and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+__all__ = ["main"]
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _floats(text: str, name: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.replace(" ", "").split(",") if x != ""]
+    except ValueError:
+        raise _UsageError(f"{name}: expected comma-separated numbers, got {text!r}") from None
+    if not vals:
+        raise _UsageError(f"{name}: expected comma-separated numbers, got {text!r}")
+    return vals
+
+
+def _robot(args):
+    import torch
+
+    from .robot import TendonRobot, load_robot
+
+    spec = load_robot(args.robot)
+    return TendonRobot(spec, dtype=torch.float32 if getattr(args, "float32", False) else torch.float64)
+
+
+def _q(robot, text, name):
+    import torch
+
+    vals = _floats(text, name)
+    if len(vals) != robot.n_q:
+        raise _UsageError(f"{name}: robot '{robot.spec.name}' expects {robot.n_q} values {robot.spec.q_names}, "
+                          f"got {len(vals)}")
+    return torch.tensor(vals, dtype=robot.dtype)
+
+
+def _cmd_fk(args) -> dict:
+    robot = _robot(args)
+    q = _q(robot, args.q, "--q")
+    t = time.perf_counter()
+    res = robot.fk(q, n_nodes=args.nodes)
+    dt = time.perf_counter() - t
+    out = {"robot": robot.spec.name, "q_names": robot.spec.q_names, "q": q.tolist(), "tip": res.tip.tolist(),
+           "converged": bool(res.converged), "strain_residual": float(res.residual),
+           "tendon_lengths": res.tendon_lengths.tolist(), "backbone_length": float(res.backbone_length),
+           "seconds": dt}
+    if args.nodes_out:
+        out["positions"] = res.positions.tolist()
+    return out
+
+
+def _cmd_ik(args) -> dict:
+    import torch
+
+    from .robot.ik import solve_ik
+
+    robot = _robot(args)
+    tgt = _floats(args.target, "--target")
+    if len(tgt) != 3:
+        raise _UsageError(f"--target: expected x,y,z (3 values, metres), got {len(tgt)}")
+    q0 = None if args.q0 is None else _q(robot, args.q0, "--q0")
+    t = time.perf_counter()
+    res = solve_ik(robot, torch.tensor(tgt, dtype=robot.dtype), q0, tol=args.tol, max_iter=args.max_iter)
+    dt = time.perf_counter() - t
+    return {"robot": robot.spec.name, "q_names": robot.spec.q_names, "target": tgt, "q": res.q.tolist(),
+            "tip": res.tip.tolist(), "error": float(res.error), "converged": bool(res.converged),
+            "iterations": int(res.iterations), "seconds": dt}
+
+
+def _cmd_demo(args) -> dict:
+    """The quick-start job: load the paper robot, FK on a configuration, IK back to its tip."""
+    import torch
+
+    from .robot.ik import solve_ik
+
+    robot = _robot(args)
+    q = robot.home()
+    q[: robot.n_tendons] = torch.linspace(0, 1, robot.n_tendons, dtype=robot.dtype) * robot.q_upper[: robot.n_tendons] * 0.4
+    robot.fk(q)  # warm-up
+    t = time.perf_counter()
+    fk = robot.fk(q)
+    t_fk = time.perf_counter() - t
+    t = time.perf_counter()
+    ik = solve_ik(robot, fk.tip)
+    t_ik = time.perf_counter() - t
+    return {"robot": robot.spec.name, "q_names": robot.spec.q_names, "q": q.tolist(), "fk_tip": fk.tip.tolist(),
+            "fk_ms": 1e3 * t_fk, "ik_q": ik.q.tolist(), "ik_tip": ik.tip.tolist(), "ik_error": float(ik.error),
+            "ik_converged": bool(ik.converged), "ik_iterations": int(ik.iterations), "ik_ms": 1e3 * t_ik}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tdcr", description="tdcr_torch: tendon-robot kinematics and learned planning")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    f = sub.add_parser("fk", help="forward kinematics, JSON out")
+    f.add_argument("--robot", required=True, help="robot YAML/TOML file or shipped name")
+    f.add_argument("--q", required=True, help="configuration tau_1..tau_N[,insertion][,rotation] (N, m, rad)")
+    f.add_argument("--nodes", type=int, default=None, help="backbone nodes (default: the robot's)")
+    f.add_argument("--nodes-out", action="store_true", help="also print the node positions")
+    f.add_argument("--float32", action="store_true")
+    i = sub.add_parser("ik", help="inverse kinematics on the tip position, JSON out")
+    i.add_argument("--robot", required=True)
+    i.add_argument("--target", required=True, help="tip target x,y,z (m)")
+    i.add_argument("--q0", default=None, help="warm start (default: home)")
+    i.add_argument("--tol", type=float, default=1e-5, help="position tolerance (m)")
+    i.add_argument("--max-iter", type=int, default=100)
+    i.add_argument("--float32", action="store_true")
+    d = sub.add_parser("demo", help="quick-start job: FK and IK on a paper robot, with timing")
+    d.add_argument("--robot", default="paper_plane")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo}[args.cmd](args)
+    except (_UsageError, ValueError) as e:
+        print(f"tdcr: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

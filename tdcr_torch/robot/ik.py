@@ -1,0 +1,259 @@
+"""Inverse kinematics on the tip position: bounded, batched damped least squares.
+
+* :func:`solve_ik` — Levenberg–Marquardt with Marquardt column scaling and adaptive damping, box
+  bounds handled by projection plus an active set (a variable sitting on a bound whose descent
+  direction points outwards is frozen for that step). ``β`` is wrapped to ``[−π, π)``. Targets are
+  solved in parallel; each has its own damping and stops on its own. An unreachable target ends
+  at the closest configuration found, with ``converged = False``; never NaN.
+* :func:`solve_ik_trajectory` — waypoints solved one after another, each warm-started from the
+  previous solution (as the paper executes a plan); a leading batch of trajectories runs in
+  parallel.
+* :func:`ik_unrolled` — a differentiable solve. ``backward_mode`` chooses how gradients reach the
+  targets and ``q0`` (after theseus' ``BackwardMode``):
+
+  - ``"unroll"``: ``K`` fixed damped Gauss–Newton steps recorded by autograd, the Jacobian's own
+    dependence on ``q`` included (second derivatives of FK through the unrolled strain solve).
+    Exact derivative of the ``K``-step map; gradients reach both the targets and ``q0``.
+  - ``"truncated"``: solve without a graph, then unroll only the last ``K`` steps.
+  - ``"implicit"``: solve without a graph; gradients from the implicit function theorem at the
+    solution, ``dq*/dx = (JᵀJ + μI)⁻¹Jᵀ`` over the free (non-bound) variables; no gradient to
+    ``q0``. Exact for a reached target with a square free Jacobian; for a redundant robot it is
+    the damped minimum-norm sensitivity.
+
+Jacobians come from reverse-mode autograd through the FK (one batched backward per output
+coordinate), not finite differences.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor
+
+from .robot import TendonRobot
+
+__all__ = ["IKResult", "tip_jacobian", "project_q", "solve_ik", "solve_ik_trajectory", "ik_unrolled"]
+
+
+@dataclass
+class IKResult:
+    """``q (..., n_q)``, achieved ``tip (..., 3)`` (m), ``error (...)`` = ‖tip − target‖ (m),
+    ``iterations (...)`` (LM iterations per target), ``converged (...)`` (error ≤ tol)."""
+
+    q: Tensor
+    tip: Tensor
+    error: Tensor
+    iterations: Tensor
+    converged: Tensor
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def project_q(robot: TendonRobot, q: Tensor) -> Tensor:
+    """Clamp tensions and insertion into their boxes and wrap ``β`` into ``[−π, π)``."""
+    out = torch.minimum(torch.maximum(q, robot.q_lower), robot.q_upper)
+    if robot.spec.rotation:
+        b = q[..., -1]
+        wrapped = torch.remainder(b + torch.pi, 2 * torch.pi) - torch.pi
+        out = torch.cat((out[..., :-1], wrapped[..., None]), -1)
+    return out
+
+
+def tip_jacobian(
+    robot: TendonRobot, q: Tensor, *, create_graph: bool = False, n_nodes: int | None = None,
+    grad_mode: str = "implicit",
+) -> tuple[Tensor, Tensor]:
+    """Tip position and its Jacobian. ``q (B, n_q)`` -> ``tip (B, 3)``, ``J (B, 3, n_q)``."""
+    with torch.enable_grad():
+        qg = q if (create_graph and q.requires_grad) else q.detach().requires_grad_(True)
+        tip = robot.fk(qg, n_nodes=n_nodes, grad_mode=grad_mode).tip
+        rows = [
+            torch.autograd.grad(tip[:, k].sum(), qg, retain_graph=(k < 2) or create_graph, create_graph=create_graph)[0]
+            for k in range(3)
+        ]
+    J = torch.stack(rows, 1)
+    return (tip if create_graph else tip.detach()), J
+
+
+def _check_target(robot: TendonRobot, target, name="target") -> Tensor:
+    t = torch.as_tensor(target, dtype=robot.dtype, device=robot.device)
+    if t.ndim == 0 or t.shape[-1] != 3:
+        raise ValueError(f"{name}: expected shape (..., 3) in metres, got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return t
+
+
+def _lm_step(robot, q, J, err_vec, lam):
+    """One bounded LM step. Shapes: q (B, n), J (B, 3, n), err_vec (B, 3), lam (B,)."""
+    g = (J.mT @ err_vec[..., None])[..., 0]  # descent direction for q
+    lo, hi = robot.q_lower, robot.q_upper
+    frozen = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
+    if robot.spec.rotation:
+        frozen[..., -1] = False
+    Jf = J * (~frozen)[:, None, :]
+    JtJ = Jf.mT @ Jf
+    diag = torch.diagonal(JtJ, dim1=-2, dim2=-1)
+    scale = diag.clamp_min(1e-12 * diag.amax(-1, keepdim=True).clamp_min(1e-30))
+    A = JtJ + torch.diag_embed(lam[:, None] * scale)
+    rhs = (Jf.mT @ err_vec[..., None])[..., 0]
+    dq = torch.linalg.solve(A, rhs[..., None])[..., 0]
+    return project_q(robot, q + dq)
+
+
+def _lm(robot, x, q, tol, max_iter, lam0, n_nodes):
+    """Batched LM loop on flat tensors ``x (B, 3)``, ``q (B, n_q)``."""
+    B = x.shape[0]
+    lam = torch.full((B,), lam0, dtype=robot.dtype, device=robot.device)
+    iters = torch.zeros(B, dtype=torch.long, device=robot.device)
+    tip, J = tip_jacobian(robot, q, n_nodes=n_nodes)
+    err = torch.linalg.vector_norm(x - tip, dim=-1)
+    active = err > tol
+    for _ in range(max_iter):
+        if not bool(active.any()):
+            break
+        idx = active.nonzero()[:, 0]
+        qa, xa = q[idx], x[idx]
+        q_try = _lm_step(robot, qa, J[idx], xa - tip[idx], lam[idx])
+        tip_try, J_try = tip_jacobian(robot, q_try, n_nodes=n_nodes)
+        err_try = torch.linalg.vector_norm(xa - tip_try, dim=-1)
+        better = err_try < err[idx]
+        iters[idx] += 1
+        acc = idx[better]
+        q[acc], tip[acc], J[acc], err[acc] = q_try[better], tip_try[better], J_try[better], err_try[better]
+        lam[idx] = torch.where(better, (lam[idx] / 3).clamp_min(1e-9), lam[idx] * 4)
+        # Done: reached, or damping so large that no step helps any more (stalled at the boundary).
+        active = (err > tol) & (lam < 1e8)
+    return q, tip, err, iters
+
+
+def solve_ik(
+    robot: TendonRobot,
+    target: Tensor,
+    q0: Tensor | None = None,
+    *,
+    tol: float = 1e-5,
+    max_iter: int = 100,
+    lam0: float = 1e-2,
+    restarts: int = 4,
+    seed: int = 0,
+    n_nodes: int | None = None,
+) -> IKResult:
+    """Bounded damped least squares on the tip position.
+
+    Args:
+        robot: the robot.
+        target: tip targets ``(..., 3)`` (m).
+        q0: warm start ``(..., n_q)`` or ``(n_q,)`` (default: :meth:`TendonRobot.home`); projected
+            into the bounds first.
+        tol: position tolerance (m).
+        max_iter: iteration limit per target and start.
+        lam0: initial damping (relative to ``diag(JᵀJ)``).
+        restarts: targets not reached from ``q0`` are retried from up to this many random
+            configurations (uniform in the bounds, drawn from ``seed``); the best result is kept.
+            ``0`` disables restarts (pure local solve from the warm start).
+        n_nodes: FK discretization (default: the spec's).
+
+    Returns:
+        :class:`IKResult` with the batch shape of ``target``; ``iterations`` counts all starts.
+    """
+    target = _check_target(robot, target)
+    batch = target.shape[:-1]
+    x = target.reshape(-1, 3)
+    B = x.shape[0]
+    if q0 is None:
+        q = robot.home((B,))
+    else:
+        q0 = robot.check_q(torch.as_tensor(q0, dtype=robot.dtype, device=robot.device), "q0")
+        q = q0.expand(*batch, robot.n_q).reshape(B, robot.n_q).clone()
+    q = project_q(robot, q.detach())
+    q, tip, err, iters = _lm(robot, x, q, tol, max_iter, lam0, n_nodes)
+    gen = None
+    for _ in range(restarts):
+        bad = (err > tol).nonzero()[:, 0]
+        if bad.numel() == 0:
+            break
+        if gen is None:
+            gen = torch.Generator(device="cpu").manual_seed(seed)
+        u = torch.rand(bad.numel(), robot.n_q, generator=gen, dtype=robot.dtype).to(robot.device)
+        qs = robot.q_lower + (robot.q_upper - robot.q_lower) * u
+        q2, tip2, err2, it2 = _lm(robot, x[bad], qs, tol, max_iter, lam0, n_nodes)
+        iters[bad] += it2
+        better = err2 < err[bad]
+        sel = bad[better]
+        q[sel], tip[sel], err[sel] = q2[better], tip2[better], err2[better]
+    return IKResult(
+        q=q.reshape(*batch, robot.n_q),
+        tip=tip.reshape(*batch, 3),
+        error=err.reshape(batch),
+        iterations=iters.reshape(batch),
+        converged=(err <= tol).reshape(batch),
+    )
+
+
+def solve_ik_trajectory(
+    robot: TendonRobot, targets: Tensor, q0: Tensor | None = None, **kwargs
+) -> IKResult:
+    """IK along trajectories: ``targets (..., M, 3)`` solved waypoint by waypoint, each
+    warm-started from the previous solution (the first from ``q0``). Returns ``(..., M, ...)``."""
+    targets = _check_target(robot, targets, "targets")
+    if targets.ndim < 2:
+        raise ValueError(f"targets: expected shape (..., M, 3), got {tuple(targets.shape)}")
+    M = targets.shape[-2]
+    batch = targets.shape[:-2]
+    q = robot.home(batch) if q0 is None else torch.as_tensor(q0, dtype=robot.dtype, device=robot.device).expand(
+        *batch, robot.n_q)
+    outs = []
+    for m in range(M):
+        res = solve_ik(robot, targets[..., m, :], q, **kwargs)
+        outs.append(res)
+        q = res.q
+    return IKResult(**{f.name: torch.stack([getattr(o, f.name) for o in outs], -2 if f.name in ("q", "tip") else -1)
+                       for f in fields(IKResult)})
+
+
+def ik_unrolled(
+    robot: TendonRobot,
+    target: Tensor,
+    q0: Tensor | None = None,
+    *,
+    steps: int = 10,
+    damping: float = 1e-3,
+    backward_mode: str = "unroll",
+    n_nodes: int | None = None,
+    solve_kwargs: dict | None = None,
+) -> Tensor:
+    """Differentiable IK. ``target (B, 3)``, ``q0 (B, n_q)`` -> ``q (B, n_q)``.
+
+    ``backward_mode`` is ``"unroll"``, ``"truncated"`` or ``"implicit"`` (see the module
+    docstring). ``steps`` is the number of recorded damped Gauss–Newton steps (fixed damping
+    ``damping`` relative to ``diag(JᵀJ)``, so the map is smooth in its inputs).
+    """
+    if backward_mode not in ("unroll", "truncated", "implicit"):
+        raise ValueError(f"backward_mode must be 'unroll', 'truncated' or 'implicit', got {backward_mode!r}")
+    if target.ndim != 2 or target.shape[-1] != 3:
+        raise ValueError(f"target: expected shape (B, 3), got {tuple(target.shape)}")
+    B = target.shape[0]
+    q = robot.home((B,)) if q0 is None else q0
+    if backward_mode in ("truncated", "implicit"):
+        with torch.no_grad():
+            sol = solve_ik(robot, target.detach(), q.detach(), n_nodes=n_nodes, **(solve_kwargs or {}))
+        q = sol.q
+    if backward_mode == "implicit":
+        _, J = tip_jacobian(robot, q, n_nodes=n_nodes)
+        lo, hi = robot.q_lower, robot.q_upper
+        free = ~((q <= lo) | (q >= hi))
+        if robot.spec.rotation:
+            free[..., -1] = True
+        Jf = J * free[:, None, :]
+        A = Jf.mT @ Jf + 1e-9 * torch.eye(robot.n_q, dtype=q.dtype, device=q.device) * (
+            torch.diagonal(Jf.mT @ Jf, dim1=-2, dim2=-1).amax(-1)[:, None, None])
+        pinv = torch.linalg.solve(A, Jf.mT)  # (B, n_q, 3)
+        return q + (pinv @ (target - target.detach())[..., None])[..., 0]
+    lam = torch.full((B,), damping, dtype=robot.dtype, device=robot.device)
+    for _ in range(steps):
+        tip, J = tip_jacobian(robot, q, create_graph=True, n_nodes=n_nodes, grad_mode="unroll")
+        q = _lm_step(robot, q, J, target - tip, lam)
+    return q

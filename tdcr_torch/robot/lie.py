@@ -1,0 +1,92 @@
+"""Small SO(3)/SE(3) helpers, batch-first: vectors ``(..., 3)``, rotations ``(..., 3, 3)``.
+
+Twists are ``ξ = (v, u)``: linear part first, angular part second, matching the Cosserat strains
+``(v, u)`` of a rod (``p' = R v``, ``R' = R û``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["hat", "rot_z", "so3_exp", "se3_exp", "twist_bracket", "magnus4_simpson"]
+
+
+def hat(w: Tensor) -> Tensor:
+    """Skew matrix ``ŵ`` with ``ŵ x = w × x``. ``(..., 3) -> (..., 3, 3)``."""
+    z = torch.zeros_like(w[..., 0])
+    wx, wy, wz = w.unbind(-1)
+    return torch.stack(
+        (torch.stack((z, -wz, wy), -1), torch.stack((wz, z, -wx), -1), torch.stack((-wy, wx, z), -1)), -2
+    )
+
+
+def rot_z(beta: Tensor) -> Tensor:
+    """Rotation about z by ``beta`` (rad). ``(...) -> (..., 3, 3)``."""
+    c, s = torch.cos(beta), torch.sin(beta)
+    z, o = torch.zeros_like(beta), torch.ones_like(beta)
+    return torch.stack((torch.stack((c, -s, z), -1), torch.stack((s, c, z), -1), torch.stack((z, z, o), -1)), -2)
+
+
+def _exp_coeffs(theta2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``A = sin θ/θ``, ``B = (1 − cos θ)/θ²``, ``C = (θ − sin θ)/θ³`` with a series near 0.
+
+    Safe for autograd at ``θ = 0`` (no NaN gradients).
+    """
+    small = theta2 < 1e-4
+    t2 = torch.where(small, torch.ones_like(theta2), theta2)
+    t = torch.sqrt(t2)
+    s, c = torch.sin(t), torch.cos(t)
+    A = torch.where(small, 1 - theta2 / 6 + theta2**2 / 120, s / t)
+    B = torch.where(small, 0.5 - theta2 / 24 + theta2**2 / 720, (1 - c) / t2)
+    C = torch.where(small, 1.0 / 6 - theta2 / 120 + theta2**2 / 5040, (t - s) / (t2 * t))
+    return A, B, C
+
+
+def so3_exp(phi: Tensor) -> Tensor:
+    """Rodrigues' formula. ``(..., 3) -> (..., 3, 3)``."""
+    theta2 = (phi * phi).sum(-1)
+    A, B, _ = _exp_coeffs(theta2)
+    eye = torch.eye(3, dtype=phi.dtype, device=phi.device)
+    return (1 - B * theta2)[..., None, None] * eye + A[..., None, None] * hat(phi) + B[..., None, None] * (
+        phi[..., :, None] * phi[..., None, :]
+    )
+
+
+def se3_exp(rho: Tensor, phi: Tensor) -> tuple[Tensor, Tensor]:
+    """Exponential of the twist ``(ρ, φ)``: returns ``(R, t)`` with ``R = exp(φ̂)``, ``t = V ρ``.
+
+    Shapes: ``(..., 3), (..., 3) -> (..., 3, 3), (..., 3)``.
+    """
+    theta2 = (phi * phi).sum(-1)
+    A, B, C = _exp_coeffs(theta2)
+    eye = torch.eye(3, dtype=phi.dtype, device=phi.device)
+    R = (1 - B * theta2)[..., None, None] * eye + A[..., None, None] * hat(phi) + B[..., None, None] * (
+        phi[..., :, None] * phi[..., None, :]
+    )
+    pxr = torch.linalg.cross(phi, rho)
+    t = rho + B[..., None] * pxr + C[..., None] * torch.linalg.cross(phi, pxr)
+    return R, t
+
+
+def twist_bracket(v1: Tensor, u1: Tensor, v2: Tensor, u2: Tensor) -> tuple[Tensor, Tensor]:
+    """Matrix commutator ``[ξ̂1, ξ̂2]`` of two se(3) twists, as a twist ``(u1×v2 − u2×v1, u1×u2)``."""
+    return torch.linalg.cross(u1, v2) - torch.linalg.cross(u2, v1), torch.linalg.cross(u1, u2)
+
+
+def magnus4_simpson(x0: Tensor, xm: Tensor, x1: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+    """Fourth-order Magnus step for ``g' = g ξ̂(s)`` over one segment of length ``h``.
+
+    ``x0, xm, x1``: twists ``(v, u)`` stacked as ``(..., 6)`` at the segment's start, midpoint and
+    end; ``h``: ``(...)``. Returns ``Ω = (ρ, φ)`` with ``g(s + h) = g(s) exp(Ω̂)``:
+
+        Ω = h/6 (ξ0 + 4 ξm + ξ1) + h²/12 [ξ0, ξ1]
+
+    (Simpson quadrature for the first Magnus term, the two-point form of the second; the sign is
+    the one for right multiplication). Exact for constant strain.
+    """
+    hh = h[..., None]
+    mean = (x0 + 4 * xm + x1) * (hh / 6)
+    bv, bu = twist_bracket(x0[..., :3], x0[..., 3:], x1[..., :3], x1[..., 3:])
+    c = hh * hh / 12
+    return mean[..., :3] + c * bv, mean[..., 3:] + c * bu

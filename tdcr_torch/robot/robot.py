@@ -1,0 +1,267 @@
+"""The tendon robot as a torch module: batched, differentiable forward kinematics.
+
+Fast path (``TendonRobot.fk``): the body-frame strains solve a local equilibrium at every arc
+length (:mod:`tdcr_torch.robot.statics`), all points at once; the pose then follows from
+``p' = R v, R' = R û`` by exact SE(3) exponentials of a fourth-order Magnus expansion on the
+node grid (:func:`tdcr_torch.robot.lie.magnus4_simpson`). Constant strains (a straight tendon) are
+integrated exactly. The full Rucker ODE reference path, which also takes tip loads, is
+:func:`tdcr_torch.robot.cosserat_ode.fk_ode`.
+
+Frames and units: base frame at the origin with the backbone along +z (rotated about z by ``β``
+when rotation is enabled); metres, newtons, radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor, nn
+
+from .lie import magnus4_simpson, rot_z, se3_exp
+from .routing import poly_coeffs, routing
+from .spec import RobotSpec, load_robot
+from .statics import solve_strains, tendon_tangents
+
+__all__ = ["FKResult", "TendonRobot"]
+
+
+@dataclass
+class FKResult:
+    """Forward-kinematics output. ``...`` is the batch shape of ``q``; ``S`` nodes; ``N`` tendons.
+
+    Attributes:
+        tip: tip position ``(..., 3)`` (m).
+        positions: backbone node positions ``(..., S, 3)`` (m), ``positions[..., 0, :] = 0``.
+        rotations: node frames ``(..., S, 3, 3)`` (columns: body axes in the base frame).
+        s: exposed arc length of the nodes, ``(..., S)`` (m), from 0 at the base to ``ℓ``.
+        sigma: material coordinate of the nodes ``σ = L − ℓ + s``, ``(..., S)`` (m).
+        v, u: body-frame linear and angular strains at the nodes, ``(..., S, 3)`` (1, 1/m).
+        tendon_lengths: length of each tendon's path over the exposed backbone ``(..., N)`` (m).
+        backbone_length: deformed exposed backbone length ``∫|v| ds`` ``(...)`` (m).
+        residual: last Newton correction of the strain solve, max-norm ``(...)`` (strain units).
+        converged: ``residual`` below the tolerance ``(...)``.
+        iterations: Newton iterations used (largest over the batch).
+    """
+
+    tip: Tensor
+    positions: Tensor
+    rotations: Tensor
+    s: Tensor
+    sigma: Tensor
+    v: Tensor
+    u: Tensor
+    tendon_lengths: Tensor
+    backbone_length: Tensor
+    residual: Tensor
+    converged: Tensor
+    iterations: int
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class TendonRobot(nn.Module):
+    """A tendon-driven continuum robot built from a :class:`RobotSpec`.
+
+    Args:
+        spec: the robot (or a path / shipped name understood by :func:`load_robot`).
+        dtype: ``torch.float64`` (default) or ``torch.float32``.
+        device: where the constants live; ``q`` passed to :meth:`fk` must be on the same device.
+
+    The configuration is ``q = [τ_1..τ_N, ℓ, β]`` (``ℓ`` only with insertion, ``β`` only with
+    rotation); ``n_q`` is its length, ``q_lower``/``q_upper`` the box bounds (for ``β`` these are
+    ``[−π, π)``, a wrap rather than a bound).
+    """
+
+    def __init__(self, spec: RobotSpec | str, dtype: torch.dtype = torch.float64, device=None):
+        super().__init__()
+        if not isinstance(spec, RobotSpec):
+            spec = load_robot(spec)
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        self.spec = spec
+        bb = spec.backbone
+        kw = dict(dtype=dtype, device=device)
+        self.register_buffer("theta_c", poly_coeffs([t.theta for t in spec.tendons], **kw), persistent=False)
+        self.register_buffer("dist_c", poly_coeffs([t.distance for t in spec.tendons], **kw), persistent=False)
+        self.register_buffer("kse", torch.tensor(bb.stiffness_se, **kw), persistent=False)
+        self.register_buffer("kbt", torch.tensor(bb.stiffness_bt, **kw), persistent=False)
+        lo = [0.0] * spec.n_tendons
+        hi = [t.max_tension for t in spec.tendons]
+        if spec.insertion:
+            lo.append(spec.insertion_range[0])
+            hi.append(spec.insertion_range[1])
+        if spec.rotation:
+            lo.append(-torch.pi)
+            hi.append(torch.pi)
+        self.register_buffer("q_lower", torch.tensor(lo, **kw), persistent=False)
+        self.register_buffer("q_upper", torch.tensor(hi, **kw), persistent=False)
+        self._grid_cache: dict = {}
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.kse.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.kse.device
+
+    @property
+    def n_q(self) -> int:
+        return self.spec.n_q
+
+    @property
+    def n_tendons(self) -> int:
+        return self.spec.n_tendons
+
+    @property
+    def length(self) -> float:
+        return self.spec.backbone.length
+
+    def home(self, batch_shape: tuple[int, ...] = ()) -> Tensor:
+        """The rest configuration: zero tension, fully inserted, no rotation. ``(*batch_shape, n_q)``."""
+        q = torch.zeros(*batch_shape, self.n_q, dtype=self.dtype, device=self.device)
+        if self.spec.insertion:
+            q[..., self.n_tendons] = self.spec.insertion_range[1]
+        return q
+
+    def split_q(self, q: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """``q (..., n_q)`` -> tensions ``(..., N)``, insertion ``(...)`` or None, rotation or None."""
+        N = self.n_tendons
+        tau = q[..., :N]
+        ell = q[..., N] if self.spec.insertion else None
+        beta = q[..., -1] if self.spec.rotation else None
+        return tau, ell, beta
+
+    def check_q(self, q: Tensor, name: str = "q") -> Tensor:
+        """Validate a configuration tensor; raises ``ValueError`` naming ``name``."""
+        if not isinstance(q, Tensor):
+            q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
+        if q.ndim == 0 or q.shape[-1] != self.n_q:
+            raise ValueError(
+                f"{name}: expected shape (..., {self.n_q}) ordered {self.spec.q_names}, got {tuple(q.shape)}"
+            )
+        if q.dtype != self.dtype:
+            raise ValueError(f"{name}: dtype {q.dtype} does not match the robot's {self.dtype}")
+        if not bool(torch.isfinite(q).all()):
+            raise ValueError(f"{name}: contains NaN or inf")
+        if self.spec.insertion:
+            ell = q[..., self.n_tendons]
+            lo, hi = self.spec.insertion_range
+            if bool((ell <= 0).any()) or bool((ell > self.length * (1 + 1e-9)).any()):
+                raise ValueError(f"{name}: insertion must lie in (0, L = {self.length}] m (range [{lo}, {hi}])")
+        return q
+
+    # ------------------------------------------------------------------ grids
+    def _grid(self, ell: Tensor | None, S: int):
+        """Points of the half-step grid: ``h (B,)``, ``sigma (B|1, P)``, ``r, rd (B|1, P, N, 3)``."""
+        L = self.length
+        if ell is None:
+            key = (S, self.dtype, self.device)
+            if key not in self._grid_cache:
+                sp = torch.linspace(0, L, 2 * S - 1, dtype=self.dtype, device=self.device)[None]
+                r, rd = routing(self.theta_c, self.dist_c, sp)
+                h = torch.full((1,), L / (S - 1), dtype=self.dtype, device=self.device)
+                self._grid_cache[key] = (h, sp, sp, r, rd)
+            return self._grid_cache[key]
+        frac = torch.linspace(0, 1, 2 * S - 1, dtype=self.dtype, device=self.device)
+        s = ell[:, None] * frac  # exposed arc length
+        sigma = (L - ell)[:, None] + s
+        r, rd = routing(self.theta_c, self.dist_c, sigma)
+        return ell / (S - 1), s, sigma, r, rd
+
+    # ------------------------------------------------------------------ FK
+    def fk(
+        self,
+        q: Tensor,
+        *,
+        n_nodes: int | None = None,
+        grad_mode: str = "implicit",
+        tol: float | None = None,
+        max_iter: int = 30,
+        chunk_size: int | None = None,
+    ) -> FKResult:
+        """Forward kinematics (local-equilibrium path).
+
+        Args:
+            q: configurations ``(..., n_q)`` in the robot's dtype and device.
+            n_nodes: backbone nodes ``S`` (default: the spec's ``n_nodes``).
+            grad_mode: ``"implicit"`` (IFT gradients, default) or ``"unroll"`` (exact higher
+                derivatives), see :mod:`tdcr_torch.robot.statics`.
+            tol, max_iter: Newton tolerance on the strain correction and iteration limit.
+            chunk_size: batch elements per chunk (bounds memory; default chosen from ``S``).
+
+        Returns:
+            :class:`FKResult` with leading dims ``...``.
+        """
+        q = self.check_q(q)
+        S = int(n_nodes or self.spec.backbone.n_nodes)
+        if S < 2:
+            raise ValueError(f"n_nodes: must be >= 2, got {S}")
+        batch = q.shape[:-1]
+        qf = q.reshape(-1, self.n_q)
+        B = qf.shape[0]
+        if chunk_size is None:
+            chunk_size = max(1, 16384 // (2 * S - 1))
+        parts = [self._fk_flat(c, S, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
+        out = {}
+        for k in parts[0]:
+            if k == "iterations":
+                out[k] = max(p[k] for p in parts)
+            else:
+                v = parts[0][k] if len(parts) == 1 else torch.cat([p[k] for p in parts], 0)
+                out[k] = v.reshape(tuple(batch) + tuple(v.shape[1:]))
+        tol_eff = tol if tol is not None else (1e-12 if self.dtype == torch.float64 else 1e-5)
+        out["converged"] = out["residual"] <= tol_eff * 10
+        del B
+        return FKResult(**out)
+
+    def _fk_flat(self, q: Tensor, S: int, grad_mode: str, tol, max_iter) -> dict:
+        B = q.shape[0]
+        tau, ell, beta = self.split_q(q)
+        h, s_pts, sigma, r, rd = self._grid(ell, S)
+        sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode)
+        X = sol.x  # (B, P, 6)
+        hb = h.expand(B)[:, None]
+        rho, phi = magnus4_simpson(X[:, 0:-1:2], X[:, 1::2], X[:, 2::2], hb.expand(B, S - 1))
+        Rj, tj = se3_exp(rho, phi)  # (B, S-1, 3, 3), (B, S-1, 3)
+        if beta is None:
+            R = torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3)
+        else:
+            R = rot_z(beta)
+        p = torch.zeros(B, 3, dtype=q.dtype, device=q.device)
+        Rs, ps = [R], [p]
+        for j in range(S - 1):
+            p = p + (R @ tj[:, j, :, None])[..., 0]
+            R = R @ Rj[:, j]
+            Rs.append(R)
+            ps.append(p)
+        positions = torch.stack(ps, 1)
+        na, _ = tendon_tangents(X, r, rd)  # (B, P, N, 1)
+        na = na[..., 0]
+        simpson = (na[:, 0:-1:2] + 4 * na[:, 1::2] + na[:, 2::2]).sum(1) * (hb / 6)
+        nv = torch.linalg.vector_norm(X[..., :3], dim=-1)
+        bb_len = (nv[:, 0:-1:2] + 4 * nv[:, 1::2] + nv[:, 2::2]).sum(1) * (hb[:, 0] / 6)
+        nodes = X[:, ::2]
+        return dict(
+            tip=p,
+            positions=positions,
+            rotations=torch.stack(Rs, 1),
+            s=s_pts[:, ::2].expand(B, S),
+            sigma=sigma[:, ::2].expand(B, S),
+            v=nodes[..., :3],
+            u=nodes[..., 3:],
+            tendon_lengths=simpson,
+            backbone_length=bb_len,
+            residual=sol.step,
+            iterations=sol.iterations,
+        )
+
+    def forward(self, q: Tensor) -> Tensor:
+        """Tip position ``(..., 3)`` for configurations ``(..., n_q)``."""
+        return self.fk(q).tip
+
+    def extra_repr(self) -> str:
+        return f"name={self.spec.name!r}, n_tendons={self.n_tendons}, n_q={self.n_q}, dtype={self.dtype}"

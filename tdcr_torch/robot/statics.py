@@ -1,0 +1,166 @@
+"""Local equilibrium of a tendon-loaded Cosserat rod (Rucker & Webster 2011, no external load).
+
+With no external load, the internal force and moment at every cross-section balance the tendon
+tensions pulling back towards the base. In the body frame, with strains ``x = (v, u)``:
+
+    K_se (v − e3) = −Σ τ_i t_i,        K_bt u = −Σ τ_i r_i × t_i,
+    t_i = ṗ_i / |ṗ_i|,                  ṗ_i = v + u × r_i + ṙ_i
+
+(``t_i`` is the unit tangent of tendon ``i`` in the body frame). These six equations hold at each
+arc length independently, so the strains of all nodes are found at once by Newton's method. The
+Jacobian is symmetric positive definite:
+
+    J = K + Σ_i G_i W_i G_iᵀ,    G_i = [I; r̂_i],    W_i = τ_i/|ṗ_i| (I − t_i t_iᵀ).
+
+Gradients (``grad_mode``):
+
+* ``"implicit"`` (default): the Newton iterations run without a graph; one last Newton step at the
+  solution carries the graph, which gives exactly the implicit-function-theorem derivative
+  ``dx/dθ = −J⁻¹ ∂F/∂θ`` (first derivatives only).
+* ``"unroll"``: every Newton iteration is recorded, so higher derivatives (for example the
+  derivative of a Jacobian used inside an unrolled IK) are exact to solver tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["StrainSolution", "tendon_tangents", "solve_strains", "strain_residual", "strain_jacobian", "linear_strain_guess"]
+
+
+@dataclass
+class StrainSolution:
+    """Strains ``x = (v, u)`` of shape ``(..., P, 6)``; ``step`` is the last Newton correction's
+    max-norm per batch element ``(...)`` (strain units: 1 for v, 1/m for u); ``iterations`` is the
+    number of Newton iterations taken."""
+
+    x: Tensor
+    step: Tensor
+    iterations: int
+
+
+def tendon_tangents(x: Tensor, r: Tensor, rd: Tensor) -> tuple[Tensor, Tensor]:
+    """``ṗ_i`` magnitude and unit tangent. ``x (..., P, 6)``, ``r, rd (..., P, N, 3)``."""
+    v = x[..., None, :3]
+    u = x[..., None, 3:]
+    ub, rb = torch.broadcast_tensors(u, r)
+    a = v + torch.linalg.cross(ub, rb) + rd
+    na = torch.linalg.vector_norm(a, dim=-1, keepdim=True)
+    return na, a / na
+
+
+def strain_residual(x: Tensor, tau: Tensor, r: Tensor, rd: Tensor, kse: Tensor, kbt: Tensor) -> Tensor:
+    """Equilibrium residual ``F(x)`` of shape ``(..., P, 6)`` (N and N m).
+
+    ``tau``: ``(..., N)`` tensions broadcast over the ``P`` points; ``kse, kbt``: ``(3,)``.
+    """
+    _, t = tendon_tangents(x, r, rd)
+    f = tau[..., None, :, None] * t
+    e3 = torch.zeros(3, dtype=x.dtype, device=x.device)
+    e3[2] = 1
+    Fv = kse * (x[..., :3] - e3) + f.sum(-2)
+    Fu = kbt * x[..., 3:] + torch.linalg.cross(*torch.broadcast_tensors(r, f)).sum(-2)
+    return torch.cat((Fv, Fu), -1)
+
+
+def _residual_and_jacobian(x, tau, r, rd, kse, kbt):
+    na, t = tendon_tangents(x, r, rd)
+    taub = tau[..., None, :, None]
+    f = taub * t
+    e3 = torch.zeros(3, dtype=x.dtype, device=x.device)
+    e3[2] = 1
+    Fv = kse * (x[..., :3] - e3) + f.sum(-2)
+    Fu = kbt * x[..., 3:] + torch.linalg.cross(*torch.broadcast_tensors(r, f)).sum(-2)
+    F = torch.cat((Fv, Fu), -1)
+    c = taub / na  # (..., P, N, 1)
+    w = torch.linalg.cross(*torch.broadcast_tensors(r, t))  # r × t
+    ct = c * t
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    sum_c = c.sum(-2)[..., None]  # (..., P, 1, 1)
+    # Outer-product sums over tendons, as (..., P, 3, N) @ (..., P, N, 3) products.
+    A = torch.diag(kse) + sum_c * eye - ct.mT @ t
+    Bm = -(ct.mT @ w) - _hat_sum(c * r)
+    Dm = torch.diag(kbt) - (c * r).mT @ r + ((c * r * r).sum((-1, -2)))[..., None, None] * eye - (c * w).mT @ w
+    J = torch.cat((torch.cat((A, Bm), -1), torch.cat((Bm.mT, Dm), -1)), -2)
+    return F, J, na
+
+
+def _hat_sum(cr: Tensor) -> Tensor:
+    """``Σ_i hat(c_i r_i)`` for ``cr (..., N, 3)`` -> ``(..., 3, 3)``."""
+    s = cr.sum(-2)
+    z = torch.zeros_like(s[..., 0])
+    sx, sy, sz = s.unbind(-1)
+    return torch.stack(
+        (torch.stack((z, -sz, sy), -1), torch.stack((sz, z, -sx), -1), torch.stack((-sy, sx, z), -1)), -2
+    )
+
+
+def strain_jacobian(x, tau, r, rd, kse, kbt) -> Tensor:
+    """Analytic ``∂F/∂x`` of shape ``(..., P, 6, 6)`` (symmetric positive definite)."""
+    return _residual_and_jacobian(x, tau, r, rd, kse, kbt)[1]
+
+
+def linear_strain_guess(tau: Tensor, r: Tensor, kse: Tensor, kbt: Tensor) -> Tensor:
+    """Strains of the linearized problem (all tendon tangents along e3). ``(..., P, 6)``."""
+    taub = tau[..., None, :, None]
+    tr = (taub * r).sum(-2)  # (..., P, 3)
+    ttot = tau.sum(-1)[..., None]  # (..., 1)
+    zeros = torch.zeros_like(tr[..., 0])
+    v = torch.stack((zeros, zeros, 1 - ttot.expand_as(zeros) / kse[2]), -1)
+    # r × e3 = (r_y, -r_x, 0);  u = -K_bt^{-1} Σ τ r × e3
+    u = torch.stack((-tr[..., 1] / kbt[0], tr[..., 0] / kbt[1], zeros), -1)
+    return torch.cat((v, u), -1)
+
+
+def solve_strains(
+    tau: Tensor,
+    r: Tensor,
+    rd: Tensor,
+    kse: Tensor,
+    kbt: Tensor,
+    *,
+    tol: float | None = None,
+    max_iter: int = 30,
+    grad_mode: str = "implicit",
+    x0: Tensor | None = None,
+) -> StrainSolution:
+    """Solve the local equilibrium for the strains at every point.
+
+    Args:
+        tau: tensions ``(..., N)`` (N).
+        r, rd: tendon routing and its arc-length derivative, ``(..., P, N, 3)`` (broadcastable
+            against the batch of ``tau``).
+        kse, kbt: stiffness diagonals ``(3,)``.
+        tol: stop when the Newton correction's max-norm is below ``tol`` (default 1e-12 in
+            float64, 1e-5 in float32).
+        max_iter: iteration limit.
+        grad_mode: ``"implicit"`` or ``"unroll"`` (see module docstring).
+        x0: optional warm start ``(..., P, 6)``.
+    """
+    if grad_mode not in ("implicit", "unroll"):
+        raise ValueError(f"grad_mode must be 'implicit' or 'unroll', got {grad_mode!r}")
+    if tol is None:
+        tol = 1e-12 if tau.dtype == torch.float64 else 1e-5
+    needs_graph = torch.is_grad_enabled() and (tau.requires_grad or r.requires_grad or rd.requires_grad)
+    record = needs_graph and grad_mode == "unroll"
+    with torch.set_grad_enabled(record):
+        x = linear_strain_guess(tau, r, kse, kbt) if x0 is None else x0
+        it = 0
+        step = torch.full(tau.shape[:-1], float("inf"), dtype=tau.dtype, device=tau.device)
+        while it < max_iter:
+            F, J, na = _residual_and_jacobian(x, tau, r, rd, kse, kbt)
+            dx = torch.linalg.solve(J, F[..., None])[..., 0]
+            x = x - dx
+            it += 1
+            step = dx.abs().amax((-1, -2))
+            if float(step.max()) < tol:
+                break
+    if needs_graph and not record:
+        # One Newton step at the solution with the graph: the IFT derivative.
+        x = x.detach()
+        F, J, na = _residual_and_jacobian(x, tau, r, rd, kse, kbt)
+        x = x - torch.linalg.solve(J.detach(), F[..., None])[..., 0]
+    return StrainSolution(x=x, step=step, iterations=it)
