@@ -155,7 +155,7 @@ def solve_strains(
             dx = torch.linalg.solve(J, F[..., None])[..., 0]
             x = x - dx
             it += 1
-            step = dx.abs().amax((-1, -2))
+            step = dx.detach().abs().amax((-1, -2))
             if float(step.max()) < tol:
                 break
     if needs_graph and not record:

@@ -1,0 +1,33 @@
+import json
+import subprocess
+import sys
+
+from tdcr_torch.cli import main
+
+
+def test_fk_json(capsys):
+    assert main(["fk", "--robot", "paper_plane", "--q", "0,0,0,0,0"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert abs(out["tip"][2] - 0.2) < 1e-12 and out["converged"]
+
+
+def test_ik_json(capsys):
+    assert main(["ik", "--robot", "paper_plane", "--target", "0.02,0.01,0.19"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["converged"] and out["error"] < 1e-5 and len(out["q"]) == 5
+
+
+def test_bad_input_exit_2(capsys):
+    assert main(["fk", "--robot", "paper_plane", "--q", "1,2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "expects 5 values" in err[0]
+    assert main(["ik", "--robot", "nonexistent.yaml", "--target", "0,0,0.1"]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main(["ik", "--robot", "paper_plane", "--target", "0,a,0.1"]) == 2
+
+
+def test_console_script_runs():
+    r = subprocess.run([sys.executable, "-m", "tdcr_torch.cli", "fk", "--robot", "paper_pleural",
+                        "--q", "1,0,0,0.1,0.5"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["q_names"][-1] == "rotation"

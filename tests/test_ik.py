@@ -1,0 +1,89 @@
+import pytest
+import torch
+
+from conftest import random_q
+from tdcr_torch.robot.ik import ik_unrolled, project_q, solve_ik, solve_ik_trajectory, tip_jacobian
+
+
+@pytest.mark.parametrize("which, n", [("plane", 100), ("pleural", 60)])
+def test_round_trip_random_reachable(which, n, plane, pleural):
+    rob = plane if which == "plane" else pleural
+    q_true = random_q(rob, n, seed=11)
+    targets = rob.fk(q_true).tip
+    res = solve_ik(rob, targets)
+    reached = (res.error <= 1e-4).float().mean().item()
+    assert reached >= 0.99, reached
+    assert torch.isfinite(res.q).all()
+    # the reported tip is FK of the reported q
+    assert (rob.fk(res.q).tip - res.tip).abs().max() < 1e-12
+    # bounds are never violated
+    assert (res.q >= rob.q_lower - 1e-12).all() and (res.q <= rob.q_upper + 1e-12).all()
+
+
+def test_unreachable_target_gives_closest_not_nan(plane):
+    targets = torch.tensor([[0.0, 0.0, 0.5], [0.3, 0.0, 0.0], [0.0, 0.0, 0.2]], dtype=torch.float64)
+    res = solve_ik(plane, targets, restarts=1)
+    assert torch.isfinite(res.q).all() and torch.isfinite(res.error).all()
+    assert res.converged.tolist() == [False, False, True]
+    assert res.error[0].item() == pytest.approx(0.3, abs=1e-6)  # straight robot is the closest it gets
+    assert (res.q >= plane.q_lower).all() and (res.q <= plane.q_upper).all()
+
+
+def test_trajectory_warm_start(plane):
+    q_path = torch.stack([torch.tensor([0.0, 0.0, 0.0, 4.0 * a, 2.0 * a], dtype=torch.float64)
+                          for a in torch.linspace(0.2, 1.0, 6)])
+    targets = plane.fk(q_path).tip
+    res = solve_ik_trajectory(plane, targets[None].expand(2, -1, -1))
+    assert res.q.shape == (2, 6, 5) and res.error.shape == (2, 6)
+    assert res.converged.all()
+    cold = solve_ik(plane, targets)
+    assert res.iterations[0].sum() <= cold.iterations.sum()  # warm starts save work
+
+
+def test_project_q_wraps_rotation(pleural):
+    q = torch.tensor([[-1.0, 9.0, 1.0, 0.5, 3.5 * torch.pi]], dtype=torch.float64)
+    p = project_q(pleural, q)
+    assert p[0, :3].tolist() == [0.0, 3.5, 1.0] and p[0, 3].item() == 0.2
+    assert p[0, 4].item() == pytest.approx(-0.5 * torch.pi)
+
+
+def test_jacobian_matches_finite_differences(pleural):
+    q = random_q(pleural, 3, seed=5)
+    q[:, 3] = q[:, 3].clamp(0.06, 0.19)
+    _, J = tip_jacobian(pleural, q)
+    eps = 1e-6
+    for k in range(pleural.n_q):
+        dq = torch.zeros_like(q)
+        dq[:, k] = eps
+        fd = (pleural.fk(q + dq).tip - pleural.fk(q - dq).tip) / (2 * eps)
+        assert (fd - J[:, :, k]).abs().max() < 1e-7
+
+
+def test_unrolled_gradients_exact(plane):
+    small = type(plane)(plane.spec.with_nodes(6))
+    target = small.fk(torch.tensor([[3.0, 0.0, 1.0, 5.0, 0.0]], dtype=torch.float64)).tip.detach()
+    q0 = torch.tensor([[2.0, 0.5, 0.5, 4.0, 0.5]], dtype=torch.float64)
+
+    def f(t, q):
+        return ik_unrolled(small, t, q, steps=3, backward_mode="unroll")
+
+    assert torch.autograd.gradcheck(f, (target.clone().requires_grad_(), q0.clone().requires_grad_()),
+                                    eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_implicit_gradients_are_ift(plane):
+    q_true = torch.tensor([[4.0, 0.0, 2.0, 6.0, 1.0]], dtype=torch.float64)
+    target = plane.fk(q_true).tip.detach().requires_grad_()
+    q = ik_unrolled(plane, target, backward_mode="implicit")
+    assert (plane.fk(q.detach()).tip - target.detach()).norm() < 1e-5
+    # d tip(q*(x)) / dx = I for a reached target on the free variables
+    grads = torch.stack([torch.autograd.grad(plane.fk(q).tip[0, k], target, retain_graph=True)[0][0]
+                         for k in range(3)])
+    assert torch.allclose(grads, torch.eye(3, dtype=torch.float64), atol=1e-6)
+
+
+def test_bad_target_errors(plane):
+    with pytest.raises(ValueError, match="target: expected shape"):
+        solve_ik(plane, torch.zeros(2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="target: contains NaN"):
+        solve_ik(plane, torch.tensor([0.0, float("nan"), 0.1], dtype=torch.float64))
