@@ -1,0 +1,108 @@
+#!/usr/bin/env python
+"""Benchmark FK and IK; prints JSON.
+
+    python scripts/bench_kinematics.py [--robot paper_plane] [--out bench.json] [--quick]
+
+FK: configurations per second at B = 1, 64, 4096 in float64 and float32 (random tensions in the
+bounds, the robot's default discretization). IK: milliseconds per target for one target from
+rest, and for 1000 targets solved as one batch (targets are FK of random configurations, so all
+are reachable). Times are medians of repeated runs after a warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tdcr_torch.robot import TendonRobot, load_robot  # noqa: E402
+from tdcr_torch.robot.ik import solve_ik  # noqa: E402
+
+
+def _time(fn, reps: int) -> float:
+    fn()
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def _random_q(robot, n, seed):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(n, robot.n_q, generator=g, dtype=torch.float64).to(robot.dtype)
+    return robot.q_lower + (robot.q_upper - robot.q_lower) * u
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robot", default="paper_plane")
+    ap.add_argument("--out", default=None, help="also write the JSON here")
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions and IK targets")
+    args = ap.parse_args()
+    spec = load_robot(args.robot)
+    result: dict = {
+        "robot": spec.name,
+        "n_nodes": spec.backbone.n_nodes,
+        "n_q": spec.n_q,
+        "machine": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+        },
+        "fk": [],
+        "ik": {},
+    }
+    for dtype in (torch.float64, torch.float32):
+        robot = TendonRobot(spec, dtype=dtype)
+        for B in (1, 64, 4096):
+            q = _random_q(robot, B, seed=B)
+            reps = 3 if args.quick else (50 if B == 1 else 20 if B == 64 else 5)
+            with torch.no_grad():
+                dt = _time(lambda: robot.fk(q), reps)
+            result["fk"].append({"dtype": str(dtype).replace("torch.", ""), "batch": B, "ms_per_call": 1e3 * dt,
+                                 "fk_per_second": B / dt})
+    robot = TendonRobot(spec)
+    q = _random_q(robot, 1, seed=7)
+    tgt = robot.fk(q).tip
+    reps = 3 if args.quick else 10
+    t1 = _time(lambda: solve_ik(robot, tgt), reps)
+    r1 = solve_ik(robot, tgt)
+    n = 200 if args.quick else 1000
+    qs = _random_q(robot, n, seed=8)
+    tgts = robot.fk(qs).tip
+    t = time.perf_counter()
+    rb = solve_ik(robot, tgts)
+    tb = time.perf_counter() - t
+    result["ik"] = {
+        "single_from_rest_ms": 1e3 * t1,
+        "single_iterations": int(r1.iterations),
+        "single_error_m": float(r1.error),
+        "batch_targets": n,
+        "batch_total_s": tb,
+        "batch_ms_per_target": 1e3 * tb / n,
+        "batch_converged_fraction": float(rb.converged.double().mean()),
+        "batch_reached_1e-4_fraction": float((rb.error <= 1e-4).double().mean()),
+        "tolerance_m": 1e-5,
+    }
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        tmp = Path(args.out).with_suffix(".tmp")
+        tmp.write_text(text + "\n")
+        os.replace(tmp, args.out)
+
+
+if __name__ == "__main__":
+    main()
