@@ -67,25 +67,58 @@ def strain_residual(x: Tensor, tau: Tensor, r: Tensor, rd: Tensor, kse: Tensor, 
 
 
 def _residual_and_jacobian(x, tau, r, rd, kse, kbt):
-    na, t = tendon_tangents(x, r, rd)
-    taub = tau[..., None, :, None]
-    f = taub * t
-    e3 = torch.zeros(3, dtype=x.dtype, device=x.device)
-    e3[2] = 1
-    Fv = kse * (x[..., :3] - e3) + f.sum(-2)
-    Fu = kbt * x[..., 3:] + torch.linalg.cross(*torch.broadcast_tensors(r, f)).sum(-2)
+    """Residual ``F (..., P, 6)``, Jacobian ``J (..., P, 6, 6)`` and ``|ṗ_i| (..., P, N, 1)``.
+
+    Written component-wise (structure of arrays over ``(..., P, N)``) using ``r_z = ṙ_z = 0``
+    (routing lies in the cross-section plane); ``J = K + Σ_i c_i (G_i G_iᵀ − y_i y_iᵀ)`` with
+    ``c_i = τ_i/|ṗ_i|``, ``y_i = [t_i; r_i × t_i]``.
+    """
+    rx, ry = r[..., 0], r[..., 1]
+    rdx, rdy = rd[..., 0], rd[..., 1]
+    vx, vy, vz, ux, uy, uz = (c[..., None] for c in x.unbind(-1))
+    ax = vx - uz * ry + rdx
+    ay = vy + uz * rx + rdy
+    az = vz + ux * ry - uy * rx
+    na = torch.sqrt(ax * ax + ay * ay + az * az)
+    inv = 1.0 / na
+    tx, ty, tz = ax * inv, ay * inv, az * inv
+    tb = tau[..., None, :]
+    c = tb * inv
+    # forces and moments (body frame)
+    fx, fy, fz = tb * tx, tb * ty, tb * tz
+    wx, wy, wz = ry * tz, -rx * tz, rx * ty - ry * tx  # w = r × t
+    Fv = torch.stack(((x[..., 0]) * kse[0] + fx.sum(-1), x[..., 1] * kse[1] + fy.sum(-1),
+                      (x[..., 2] - 1) * kse[2] + fz.sum(-1)), -1)
+    Fu = torch.stack((x[..., 3] * kbt[0] + (tb * wx).sum(-1), x[..., 4] * kbt[1] + (tb * wy).sum(-1),
+                      x[..., 5] * kbt[2] + (tb * wz).sum(-1)), -1)
     F = torch.cat((Fv, Fu), -1)
-    c = taub / na  # (..., P, N, 1)
-    w = torch.linalg.cross(*torch.broadcast_tensors(r, t))  # r × t
-    ct = c * t
-    eye = torch.eye(3, dtype=x.dtype, device=x.device)
-    sum_c = c.sum(-2)[..., None]  # (..., P, 1, 1)
-    # Outer-product sums over tendons, as (..., P, 3, N) @ (..., P, N, 3) products.
-    A = torch.diag(kse) + sum_c * eye - ct.mT @ t
-    Bm = -(ct.mT @ w) - _hat_sum(c * r)
-    Dm = torch.diag(kbt) - (c * r).mT @ r + ((c * r * r).sum((-1, -2)))[..., None, None] * eye - (c * w).mT @ w
-    J = torch.cat((torch.cat((A, Bm), -1), torch.cat((Bm.mT, Dm), -1)), -2)
-    return F, J, na
+    ctx, cty, ctz = c * tx, c * ty, c * tz
+    cwx, cwy, cwz = c * wx, c * wy, c * wz
+    sc = c.sum(-1)
+    scrx, scry = (c * rx).sum(-1), (c * ry).sum(-1)
+    crx2, cry2, crxy = (c * rx * rx).sum(-1), (c * ry * ry).sum(-1), (c * rx * ry).sum(-1)
+    S = lambda a, b: (a * b).sum(-1)  # noqa: E731
+    Axx = kse[0] + sc - S(ctx, tx)
+    Ayy = kse[1] + sc - S(cty, ty)
+    Azz = kse[2] + sc - S(ctz, tz)
+    Axy, Axz, Ayz = -S(ctx, ty), -S(ctx, tz), -S(cty, tz)
+    # B = -hat(Σ c r) - Σ c t wᵀ ;  hat((sx, sy, 0)) = [[0, 0, sy], [0, 0, -sx], [-sy, sx, 0]]
+    Bxx, Bxy, Bxz = -S(ctx, wx), -S(ctx, wy), -S(ctx, wz) - scry
+    Byx, Byy, Byz = -S(cty, wx), -S(cty, wy), -S(cty, wz) + scrx
+    Bzx, Bzy, Bzz = -S(ctz, wx) + scry, -S(ctz, wy) - scrx, -S(ctz, wz)
+    Dxx = kbt[0] + cry2 - S(cwx, wx)
+    Dyy = kbt[1] + crx2 - S(cwy, wy)
+    Dzz = kbt[2] + crx2 + cry2 - S(cwz, wz)
+    Dxy, Dxz, Dyz = -crxy - S(cwx, wy), -S(cwx, wz), -S(cwy, wz)
+    J = torch.stack((
+        Axx, Axy, Axz, Bxx, Bxy, Bxz,
+        Axy, Ayy, Ayz, Byx, Byy, Byz,
+        Axz, Ayz, Azz, Bzx, Bzy, Bzz,
+        Bxx, Byx, Bzx, Dxx, Dxy, Dxz,
+        Bxy, Byy, Bzy, Dxy, Dyy, Dyz,
+        Bxz, Byz, Bzz, Dxz, Dyz, Dzz,
+    ), -1).reshape(*F.shape, 6)
+    return F, J, na[..., None]
 
 
 def _hat_sum(cr: Tensor) -> Tensor:
