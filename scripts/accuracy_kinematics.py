@@ -19,6 +19,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from tdcr_torch.utils.io import write_json_atomic  # noqa: E402
 from tdcr_torch.robot import TendonRobot, load_robot, robot_from_dict  # noqa: E402
 from tdcr_torch.robot.cosserat_ode import fk_ode  # noqa: E402
 
@@ -54,12 +55,9 @@ def main() -> None:
             "max_tendon_length_error_m": float(np.abs(res.tendon_lengths.numpy()
                                                       - np.array([d[f"L{i}"][-1] for i in range(1, 5)])).max()),
         }
-    text = json.dumps(out, indent=2)
-    print(text)
+    print(json.dumps(out, indent=2))
     if args.out:
-        tmp = Path(args.out).with_suffix(".tmp")
-        tmp.write_text(text + "\n")
-        os.replace(tmp, args.out)
+        write_json_atomic(args.out, out)
 
 
 if __name__ == "__main__":

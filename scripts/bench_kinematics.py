@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tdcr_torch.utils.io import write_json_atomic  # noqa: E402
 from tdcr_torch.robot import TendonRobot, load_robot  # noqa: E402
 from tdcr_torch.robot.ik import solve_ik  # noqa: E402
 
@@ -96,12 +97,9 @@ def main() -> None:
         "batch_reached_1e-4_fraction": float((rb.error <= 1e-4).double().mean()),
         "tolerance_m": 1e-5,
     }
-    text = json.dumps(result, indent=2)
-    print(text)
+    print(json.dumps(result, indent=2))
     if args.out:
-        tmp = Path(args.out).with_suffix(".tmp")
-        tmp.write_text(text + "\n")
-        os.replace(tmp, args.out)
+        write_json_atomic(args.out, result)
 
 
 if __name__ == "__main__":

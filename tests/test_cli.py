@@ -31,3 +31,13 @@ def test_console_script_runs():
                         "--q", "1,0,0,0.1,0.5"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["q_names"][-1] == "rotation"
+
+
+def test_atomic_json_write(tmp_path):
+    from tdcr_torch.utils.io import write_json_atomic
+
+    p = tmp_path / "sub" / "x.json"
+    write_json_atomic(p, {"a": 1})
+    write_json_atomic(p, {"a": 2})
+    assert json.loads(p.read_text()) == {"a": 2}
+    assert [f.name for f in p.parent.iterdir()] == ["x.json"]  # no temporary files left
