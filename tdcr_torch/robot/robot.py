@@ -202,7 +202,6 @@ class TendonRobot(nn.Module):
             raise ValueError(f"n_nodes: must be >= 2, got {S}")
         batch = q.shape[:-1]
         qf = q.reshape(-1, self.n_q)
-        B = qf.shape[0]
         if chunk_size is None:
             chunk_size = max(1, 16384 // (2 * S - 1))
         parts = [self._fk_flat(c, S, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
@@ -215,7 +214,6 @@ class TendonRobot(nn.Module):
                 out[k] = v.reshape(tuple(batch) + tuple(v.shape[1:]))
         tol_eff = tol if tol is not None else (1e-12 if self.dtype == torch.float64 else 1e-5)
         out["converged"] = out["residual"] <= tol_eff * 10
-        del B
         return FKResult(**out)
 
     def _fk_flat(self, q: Tensor, S: int, grad_mode: str, tol, max_iter) -> dict:

@@ -121,16 +121,6 @@ def _residual_and_jacobian(x, tau, r, rd, kse, kbt):
     return F, J, na[..., None]
 
 
-def _hat_sum(cr: Tensor) -> Tensor:
-    """``Σ_i hat(c_i r_i)`` for ``cr (..., N, 3)`` -> ``(..., 3, 3)``."""
-    s = cr.sum(-2)
-    z = torch.zeros_like(s[..., 0])
-    sx, sy, sz = s.unbind(-1)
-    return torch.stack(
-        (torch.stack((z, -sz, sy), -1), torch.stack((sz, z, -sx), -1), torch.stack((-sy, sx, z), -1)), -2
-    )
-
-
 def strain_jacobian(x, tau, r, rd, kse, kbt) -> Tensor:
     """Analytic ``∂F/∂x`` of shape ``(..., P, 6, 6)`` (symmetric positive definite)."""
     return _residual_and_jacobian(x, tau, r, rd, kse, kbt)[1]
