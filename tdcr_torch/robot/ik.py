@@ -203,8 +203,11 @@ def solve_ik_trajectory(
         raise ValueError(f"targets: expected shape (..., M, 3), got {tuple(targets.shape)}")
     M = targets.shape[-2]
     batch = targets.shape[:-2]
-    q = robot.home(batch) if q0 is None else torch.as_tensor(q0, dtype=robot.dtype, device=robot.device).expand(
-        *batch, robot.n_q)
+    if q0 is None:
+        q = robot.home(batch)
+    else:
+        q0 = robot.check_q(torch.as_tensor(q0, dtype=robot.dtype, device=robot.device), "q0")
+        q = q0.expand(*batch, robot.n_q)
     outs = []
     for m in range(M):
         res = solve_ik(robot, targets[..., m, :], q, **kwargs)
