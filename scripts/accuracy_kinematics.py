@@ -1,6 +1,7 @@
 #!/usr/bin/env python
-"""Accuracy of the fast FK path against the full Rucker ODE (torchdiffeq dopri5, rtol 1e-10) and
-against Rucker's original MATLAB output; prints JSON.
+"""Accuracy of the fast FK path against the full Rucker ODE (torchdiffeq dopri5, rtol 1e-10),
+of Chebyshev collocation against the pointwise grid solve, and against Rucker's original MATLAB
+output; prints JSON.
 
     python scripts/accuracy_kinematics.py [--out accuracy.json]
 """
@@ -28,7 +29,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    out: dict = {"vs_ode": [], "vs_rucker_matlab": None}
+    out: dict = {"vs_ode": [], "collocation_vs_grid": [], "vs_rucker_matlab": None}
     for name in ("paper_plane", "paper_pleural"):
         robot = TendonRobot(load_robot(name))
         g = torch.Generator().manual_seed(0)
@@ -40,6 +41,15 @@ def main() -> None:
                 "robot": name, "n_nodes": S, "default": S == robot.spec.backbone.n_nodes,
                 "max_node_position_error_m": float((fast.positions - ref["positions"]).norm(dim=-1).max()),
                 "max_tip_error_m": float((fast.tip - ref["tip"]).norm(dim=-1).max()),
+            })
+        qc = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(64, robot.n_q, generator=g, dtype=torch.float64)
+        grid = robot.fk(qc, n_colloc=0)
+        for n in (16, 24, 32, 40, 56, 80):
+            col = robot.fk(qc, n_colloc=n)
+            out["collocation_vs_grid"].append({
+                "robot": name, "n_colloc": n, "default": n == robot.n_colloc,
+                "max_node_position_error_m": float((col.positions - grid.positions).norm(dim=-1).max()),
+                "max_u_error_per_m": float((col.u - grid.u).abs().max()),
             })
     csv = ROOT.parent / "shared" / "data" / "rucker_matlab_states.csv"
     if csv.exists():

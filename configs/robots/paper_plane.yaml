@@ -9,6 +9,8 @@ backbone:
   youngs_modulus: 2.1e6  # Pa
   poisson_ratio: 0.3
   n_nodes: 41            # 5 mm segments
+  n_colloc: 32           # strains solved at 32 Chebyshev points instead of 81 grid points:
+                         # within 1e-12 m (positions) / 1e-7 1/m (u) of the grid solve, 2.5x faster
 tendons:
   - {theta: [0.0],                 distance: [0.01], max_tension: 20.0}   # straight
   - {theta: [2.0943951023931953],  distance: [0.01], max_tension: 20.0}   # straight, +120 deg

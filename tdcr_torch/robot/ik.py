@@ -20,8 +20,8 @@
     ``q0``. Exact for a reached target with a square free Jacobian; for a redundant robot it is
     the damped minimum-norm sensitivity.
 
-Jacobians come from reverse-mode autograd through the FK (one batched backward per output
-coordinate), not finite differences.
+Jacobians come from reverse-mode autograd through the FK (one backward, vmapped over the three
+output coordinates), not finite differences.
 """
 
 from __future__ import annotations
@@ -69,11 +69,10 @@ def tip_jacobian(
     with torch.enable_grad():
         qg = q if (create_graph and q.requires_grad) else q.detach().requires_grad_(True)
         tip = robot.fk(qg, n_nodes=n_nodes, grad_mode=grad_mode).tip
-        rows = [
-            torch.autograd.grad(tip[:, k].sum(), qg, retain_graph=(k < 2) or create_graph, create_graph=create_graph)[0]
-            for k in range(3)
-        ]
-    J = torch.stack(rows, 1)
+        # one vmapped backward over the three output coordinates
+        eye = torch.eye(3, dtype=tip.dtype, device=tip.device)[:, None, :].expand(3, *tip.shape)
+        (g,) = torch.autograd.grad(tip, qg, grad_outputs=eye, is_grads_batched=True, create_graph=create_graph)
+    J = g.movedim(0, 1)
     return (tip if create_graph else tip.detach()), J
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["hat", "rot_z", "so3_exp", "se3_exp", "twist_bracket", "magnus4_simpson"]
+__all__ = ["hat", "rot_z", "so3_exp", "se3_exp", "twist_bracket", "magnus4_simpson", "compose_chain"]
 
 
 def hat(w: Tensor) -> Tensor:
@@ -90,3 +90,41 @@ def magnus4_simpson(x0: Tensor, xm: Tensor, x1: Tensor, h: Tensor) -> tuple[Tens
     bv, bu = twist_bracket(x0[..., :3], x0[..., 3:], x1[..., :3], x1[..., 3:])
     c = hh * hh / 12
     return mean[..., :3] + c * bv, mean[..., 3:] + c * bu
+
+
+def compose_chain(R0: Tensor, R: Tensor, t: Tensor, scan_below: int = 64) -> tuple[Tensor, Tensor]:
+    """Poses along a chain of relative transforms: ``g_k = g_0 T_1 ⋯ T_k`` with ``g_0 = (R0, 0)``.
+
+    Args:
+        R0: base rotation ``(B, 3, 3)``.
+        R, t: relative rotations ``(B, K, 3, 3)`` and translations ``(B, K, 3)``.
+        scan_below: batches smaller than this use a log-depth parallel prefix product (few,
+            larger ops: good for latency); larger ones a sequential loop (least memory traffic).
+
+    Returns:
+        rotations ``(B, K+1, 3, 3)`` and positions ``(B, K+1, 3)`` (``positions[:, 0] = 0``).
+    """
+    B, K = t.shape[:2]
+    if B < scan_below and K > 1:
+        T = torch.zeros(B, K, 4, 4, dtype=t.dtype, device=t.device)
+        T[..., :3, :3] = R
+        T[..., :3, 3] = t
+        T[..., 3, 3] = 1
+        d = 1
+        while d < K:  # Hillis–Steele inclusive scan
+            T = torch.cat((T[:, :d], T[:, :-d] @ T[:, d:]), 1)
+            d *= 2
+        Rc = R0[:, None] @ T[..., :3, :3]
+        pc = (R0[:, None] @ T[..., :3, 3:])[..., 0]
+        eye = R0[:, None]
+        zero = torch.zeros(B, 1, 3, dtype=t.dtype, device=t.device)
+        return torch.cat((eye, Rc), 1), torch.cat((zero, pc), 1)
+    Rk = R0
+    p = torch.zeros(B, 3, dtype=t.dtype, device=t.device)
+    Rs, ps = [Rk], [p]
+    for j in range(K):
+        p = p + (Rk @ t[:, j, :, None])[..., 0]
+        Rk = Rk @ R[:, j]
+        Rs.append(Rk)
+        ps.append(p)
+    return torch.stack(Rs, 1), torch.stack(ps, 1)

@@ -1,7 +1,9 @@
 """The tendon robot as a torch module: batched, differentiable forward kinematics.
 
 Fast path (``TendonRobot.fk``): the body-frame strains solve a local equilibrium at every arc
-length (:mod:`tdcr_torch.robot.statics`), all points at once; the pose then follows from
+length (:mod:`tdcr_torch.robot.statics`), all points at once (at every integration point, or at
+``n_colloc`` Chebyshev points and interpolated, :mod:`tdcr_torch.robot.collocation`); the pose
+then follows from
 ``p' = R v, R' = R û`` by exact SE(3) exponentials of a fourth-order Magnus expansion on the
 node grid (:func:`tdcr_torch.robot.lie.magnus4_simpson`). Constant strains (a straight tendon) are
 integrated exactly. The full Rucker ODE reference path, which also takes tip loads, is
@@ -18,7 +20,10 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from .lie import magnus4_simpson, rot_z, se3_exp
+import numpy as np
+
+from .collocation import clenshaw_curtis_weights, interp_matrix, lobatto_points
+from .lie import compose_chain, magnus4_simpson, rot_z, se3_exp
 from .routing import poly_coeffs, routing
 from .spec import RobotSpec, load_robot
 from .statics import solve_strains, tendon_tangents
@@ -39,7 +44,8 @@ class FKResult:
         v, u: body-frame linear and angular strains at the nodes, ``(..., S, 3)`` (1, 1/m).
         tendon_lengths: length of each tendon's path over the exposed backbone ``(..., N)`` (m).
         backbone_length: deformed exposed backbone length ``∫|v| ds`` ``(...)`` (m).
-        residual: last Newton correction of the strain solve, max-norm ``(...)`` (strain units).
+        residual: last Newton correction of the strain solve, max-norm relative to
+            ``max(1, |x|_∞)`` ``(...)``.
         converged: ``residual`` below the tolerance ``(...)``.
         iterations: Newton iterations used (largest over the batch).
     """
@@ -74,7 +80,10 @@ class TendonRobot(nn.Module):
     ``[−π, π)``, a wrap rather than a bound).
     """
 
-    def __init__(self, spec: RobotSpec | str, dtype: torch.dtype = torch.float64, device=None):
+    def __init__(
+        self, spec: RobotSpec | str, dtype: torch.dtype = torch.float64, device=None, n_colloc: int | None = None
+    ):
+        """``n_colloc`` overrides the spec's ``backbone.n_colloc`` (strain-solve points)."""
         super().__init__()
         if not isinstance(spec, RobotSpec):
             spec = load_robot(spec)
@@ -98,6 +107,7 @@ class TendonRobot(nn.Module):
         self.register_buffer("q_lower", torch.tensor(lo, **kw), persistent=False)
         self.register_buffer("q_upper", torch.tensor(hi, **kw), persistent=False)
         self._grid_cache: dict = {}
+        self.n_colloc = spec.backbone.n_colloc if n_colloc is None else int(n_colloc)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -155,22 +165,38 @@ class TendonRobot(nn.Module):
         return q
 
     # ------------------------------------------------------------------ grids
-    def _grid(self, ell: Tensor | None, S: int):
-        """Points of the half-step grid: ``h (B,)``, ``sigma (B|1, P)``, ``r, rd (B|1, P, N, 3)``."""
+    def _grid(self, ell: Tensor | None, S: int, n_colloc: int):
+        """Strain-solve points and their map to the half-step integration grid.
+
+        Returns ``h (B|1,)`` segment length, ``s, sigma (B|1, P)`` exposed/material arc length of
+        the solve points, ``r, rd (B|1, P, N, 3)`` routing there, ``M (2S−1, P)`` or ``None``
+        (interpolation to the integration grid; ``None`` when the solve points *are* the grid) and
+        ``w (P,)`` or ``None`` (Clenshaw–Curtis weights on ``[0, 1]``).
+        """
         L = self.length
+        G = 2 * S - 1
+        colloc = 0 < n_colloc < G
+        key = (S, n_colloc if colloc else 0, self.dtype, self.device)
+        if key not in self._grid_cache:
+            kw = dict(dtype=self.dtype, device=self.device)
+            if colloc:
+                frac = torch.tensor(lobatto_points(n_colloc), **kw)
+                M = torch.tensor(interp_matrix(n_colloc, np.linspace(0.0, 1.0, G)), **kw)
+                w = torch.tensor(clenshaw_curtis_weights(n_colloc), **kw)
+            else:
+                frac, M, w = torch.linspace(0, 1, G, **kw), None, None
+            fixed = None
+            sp = (frac * L)[None]
+            r, rd = routing(self.theta_c, self.dist_c, sp)
+            fixed = (torch.full((1,), L / (S - 1), **kw), sp, sp, r, rd)
+            self._grid_cache[key] = (frac, M, w, fixed)
+        frac, M, w, fixed = self._grid_cache[key]
         if ell is None:
-            key = (S, self.dtype, self.device)
-            if key not in self._grid_cache:
-                sp = torch.linspace(0, L, 2 * S - 1, dtype=self.dtype, device=self.device)[None]
-                r, rd = routing(self.theta_c, self.dist_c, sp)
-                h = torch.full((1,), L / (S - 1), dtype=self.dtype, device=self.device)
-                self._grid_cache[key] = (h, sp, sp, r, rd)
-            return self._grid_cache[key]
-        frac = torch.linspace(0, 1, 2 * S - 1, dtype=self.dtype, device=self.device)
+            return (*fixed, M, w)
         s = ell[:, None] * frac  # exposed arc length
         sigma = (L - ell)[:, None] + s
         r, rd = routing(self.theta_c, self.dist_c, sigma)
-        return ell / (S - 1), s, sigma, r, rd
+        return ell / (S - 1), s, sigma, r, rd, M, w
 
     # ------------------------------------------------------------------ FK
     def fk(
@@ -182,6 +208,7 @@ class TendonRobot(nn.Module):
         tol: float | None = None,
         max_iter: int = 30,
         chunk_size: int | None = None,
+        n_colloc: int | None = None,
     ) -> FKResult:
         """Forward kinematics (local-equilibrium path).
 
@@ -192,6 +219,9 @@ class TendonRobot(nn.Module):
                 derivatives), see :mod:`tdcr_torch.robot.statics`.
             tol, max_iter: Newton tolerance on the strain correction and iteration limit.
             chunk_size: batch elements per chunk (bounds memory; default chosen from ``S``).
+            n_colloc: Chebyshev–Lobatto points at which the strains are solved (interpolated to
+                the integration grid); ``0`` solves at every grid point (the reference). Default:
+                the robot's ``n_colloc``.
 
         Returns:
             :class:`FKResult` with leading dims ``...``.
@@ -200,11 +230,16 @@ class TendonRobot(nn.Module):
         S = int(n_nodes or self.spec.backbone.n_nodes)
         if S < 2:
             raise ValueError(f"n_nodes: must be >= 2, got {S}")
+        nc = self.n_colloc if n_colloc is None else int(n_colloc)
+        if nc == 1 or nc < 0:
+            raise ValueError(f"n_colloc: must be 0 (no collocation) or >= 2, got {nc}")
+        if nc >= 2 * S - 1:
+            nc = 0
         batch = q.shape[:-1]
         qf = q.reshape(-1, self.n_q)
         if chunk_size is None:
             chunk_size = max(1, 16384 // (2 * S - 1))
-        parts = [self._fk_flat(c, S, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
+        parts = [self._fk_flat(c, S, nc, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
         out = {}
         for k in parts[0]:
             if k == "iterations":
@@ -216,39 +251,45 @@ class TendonRobot(nn.Module):
         out["converged"] = out["residual"] <= tol_eff * 10
         return FKResult(**out)
 
-    def _fk_flat(self, q: Tensor, S: int, grad_mode: str, tol, max_iter) -> dict:
+    def _fk_flat(self, q: Tensor, S: int, n_colloc: int, grad_mode: str, tol, max_iter) -> dict:
         B = q.shape[0]
         tau, ell, beta = self.split_q(q)
-        h, s_pts, sigma, r, rd = self._grid(ell, S)
+        h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc)
         sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode)
-        X = sol.x  # (B, P, 6)
+        Xc = sol.x  # (B, P, 6) at the solve points
+        X = Xc if M is None else M @ Xc  # (B, 2S-1, 6) on the integration grid
         hb = h.expand(B)[:, None]
         rho, phi = magnus4_simpson(X[:, 0:-1:2], X[:, 1::2], X[:, 2::2], hb.expand(B, S - 1))
         Rj, tj = se3_exp(rho, phi)  # (B, S-1, 3, 3), (B, S-1, 3)
         if beta is None:
-            R = torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3)
+            R0 = torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3)
         else:
-            R = rot_z(beta)
-        p = torch.zeros(B, 3, dtype=q.dtype, device=q.device)
-        Rs, ps = [R], [p]
-        for j in range(S - 1):
-            p = p + (R @ tj[:, j, :, None])[..., 0]
-            R = R @ Rj[:, j]
-            Rs.append(R)
-            ps.append(p)
-        positions = torch.stack(ps, 1)
-        na, _ = tendon_tangents(X, r, rd)  # (B, P, N, 1)
+            R0 = rot_z(beta)
+        Rs, ps = compose_chain(R0, Rj, tj)
+        na, _ = tendon_tangents(Xc, r, rd)  # (B, P, N, 1)
         na = na[..., 0]
-        simpson = (na[:, 0:-1:2] + 4 * na[:, 1::2] + na[:, 2::2]).sum(1) * (hb / 6)
-        nv = torch.linalg.vector_norm(X[..., :3], dim=-1)
-        bb_len = (nv[:, 0:-1:2] + 4 * nv[:, 1::2] + nv[:, 2::2]).sum(1) * (hb[:, 0] / 6)
+        nv = torch.linalg.vector_norm(Xc[..., :3], dim=-1)  # (B, P)
+        if M is None:  # Simpson on the grid
+            simpson = (na[:, 0:-1:2] + 4 * na[:, 1::2] + na[:, 2::2]).sum(1) * (hb / 6)
+            bb_len = (nv[:, 0:-1:2] + 4 * nv[:, 1::2] + nv[:, 2::2]).sum(1) * (hb[:, 0] / 6)
+        else:  # Clenshaw–Curtis on the collocation points; exposed length = (S-1) h
+            lb = hb * (S - 1)
+            simpson = (na * w[:, None]).sum(1) * lb
+            bb_len = (nv * w).sum(1) * lb[:, 0]
         nodes = X[:, ::2]
+        if M is None:
+            s_nodes, sig_nodes = s_pts[:, ::2], sigma[:, ::2]
+        else:
+            frac = torch.linspace(0, 1, S, dtype=q.dtype, device=q.device)
+            lb = hb * (S - 1)
+            s_nodes = lb * frac
+            sig_nodes = (self.length - lb) + s_nodes
         return dict(
-            tip=p,
-            positions=positions,
-            rotations=torch.stack(Rs, 1),
-            s=s_pts[:, ::2].expand(B, S),
-            sigma=sigma[:, ::2].expand(B, S),
+            tip=ps[:, -1],
+            positions=ps,
+            rotations=Rs,
+            s=s_nodes.expand(B, S),
+            sigma=sig_nodes.expand(B, S),
             v=nodes[..., :3],
             u=nodes[..., 3:],
             tendon_lengths=simpson,

@@ -61,6 +61,9 @@ class Backbone:
         poisson_ratio: ``ν``; the shear modulus is ``G = E / (2(1 + ν))``.
         n_nodes: number ``S ≥ 2`` of backbone nodes (``S − 1`` integration segments over the
             exposed length).
+        n_colloc: Chebyshev–Lobatto points at which FK solves the strains (interpolated to the
+            integration grid); ``0`` (default) solves at every one of the ``2S − 1`` grid
+            points. See :mod:`tdcr_torch.robot.collocation` for when collocation pays off.
     """
 
     length: float
@@ -69,6 +72,7 @@ class Backbone:
     poisson_ratio: float
     n_nodes: int
     inner_radius: float = 0.0
+    n_colloc: int = 0
 
     @property
     def area(self) -> float:
@@ -173,6 +177,7 @@ class RobotSpec:
                 "youngs_modulus": b.youngs_modulus,
                 "poisson_ratio": b.poisson_ratio,
                 "n_nodes": b.n_nodes,
+                "n_colloc": b.n_colloc,
             },
             "tendons": [],
             "insertion": {"enabled": self.insertion},
@@ -294,7 +299,7 @@ def _finish(ctx: _Ctx, spec: RobotSpec) -> RobotSpec:
 # ----------------------------------------------------------------------------- YAML (project format)
 
 _BACKBONE_KEYS = {"length", "outer_radius", "inner_radius", "youngs_modulus", "poisson_ratio", "n_nodes",
-                  "length_discretization"}
+                  "length_discretization", "n_colloc"}
 _TENDON_KEYS = {"theta", "distance", "max_tension", "min_length", "max_length"}
 
 
@@ -311,6 +316,7 @@ def robot_from_dict(d: Mapping[str, Any], source: str | None = None) -> RobotSpe
           youngs_modulus: 2.1e6      # Pa
           poisson_ratio: 0.3
           n_nodes: 41                # or length_discretization: 0.005 (m)
+          n_colloc: 32               # optional: Chebyshev strain-solve points (0 = every grid point)
         tendons:                     # r = D(s) [sin θ(s), cos θ(s), 0]
           - {theta: [0.0], distance: [0.01], max_tension: 20.0}
           - {theta: [1.5708, 20.0], distance: [0.01], max_tension: 20.0}   # helix, 20 rad/m
@@ -337,6 +343,9 @@ def robot_from_dict(d: Mapping[str, Any], source: str | None = None) -> RobotSpe
         n_nodes = max(2, int(round(L / ds)) + 1)
     else:
         n_nodes = 41
+    n_colloc = ctx.integer(bb.get("n_colloc", 0), "backbone.n_colloc", 0)
+    if n_colloc == 1:
+        raise ctx.fail("backbone.n_colloc", "must be 0 (solve at every grid point) or >= 2")
     backbone = Backbone(
         length=L,
         outer_radius=ctx.number(bb["outer_radius"], "backbone.outer_radius", positive=True),
@@ -344,6 +353,7 @@ def robot_from_dict(d: Mapping[str, Any], source: str | None = None) -> RobotSpe
         youngs_modulus=ctx.number(bb["youngs_modulus"], "backbone.youngs_modulus", positive=True),
         poisson_ratio=ctx.number(bb["poisson_ratio"], "backbone.poisson_ratio", nonneg=True, le=0.5),
         n_nodes=n_nodes,
+        n_colloc=n_colloc,
     )
     tl = d["tendons"]
     if not isinstance(tl, list) or len(tl) == 0:

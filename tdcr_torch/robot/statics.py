@@ -34,7 +34,7 @@ __all__ = ["StrainSolution", "tendon_tangents", "solve_strains", "strain_residua
 @dataclass
 class StrainSolution:
     """Strains ``x = (v, u)`` of shape ``(..., P, 6)``; ``step`` is the last Newton correction's
-    max-norm per batch element ``(...)`` (strain units: 1 for v, 1/m for u); ``iterations`` is the
+    max-norm per batch element relative to ``max(1, |x|_∞)`` ``(...)``; ``iterations`` is the
     number of Newton iterations taken."""
 
     x: Tensor
@@ -66,8 +66,9 @@ def strain_residual(x: Tensor, tau: Tensor, r: Tensor, rd: Tensor, kse: Tensor, 
     return torch.cat((Fv, Fu), -1)
 
 
-def _residual_and_jacobian(x, tau, r, rd, kse, kbt):
-    """Residual ``F (..., P, 6)``, Jacobian ``J (..., P, 6, 6)`` and ``|ṗ_i| (..., P, N, 1)``.
+def _residual_and_jacobian(x, tau, r, rd, kse, kbt, jacobian: bool = True):
+    """Residual ``F (..., P, 6)``, Jacobian ``J (..., P, 6, 6)`` (``None`` unless ``jacobian``)
+    and ``|ṗ_i| (..., P, N, 1)``.
 
     Written component-wise (structure of arrays over ``(..., P, N)``) using ``r_z = ṙ_z = 0``
     (routing lies in the cross-section plane); ``J = K + Σ_i c_i (G_i G_iᵀ − y_i y_iᵀ)`` with
@@ -92,6 +93,8 @@ def _residual_and_jacobian(x, tau, r, rd, kse, kbt):
     Fu = torch.stack((x[..., 3] * kbt[0] + (tb * wx).sum(-1), x[..., 4] * kbt[1] + (tb * wy).sum(-1),
                       x[..., 5] * kbt[2] + (tb * wz).sum(-1)), -1)
     F = torch.cat((Fv, Fu), -1)
+    if not jacobian:
+        return F, None, na[..., None]
     ctx, cty, ctz = c * tx, c * ty, c * tz
     cwx, cwy, cwz = c * wx, c * wy, c * wz
     sc = c.sum(-1)
@@ -157,7 +160,8 @@ def solve_strains(
         r, rd: tendon routing and its arc-length derivative, ``(..., P, N, 3)`` (broadcastable
             against the batch of ``tau``).
         kse, kbt: stiffness diagonals ``(3,)``.
-        tol: stop when the Newton correction's max-norm is below ``tol`` (default 1e-12 in
+        tol: stop when the Newton correction's max-norm is below ``tol · max(1, |x|_∞)``
+            (relative for strongly bent robots; default 1e-12 in
             float64, 1e-5 in float32).
         max_iter: iteration limit.
         grad_mode: ``"implicit"`` or ``"unroll"`` (see module docstring).
@@ -173,14 +177,26 @@ def solve_strains(
         x = linear_strain_guess(tau, r, kse, kbt) if x0 is None else x0
         it = 0
         step = torch.full(tau.shape[:-1], float("inf"), dtype=tau.dtype, device=tau.device)
+        lu = None
+        prev = float("inf")
         while it < max_iter:
-            F, J, na = _residual_and_jacobian(x, tau, r, rd, kse, kbt)
-            dx = torch.linalg.solve(J, F[..., None])[..., 0]
+            # Newton for the first two iterations; after that a chord step reusing the last LU
+            # factors (error ~1e-6 by then, so one chord step contracts like a Newton step),
+            # refreshed whenever a chord step contracts by less than 10x.
+            chord = lu is not None and it >= 2
+            F, J, na = _residual_and_jacobian(x, tau, r, rd, kse, kbt, jacobian=not chord)
+            if not chord:
+                lu = torch.linalg.lu_factor(J)
+            dx = torch.linalg.lu_solve(*lu, F[..., None])[..., 0]
             x = x - dx
             it += 1
-            step = dx.detach().abs().amax((-1, -2))
-            if float(step.max()) < tol:
+            step = dx.detach().abs().amax((-1, -2)) / x.detach().abs().amax((-1, -2)).clamp_min(1.0)
+            cur = float(step.max())
+            if cur < tol:
                 break
+            if chord and cur > 0.1 * prev:
+                lu = None
+            prev = cur
     if needs_graph and not record:
         # One Newton step at the solution with the graph: the IFT derivative.
         x = x.detach()
