@@ -3,6 +3,9 @@
     tdcr fk   --robot FILE --q 1,0,5,0,0 [--nodes S] [--float32]
     tdcr ik   --robot FILE --target x,y,z [--q0 ...] [--tol 1e-5]
     tdcr demo [--robot FILE]          # the quick-start job: FK + IK on the paper robot, with timing
+    tdcr demos generate --task eight --n 50 --seed 0 --out data/eight [--protocol] [--split test]
+                        [--mesh FILE --mesh-scale 0.001 --mesh-transform "x y z roll pitch yaw"]
+    tdcr demos show DIR [--png FILE]  # summary JSON + a PNG of the demonstrations with the environment
 
 ``FILE`` is a project YAML, a lab TOML, or a shipped name (``paper_plane``, ``paper_pleural``).
 Results are printed as JSON. Bad input prints one line ``tdcr: error: ...`` and exits with code 2.
@@ -105,6 +108,40 @@ def _cmd_demo(args) -> dict:
             "ik_converged": bool(ik.converged), "ik_iterations": int(ik.iterations), "ik_ms": 1e3 * t_ik}
 
 
+def _task(args):
+    from .tasks import load_task
+
+    over = {}
+    if getattr(args, "mesh", None):
+        over["mesh"] = args.mesh
+        over["mesh_scale"] = args.mesh_scale
+        over["mesh_transform"] = args.mesh_transform
+        over["start_point"] = None if args.start_point is None else _floats(args.start_point, "--start-point")
+    elif getattr(args, "mesh_transform", None) or getattr(args, "mesh_scale", 1.0) != 1.0:
+        raise _UsageError("--mesh-scale/--mesh-transform need --mesh FILE")
+    return load_task(args.task, **over) if over else load_task(args.task)
+
+
+def _cmd_demos_generate(args) -> dict:
+    from .demos import generate, load_dataset
+
+    if args.n is not None and args.n < 1:
+        raise _UsageError(f"--n: must be >= 1, got {args.n}")
+    task = _task(args)
+    t = time.perf_counter()
+    out = generate(task, n=args.n, seed=args.seed, out=args.out, split=args.split, protocol=args.protocol,
+                   level=args.level, progress=not args.quiet)
+    ds = load_dataset(out)
+    return {"out": str(out), "task": task.name, "n_train": len(ds.split("train")), "n_test": len(ds.split("test")),
+            "seconds": time.perf_counter() - t}
+
+
+def _cmd_demos_show(args) -> dict:
+    from .apps.report import dataset_summary
+
+    return dataset_summary(args.dir, png=args.png, max_panels=args.panels)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tdcr", description="tdcr_torch: tendon-robot kinematics and learned planning")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -123,13 +160,35 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--float32", action="store_true")
     d = sub.add_parser("demo", help="quick-start job: FK and IK on a paper robot, with timing")
     d.add_argument("--robot", default="paper_plane")
+    dm = sub.add_parser("demos", help="scripted demonstrations: generate and inspect datasets")
+    dsub = dm.add_subparsers(dest="demos_cmd", required=True)
+    g = dsub.add_parser("generate", help="record scripted demonstrations into a dataset folder")
+    g.add_argument("--task", required=True, help="eight | double_sphere | pleural | a task YAML file")
+    g.add_argument("--n", type=int, default=None, help="demonstrations (default: the paper protocol's count)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", required=True, help="dataset folder (appended to if it exists)")
+    g.add_argument("--split", default="train", choices=["train", "test"])
+    g.add_argument("--protocol", action="store_true", help="the paper protocol: n_train train + n_test test demos")
+    g.add_argument("--level", type=float, default=None, help="variation level (0 = ideal curve; default 1)")
+    g.add_argument("--mesh", default=None, help="pleural task: anatomy mesh (STL/OBJ/PLY)")
+    g.add_argument("--mesh-scale", type=float, default=1.0, help="mesh units to metres (3D Slicer mm: 0.001)")
+    g.add_argument("--mesh-transform", default=None, help="'x y z roll pitch yaw' or 16 numbers (4x4) into the robot frame")
+    g.add_argument("--start-point", default=None, help="nominal start x,y,z on the mesh (default: chosen reachable)")
+    g.add_argument("--quiet", action="store_true", help="no progress bars")
+    sh = dsub.add_parser("show", help="summary JSON and a PNG of a dataset")
+    sh.add_argument("dir")
+    sh.add_argument("--png", default=None, help="figure path (default: DIR/demos.png)")
+    sh.add_argument("--panels", type=int, default=3, help="single-demonstration panels in the figure")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo}[args.cmd](args)
+        if args.cmd == "demos":
+            out = {"generate": _cmd_demos_generate, "show": _cmd_demos_show}[args.demos_cmd](args)
+        else:
+            out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo}[args.cmd](args)
     except (_UsageError, ValueError) as e:
         print(f"tdcr: error: {e}", file=sys.stderr)
         return 2

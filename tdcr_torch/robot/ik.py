@@ -103,25 +103,39 @@ def _lm_step(robot, q, J, err_vec, lam):
 
 
 def _lm(robot, x, q, tol, max_iter, lam0, n_nodes):
-    """Batched LM loop on flat tensors ``x (B, 3)``, ``q (B, n_q)``."""
+    """Batched LM loop on flat tensors ``x (B, 3)``, ``q (B, n_q)``.
+
+    Trial points are evaluated by FK alone; the Jacobian (one vmapped backward) is computed only
+    where a step was accepted and the target is still active, so a rejected step or the final,
+    converged step costs no backward pass.
+    """
     B = x.shape[0]
     lam = torch.full((B,), lam0, dtype=robot.dtype, device=robot.device)
     iters = torch.zeros(B, dtype=torch.long, device=robot.device)
-    tip, J = tip_jacobian(robot, q, n_nodes=n_nodes)
+    with torch.no_grad():
+        tip = robot.fk(q, n_nodes=n_nodes).tip
+    J = torch.zeros(B, 3, robot.n_q, dtype=robot.dtype, device=robot.device)
+    J_ok = torch.zeros(B, dtype=torch.bool, device=robot.device)
     err = torch.linalg.vector_norm(x - tip, dim=-1)
     active = err > tol
     for _ in range(max_iter):
         if not bool(active.any()):
             break
+        need = (active & ~J_ok).nonzero()[:, 0]
+        if need.numel():
+            _, J[need] = tip_jacobian(robot, q[need], n_nodes=n_nodes)
+            J_ok[need] = True
         idx = active.nonzero()[:, 0]
         qa, xa = q[idx], x[idx]
         q_try = _lm_step(robot, qa, J[idx], xa - tip[idx], lam[idx])
-        tip_try, J_try = tip_jacobian(robot, q_try, n_nodes=n_nodes)
+        with torch.no_grad():
+            tip_try = robot.fk(q_try, n_nodes=n_nodes).tip
         err_try = torch.linalg.vector_norm(xa - tip_try, dim=-1)
         better = err_try < err[idx]
         iters[idx] += 1
         acc = idx[better]
-        q[acc], tip[acc], J[acc], err[acc] = q_try[better], tip_try[better], J_try[better], err_try[better]
+        q[acc], tip[acc], err[acc] = q_try[better], tip_try[better], err_try[better]
+        J_ok[acc] = False
         lam[idx] = torch.where(better, (lam[idx] / 3).clamp_min(1e-9), lam[idx] * 4)
         # Done: reached, or damping so large that no step helps any more (stalled at the boundary).
         active = (err > tol) & (lam < 1e8)

@@ -1,0 +1,1 @@
+"""User-facing applications: plots/reports (and, later, the teleoperation recorder)."""

@@ -1,0 +1,114 @@
+"""Figures (PNG, headless: matplotlib's Agg backend) of tasks and demonstrations."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["plot_demos", "save_figure"]
+
+
+def _plt():
+    import matplotlib
+
+    if os.environ.get("MPLBACKEND") is None:
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
+    """Save atomically (temporary file + rename) and close the figure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        _plt().close(fig)
+    return path
+
+
+def _draw_env(ax, task, kappa, span):
+    from ..tasks.geometry import Plane, SphereUnion, TriangleMesh
+
+    env = task.environment(kappa)
+    if isinstance(env, Plane):
+        a = np.linspace(-span[0], span[0], 2)
+        b = np.linspace(-span[1], span[1], 2)
+        A, B = np.meshgrid(a, b)
+        c = torch.stack((torch.tensor(A), torch.zeros(2, 2, dtype=torch.float64), torch.tensor(B)), -1)
+        P = env.from_plane(c + env.to_plane(task.start(kappa))[None, None] * torch.tensor([1.0, 0.0, 1.0])).numpy()
+        ax.plot_surface(P[..., 0], P[..., 1], P[..., 2], color="tab:gray", alpha=0.15, linewidth=0)
+    elif isinstance(env, SphereUnion):
+        u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, np.pi, 12))
+        for s in env.spheres:
+            c = s.center.numpy()
+            ax.plot_wireframe(c[0] + s.radius * np.cos(u) * np.sin(v), c[1] + s.radius * np.sin(u) * np.sin(v),
+                              c[2] + s.radius * np.cos(v), color="tab:gray", alpha=0.25, linewidth=0.5)
+    elif isinstance(env, TriangleMesh):
+        V, F = env.vertices.numpy(), env.faces.numpy()
+        ax.plot_trisurf(V[:, 0], V[:, 1], V[:, 2], triangles=F, color="tab:gray", alpha=0.12, linewidth=0)
+
+
+def _equal(ax, pts):
+    lo, hi = pts.min(0), pts.max(0)
+    c, r = (lo + hi) / 2, (hi - lo).max() / 2 * 1.1 + 1e-3
+    ax.set_xlim(c[0] - r, c[0] + r)
+    ax.set_ylim(c[1] - r, c[1] + r)
+    ax.set_zlim(c[2] - r, c[2] + r)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+
+
+def plot_demos(task, demos, robot=None, path: str | Path = "demos.png", max_panels: int = 3, title: str = ""):
+    """Overview of all demonstrations plus panels of single demonstrations with their
+    environment, ideal curve and the robot's shape at the start. Returns the PNG path."""
+    plt = _plt()
+    n_pan = min(max_panels, len(demos))
+    fig = plt.figure(figsize=(5 * (1 + n_pan), 5))
+    ax = fig.add_subplot(1, 1 + n_pan, 1, projection="3d")
+    allp = []
+    for d in demos:
+        p = d.tip.numpy()
+        allp.append(p)
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], lw=0.8, color="tab:blue" if d.split == "train" else "tab:orange")
+    if demos:
+        _draw_env(ax, task, demos[0].context, (0.06, 0.04))
+    P = np.concatenate(allp) if allp else np.zeros((1, 3))
+    ax.scatter([0], [0], [0], color="k", s=10)
+    _equal(ax, np.concatenate((P, np.zeros((1, 3)))))
+    ax.set_title(f"{title or task.name}: {len(demos)} demonstrations\n(blue train, orange test; robot base at o)")
+    for i in range(n_pan):
+        d = demos[i]
+        a = fig.add_subplot(1, 1 + n_pan, 2 + i, projection="3d")
+        _draw_env(a, task, d.context, (0.06, 0.04))
+        ideal = task.ideal_curve(d.context, 300).numpy()
+        a.plot(ideal[:, 0], ideal[:, 1], ideal[:, 2], "k--", lw=1, label="ideal")
+        p = d.tip.numpy()
+        a.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:blue", lw=1.2, label="demonstration")
+        pts = [p, ideal]
+        if robot is not None:
+            with torch.no_grad():
+                bb = robot.fk(d.q[:1].to(robot.dtype)).positions[0].double().numpy()
+            a.plot(bb[:, 0], bb[:, 1], bb[:, 2], color="tab:red", lw=2, label="robot at start")
+            pts.append(bb)
+        names = ", ".join(f"{k}={np.round(v, 3).tolist()}" for k, v in d.meta.get("context", {}).items() if k != "bias")
+        a.set_title(f"demo {d.meta.get('index')}: {names}", fontsize=8)
+        _equal(a, np.concatenate(pts))
+        _, nrm = task.environment(d.context).closest_point(d.tip[:1])
+        nx, ny, nz = nrm[0].tolist()  # look at the surface from the robot's side
+        a.view_init(elev=float(np.degrees(np.arcsin(np.clip(nz, -1, 1)))) * 0.6 + 10,
+                    azim=float(np.degrees(np.arctan2(ny, nx))) + 25)
+        a.legend(fontsize=7, loc="upper left")
+    return save_figure(fig, path)

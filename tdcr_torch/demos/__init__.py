@@ -1,0 +1,15 @@
+"""Demonstrations: the scripted human-like demonstrator, the dataset format, reference curves.
+
+    >>> from tdcr_torch.demos import generate, load_dataset
+    >>> generate("eight", n=50, seed=0, out="data/eight")      # or protocol=True for train + test
+    >>> ds = load_dataset("data/eight"); ds.keyframes(9, "train").shape
+    torch.Size([50, 9, 3])
+"""
+
+from .dataset import FORMAT, VERSION, DatasetWriter, Demo, DemoDataset, load_dataset
+from .demonstrator import DemonstratorConfig, Recording, ScriptedDemonstrator
+from .generate import generate
+from .reference import ReferenceCurve, reference_curve, spread_to_ideal
+
+__all__ = ["FORMAT", "VERSION", "DatasetWriter", "Demo", "DemoDataset", "load_dataset", "DemonstratorConfig",
+           "Recording", "ScriptedDemonstrator", "generate", "ReferenceCurve", "reference_curve", "spread_to_ideal"]

@@ -1,0 +1,72 @@
+"""Generate scripted demonstration datasets (the paper's protocols as presets)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+
+from ..robot import TendonRobot
+from ..tasks import Task, load_task
+from .dataset import DatasetWriter, load_dataset
+from .demonstrator import DemonstratorConfig, ScriptedDemonstrator
+
+__all__ = ["generate", "context_stream"]
+
+
+def context_stream(task: Task, n: int, seed: int, split: str) -> torch.Tensor:
+    """Contexts of a split: train and test contexts come from independent streams of ``seed``,
+    so test contexts are always fresh. ``(n, k)``."""
+    offset = {"train": 0, "val": 1, "test": 2}[split]
+    g = torch.Generator().manual_seed(int(seed) * 1009 + offset)
+    return task.sample_contexts(n, g)
+
+
+def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | Path = "data/demos", *,
+             split: str = "train", protocol: bool = False, level: float | None = None, batch: int = 50,
+             progress: bool = True) -> Path:
+    """Record scripted demonstrations into a dataset folder (appending if it exists).
+
+    Args:
+        task: a task or its name / YAML file.
+        n: number of demonstrations (default: the protocol's count for ``split``).
+        seed: master seed; demonstration ``i`` of a split uses its own seed derived from it.
+        out: dataset folder.
+        split: ``train`` or ``test`` (ignored with ``protocol``).
+        protocol: record the paper's protocol: ``n_train`` training and ``n_test`` test
+            demonstrations (test contexts are fresh draws).
+        level: demonstrator variation level (default: the task config's, 1.0).
+        batch: demonstrations tracked in parallel.
+    """
+    if isinstance(task, str):
+        task = load_task(task)
+    robot = TendonRobot(task.robot)
+    cfg = DemonstratorConfig.from_dict(task.config.get("demonstrator"), task.name)
+    if level is not None:
+        if not level >= 0:
+            raise ValueError(f"level: must be >= 0, got {level}")
+        cfg = DemonstratorConfig(**{**cfg.__dict__, "level": float(level)})
+    demo = ScriptedDemonstrator(task, robot, cfg)
+    writer = DatasetWriter(out, task, robot.spec)
+    plan = ([("train", task.protocol.n_train), ("test", task.protocol.n_test)] if protocol
+            else [(split, task.protocol.n_train if (n is None and split == "train") else
+                   task.protocol.n_test if n is None else int(n))])
+    existing = load_dataset(out)
+    for sp, count in plan:
+        if count <= 0:
+            continue
+        have = len(existing.split(sp))
+        contexts = context_stream(task, have + count, seed, sp)[have:]
+        seeds = [int(seed) * 1_000_003 + {"train": 0, "val": 500_000, "test": 900_000}[sp] + have + i
+                 for i in range(count)]
+        for b0 in range(0, count, batch):
+            recs = demo.demonstrate(contexts[b0:b0 + batch], seeds[b0:b0 + batch], progress=progress)
+            for r in recs:
+                writer.append(t=r.t, tip=r.tip, q=r.q, target=r.target, context=r.context, split=sp,
+                              source="scripted", seed=r.seed,
+                              extra={"demonstrator": cfg.to_dict(), "max_ik_error_m": float(r.error.max()),
+                                     "mean_ik_error_m": float(r.error.mean())})
+            if progress:
+                print(f"[demos] {task.name} {sp}: {min(b0 + batch, count)}/{count} saved to {out}", file=sys.stderr)
+    return Path(out)

@@ -1,0 +1,162 @@
+"""The task interface shared by the figure-eight, double-sphere and pleural-anatomy tasks.
+
+A task fixes a robot, a context vector ``κ`` (named fields, the constant ``1`` last, as in the
+paper), a sampler of contexts, the environment surface for a context, and the task's *ideal
+curve* for a context: a dense polyline of tip positions ``(P, 3)`` (m, robot base frame) that
+a perfect demonstrator would trace. Demonstrations (:mod:`tdcr_torch.demos`) follow the ideal
+curve with human-like variation.
+
+Tasks are built from YAML (``configs/tasks/*.yaml``) by :func:`tdcr_torch.tasks.load_task`; every
+numeric parameter has a default reproducing the paper's protocol.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .geometry import Surface
+
+__all__ = ["ContextField", "Protocol", "Task", "resample_polyline", "polyline_length"]
+
+
+@dataclass(frozen=True)
+class ContextField:
+    """One named block of the context vector: ``size`` numbers, uniform in ``[low, high]``
+    per entry (informational for derived fields), in ``unit``."""
+
+    name: str
+    size: int
+    unit: str
+    low: tuple[float, ...] = ()
+    high: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """The paper's experiment sizes for a task: training and test demonstrations and keyframes."""
+
+    n_train: int
+    n_test: int
+    keyframes: int
+
+
+def polyline_length(p: Tensor) -> Tensor:
+    """Arc length of polylines ``(..., P, 3)`` -> ``(...)``."""
+    return torch.linalg.vector_norm(p[..., 1:, :] - p[..., :-1, :], dim=-1).sum(-1)
+
+
+def resample_polyline(p: Tensor, m: int) -> Tensor:
+    """``m`` points equally spaced in arc length along a polyline ``(P, 3)`` (first and last
+    points kept) -> ``(m, 3)``. Repeated points (pauses) are handled: they add no length."""
+    if p.ndim != 2 or p.shape[-1] != 3 or p.shape[0] < 1:
+        raise ValueError(f"polyline: expected shape (P, 3), got {tuple(p.shape)}")
+    if m < 1:
+        raise ValueError(f"m: must be >= 1, got {m}")
+    seg = torch.linalg.vector_norm(p[1:] - p[:-1], dim=-1)
+    s = torch.cat((torch.zeros(1, dtype=p.dtype), torch.cumsum(seg, 0)))
+    if p.shape[0] == 1 or float(s[-1]) == 0.0:
+        return p[:1].expand(m, 3).clone()
+    t = torch.linspace(0, float(s[-1]), m, dtype=p.dtype)
+    i = torch.searchsorted(s, t, right=True).clamp(1, len(s) - 1)
+    s0, s1 = s[i - 1], s[i]
+    w = torch.where(s1 > s0, (t - s0) / (s1 - s0).clamp_min(1e-300), torch.zeros_like(t))
+    out = p[i - 1] + w[:, None] * (p[i] - p[i - 1])
+    out[0], out[-1] = p[0], p[-1]
+    return out
+
+
+@dataclass
+class Task:
+    """Base class. Subclasses set the class attributes and implement the abstract methods.
+
+    Attributes:
+        name: registry name (``eight``, ``double_sphere``, ``pleural``).
+        robot: robot file or shipped name the task uses.
+        fields: the context layout (the trailing constant ``1`` is ``bias``).
+        protocol: paper experiment sizes.
+        closed: whether the ideal curve returns to its start.
+        config: the plain-type configuration the task was built from (saved with datasets).
+    """
+
+    robot: str = "paper_plane"
+    protocol: Protocol = Protocol(50, 50, 9)
+    config: dict[str, Any] = field(default_factory=dict)
+
+    name = "task"
+    closed = False
+
+    # ------------------------------------------------------------------ context
+    @property
+    def fields(self) -> list[ContextField]:
+        raise NotImplementedError
+
+    @property
+    def context_names(self) -> list[str]:
+        """Flat names of the context entries, e.g. ``p_ref.x, p_ref.y, p_ref.z, w, h, bias``."""
+        out = []
+        for f in self.fields:
+            out += [f.name] if f.size == 1 else [f"{f.name}.{'xyz'[i] if f.size == 3 else i}" for i in range(f.size)]
+        return out
+
+    @property
+    def context_dim(self) -> int:
+        return sum(f.size for f in self.fields)
+
+    def check_context(self, kappa, name: str = "context") -> Tensor:
+        """Validate ``(..., k)`` contexts (length, finiteness, bias = 1); float64 tensor."""
+        k = torch.as_tensor(kappa, dtype=torch.float64)
+        if k.ndim == 0 or k.shape[-1] != self.context_dim:
+            raise ValueError(
+                f"{name}: task {self.name!r} expects {self.context_dim} numbers {self.context_names}, got shape "
+                f"{tuple(k.shape)}")
+        if not bool(torch.isfinite(k).all()):
+            raise ValueError(f"{name}: contains NaN or inf")
+        if not bool((k[..., -1] == 1).all()):
+            raise ValueError(f"{name}: the last entry (bias) must be 1")
+        return k
+
+    def context_dict(self, kappa: Tensor) -> dict[str, Any]:
+        """Named fields of one context ``(k,)`` as plain floats/lists."""
+        k = self.check_context(kappa)
+        if k.ndim != 1:
+            raise ValueError("context: expected a single context (k,)")
+        out, i = {}, 0
+        for f in self.fields:
+            v = k[i:i + f.size].tolist()
+            out[f.name] = v[0] if f.size == 1 else v
+            i += f.size
+        return out
+
+    def sample_contexts(self, n: int, generator: torch.Generator) -> Tensor:
+        """``n`` contexts ``(n, k)`` drawn from the task's distribution."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ geometry
+    def environment(self, kappa: Tensor) -> Surface:
+        """The surface the curve lies on for one context ``(k,)``."""
+        raise NotImplementedError
+
+    def ideal_curve(self, kappa: Tensor, n_points: int = 400) -> Tensor:
+        """Dense ideal tip curve ``(n_points, 3)`` (m) for one context ``(k,)``, starting at
+        ``p_ref``."""
+        raise NotImplementedError
+
+    def start(self, kappa: Tensor) -> Tensor:
+        """Start point ``p_ref (3,)`` of a context."""
+        return self.check_context(kappa)[..., :3]
+
+    def to_reference(self, kappa: Tensor, p: Tensor) -> Tensor:
+        """Map points ``(..., P, 3)`` of a demonstration under ``kappa`` into the task's
+        reference frame (the identity unless a task defines a normalization)."""
+        return p
+
+    def describe(self) -> dict[str, Any]:
+        """Plain-type description saved with datasets and shown by ``tdcr demos show``."""
+        return {"task": self.name, "robot": self.robot, "context_names": self.context_names,
+                "protocol": {"n_train": self.protocol.n_train, "n_test": self.protocol.n_test,
+                             "keyframes": self.protocol.keyframes},
+                "config": self.config}

@@ -1,0 +1,107 @@
+"""A curve over two stacked, touching spheres (paper_plane robot).
+
+Context ``κ = [p_ref (3), r1, r2, 1]``: radii ``r1, r2 ~ U(0.01, 0.03) m``; ``p_ref`` is drawn
+from a ``0.04 m × 0.04 m`` patch (on the task's facing plane) and is where the curve starts on
+sphere 1. Sphere 2 sits on top of sphere 1 along the task's vertical axis ``h`` and touches it.
+
+With ``n`` the facing direction (towards the robot), ``e`` the horizontal axis and
+``dir(el, az) = cos el (cos az n + sin az e) + sin el h``, the ideal curve is
+
+* on sphere 1 (centre ``c1 = p_ref − r1 dir(el0, 0)``, ``el0 = 45°``):
+  ``el = el0 + (90° − el0) u``, ``az = −50° sin(πu)``, from ``p_ref`` sideways and up over
+  sphere 1 to the contact point;
+* on sphere 2 (centre ``c2 = c1 + (r1 + r2) h``): ``el = −90° + (90° + el1) u``,
+  ``az = az1 u`` (``el1 = −15°``, ``az1 = 90°``), from the contact point spiralling round to
+  the side of sphere 2,
+
+each half sampled in proportion to its radius. Both halves lie exactly on their spheres (a
+surface curve through the single contact point).
+
+Placement: the paper_plane robot's reachable set is a shell about 0.04 m thick, and touching
+spheres force the curve through the contact point, ``r1 cos el0`` behind ``p_ref``. The shape
+angles above and the patch were chosen (by an IK search over placements) so that every corner
+of the context box — radii at 0.01/0.03 m, ``p_ref`` at the patch corners — is reached along
+the whole curve (``tests/test_tasks.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .base import ContextField, Protocol, Task
+from .geometry import Plane, Sphere, SphereUnion
+
+__all__ = ["DoubleSphereTask"]
+
+_ANG = 0.9
+DEFAULT_PATCH = dict(origin=[0.11069, 0.0, 0.09954], width=[0.0, -1.0, 0.0],
+                     height=[-math.cos(_ANG), 0.0, math.sin(_ANG)])
+
+
+@dataclass
+class DoubleSphereTask(Task):
+    robot: str = "paper_plane"
+    protocol: Protocol = Protocol(20, 10, 5)
+    patch: Plane = None
+    patch_size: tuple[float, float] = (0.04, 0.04)
+    radius_range: tuple[float, float] = (0.01, 0.03)
+    start_elevation: float = 45.0  # deg, el0
+    sweep_azimuth: float = 50.0  # deg, sideways sweep on sphere 1
+    end_elevation: float = -15.0  # deg, el1
+    end_azimuth: float = 90.0  # deg, where the curve ends round sphere 2
+
+    name = "double_sphere"
+    closed = False
+
+    def __post_init__(self):
+        if self.patch is None:
+            self.patch = Plane(**DEFAULT_PATCH)
+
+    @property
+    def fields(self):
+        lo, hi = self.radius_range
+        return [ContextField("p_ref", 3, "m"), ContextField("r1", 1, "m", (lo,), (hi,)),
+                ContextField("r2", 1, "m", (lo,), (hi,)), ContextField("bias", 1, "1", (1.0,), (1.0,))]
+
+    def sample_contexts(self, n, generator):
+        u = torch.rand(n, 4, generator=generator, dtype=torch.float64)
+        a = (u[:, 0] - 0.5) * self.patch_size[0]
+        b = (u[:, 1] - 0.5) * self.patch_size[1]
+        p = self.patch.from_plane(torch.stack((a, torch.zeros_like(a), b), -1))
+        lo, hi = self.radius_range
+        r = lo + (hi - lo) * u[:, 2:4]
+        return torch.cat((p, r, torch.ones(n, 1, dtype=torch.float64)), -1)
+
+    # frame: n towards the robot (patch normal), e horizontal (patch width), h vertical
+    def _dir(self, el, az):
+        P = self.patch
+        return (torch.cos(el) * torch.cos(az))[..., None] * P.normal + (torch.cos(el) * torch.sin(az))[..., None] * P.width \
+            + torch.sin(el)[..., None] * P.height
+
+    def spheres(self, kappa) -> tuple[Sphere, Sphere]:
+        k = self.check_context(kappa)
+        r1, r2 = float(k[3]), float(k[4])
+        if r1 <= 0 or r2 <= 0:
+            raise ValueError("context: radii r1, r2 must be positive")
+        el0 = torch.tensor(math.radians(self.start_elevation), dtype=torch.float64)
+        c1 = k[:3] - r1 * self._dir(el0, torch.zeros((), dtype=torch.float64))
+        c2 = c1 + (r1 + r2) * self.patch.height
+        return Sphere(c1, r1), Sphere(c2, r2)
+
+    def environment(self, kappa):
+        return SphereUnion(list(self.spheres(kappa)))
+
+    def ideal_curve(self, kappa, n_points=400):
+        s1, s2 = self.spheres(kappa)
+        n1 = max(2, int(round(n_points * s1.radius / (s1.radius + s2.radius))))
+        n2 = n_points - n1 + 1
+        el0, el1 = math.radians(self.start_elevation), math.radians(self.end_elevation)
+        azm, az1 = math.radians(self.sweep_azimuth), math.radians(self.end_azimuth)
+        u1 = torch.linspace(0, 1, n1, dtype=torch.float64)
+        u2 = torch.linspace(0, 1, n2, dtype=torch.float64)[1:]
+        p1 = s1.center + s1.radius * self._dir(el0 + (math.pi / 2 - el0) * u1, -azm * torch.sin(math.pi * u1))
+        p2 = s2.center + s2.radius * self._dir(-math.pi / 2 + (math.pi / 2 + el1) * u2, az1 * u2)
+        return torch.cat((p1, p2), 0)

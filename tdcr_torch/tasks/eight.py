@@ -1,0 +1,93 @@
+"""Figure-eight on a plane (paper_plane robot, tensions only).
+
+Context ``κ = [p_ref (3), w, h, 1]``: ``p_ref`` is drawn from a ``0.08 m × 0.04 m`` rectangle
+(width × height) on the task plane, ``w, h ~ U(0.01, 0.04) m``. The ideal curve is the closed,
+self-intersecting Lissajous figure-eight (an upright "8")
+
+    a(u) = (w/2) sin(4πu),   b(u) = (h/2) sin(2πu),   u ∈ [0, 1],
+
+in the plane's (width, height) coordinates about ``p_ref``: it starts and ends at ``p_ref`` (the
+crossing point), spans exactly ``w × h``, and traces the upper loop first.
+
+Reference frame (the paper's normalization): ``p' = p_ref + (p − p_ref) / (40 w, 1, 40 h)`` along
+the plane's (width, normal, height) axes maps every demonstration to the scale of a
+``0.025 m × 0.025 m`` eight.
+
+The default plane (``configs/tasks/eight.yaml``) is tilted 0.9 rad from vertical to follow the
+paper_plane robot's reachable shell; every point of the ``0.12 m × 0.08 m`` region a context can
+use was checked reachable by IK (``tests/test_tasks.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .base import ContextField, Protocol, Task
+from .geometry import Plane
+
+__all__ = ["EightTask"]
+
+_ANG = 0.9
+DEFAULT_PLANE = dict(origin=[0.094, 0.0, 0.125], width=[0.0, -1.0, 0.0],
+                     height=[-math.cos(_ANG), 0.0, math.sin(_ANG)])
+
+
+@dataclass
+class EightTask(Task):
+    robot: str = "paper_plane"
+    protocol: Protocol = Protocol(50, 50, 9)
+    plane: Plane = None
+    p_ref_size: tuple[float, float] = (0.08, 0.04)  # width, height of the start rectangle (m)
+    size_range: tuple[float, float] = (0.01, 0.04)  # w, h ~ U(lo, hi) (m)
+
+    name = "eight"
+    closed = True
+
+    def __post_init__(self):
+        if self.plane is None:
+            self.plane = Plane(**DEFAULT_PLANE)
+
+    @property
+    def fields(self):
+        lo, hi = self.size_range
+        return [ContextField("p_ref", 3, "m"), ContextField("w", 1, "m", (lo,), (hi,)),
+                ContextField("h", 1, "m", (lo,), (hi,)), ContextField("bias", 1, "1", (1.0,), (1.0,))]
+
+    def sample_contexts(self, n, generator):
+        u = torch.rand(n, 4, generator=generator, dtype=torch.float64)
+        a = (u[:, 0] - 0.5) * self.p_ref_size[0]
+        b = (u[:, 1] - 0.5) * self.p_ref_size[1]
+        p = self.plane.from_plane(torch.stack((a, torch.zeros_like(a), b), -1))
+        lo, hi = self.size_range
+        wh = lo + (hi - lo) * u[:, 2:4]
+        return torch.cat((p, wh, torch.ones(n, 1, dtype=torch.float64)), -1)
+
+    def environment(self, kappa):
+        return self.plane
+
+    def ideal_curve(self, kappa, n_points=400):
+        k = self.check_context(kappa)
+        u = torch.linspace(0, 1, n_points, dtype=torch.float64)
+        w, h = k[3], k[4]
+        a = 0.5 * w * torch.sin(4 * math.pi * u)
+        b = 0.5 * h * torch.sin(2 * math.pi * u)
+        c0 = self.plane.to_plane(k[:3])
+        c = torch.stack((c0[0] + a, torch.zeros_like(a), c0[2] + b), -1)
+        out = self.plane.from_plane(c)
+        out[-1] = out[0]  # closed exactly
+        return out
+
+    def to_reference(self, kappa, p):
+        k = self.check_context(kappa)
+        w, h = k[..., 3], k[..., 4]
+        pr = k[..., :3]
+        scale = torch.stack((40 * w, torch.ones_like(w), 40 * h), -1)[..., None, :]
+        P = self.plane
+        d = p - pr[..., None, :]
+        axes = torch.stack((P.width, P.normal, P.height)).to(p)  # (3, 3) rows
+        local = d @ axes.T / scale
+        return pr[..., None, :] + local @ axes

@@ -1,0 +1,353 @@
+"""Environment surfaces with the queries the tasks need, batched in torch.
+
+Every surface answers, for points ``p (..., 3)`` (m):
+
+* :meth:`Surface.closest_point` -> the closest surface point ``(..., 3)`` and the unit surface
+  normal there ``(..., 3)``, pointing to the side the robot works from (out of a sphere, into
+  the cavity of an anatomy mesh, along the plane's normal);
+* :meth:`Surface.distance` -> unsigned distance ``(...)``;
+* :meth:`Surface.contains` -> ``(...)`` bool: inside the solid (sphere, behind the plane) or, for
+  an anatomy mesh, inside the cavity.
+
+Meshes use a brute-force point–triangle closest point (exact, chunked) and the generalized winding
+number for inside/outside, so an open mesh (a segmented anatomy, open where the robot enters)
+works; no spatial-index dependency is needed at these mesh sizes (≤ ~10^4 triangles).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["Surface", "Plane", "Sphere", "SphereUnion", "TriangleMesh", "parse_transform"]
+
+_KW = dict(dtype=torch.float64)
+
+
+def _t(x) -> Tensor:
+    return torch.as_tensor(np.asarray(x, dtype=np.float64))
+
+
+class Surface:
+    """Interface: see the module docstring."""
+
+    def closest_point(self, p: Tensor) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+    def distance(self, p: Tensor) -> Tensor:
+        return torch.linalg.vector_norm(self.closest_point(p)[0] - p, dim=-1)
+
+    def contains(self, p: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def project(self, p: Tensor) -> Tensor:
+        """Closest surface points ``(..., 3)``."""
+        return self.closest_point(p)[0]
+
+
+@dataclass
+class Plane(Surface):
+    """The plane through ``origin`` spanned by the unit ``width`` and ``height`` axes; its
+    ``normal = width × height`` points to the robot's side."""
+
+    origin: Tensor
+    width: Tensor
+    height: Tensor
+
+    def __post_init__(self):
+        self.origin, self.width, self.height = _t(self.origin), _t(self.width), _t(self.height)
+        self.width = self.width / self.width.norm()
+        self.height = self.height - (self.height @ self.width) * self.width
+        self.height = self.height / self.height.norm()
+
+    @property
+    def normal(self) -> Tensor:
+        return torch.linalg.cross(self.width, self.height)
+
+    def closest_point(self, p):
+        n = self.normal.to(p)
+        d = ((p - self.origin.to(p)) * n).sum(-1, keepdim=True)
+        return p - d * n, n.expand_as(p)
+
+    def contains(self, p):
+        return ((p - self.origin.to(p)) * self.normal.to(p)).sum(-1) < 0
+
+    def to_plane(self, p: Tensor) -> Tensor:
+        """Coordinates ``(width, normal, height)`` of ``p`` relative to ``origin``. ``(..., 3)``."""
+        d = p - self.origin.to(p)
+        return torch.stack(((d * self.width.to(p)).sum(-1), (d * self.normal.to(p)).sum(-1),
+                            (d * self.height.to(p)).sum(-1)), -1)
+
+    def from_plane(self, c: Tensor) -> Tensor:
+        """Inverse of :meth:`to_plane`."""
+        return (self.origin.to(c) + c[..., :1] * self.width.to(c) + c[..., 1:2] * self.normal.to(c)
+                + c[..., 2:3] * self.height.to(c))
+
+
+@dataclass
+class Sphere(Surface):
+    """Sphere of ``radius`` (m) about ``center``; normals point outwards."""
+
+    center: Tensor
+    radius: float
+
+    def __post_init__(self):
+        self.center = _t(self.center)
+
+    def closest_point(self, p):
+        d = p - self.center.to(p)
+        nd = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+        n = torch.where(nd > 0, d / nd.clamp_min(1e-300), torch.tensor([0.0, 0.0, 1.0]).to(p))
+        return self.center.to(p) + self.radius * n, n
+
+    def distance(self, p):
+        return (torch.linalg.vector_norm(p - self.center.to(p), dim=-1) - self.radius).abs()
+
+    def contains(self, p):
+        return torch.linalg.vector_norm(p - self.center.to(p), dim=-1) < self.radius
+
+
+@dataclass
+class SphereUnion(Surface):
+    """Boundary of a union of spheres (closest point over the members' visible parts)."""
+
+    spheres: list
+
+    def closest_point(self, p):
+        best_q, best_n, best_d = None, None, None
+        for i, s in enumerate(self.spheres):
+            q, n = s.closest_point(p)
+            d = torch.linalg.vector_norm(q - p, dim=-1)
+            # a point hidden inside another member is not on the union's boundary
+            for j, o in enumerate(self.spheres):
+                if j != i:
+                    d = torch.where(torch.linalg.vector_norm(q - o.center.to(p), dim=-1) < o.radius * (1 - 1e-12),
+                                    torch.full_like(d, math.inf), d)
+            if best_d is None:
+                best_q, best_n, best_d = q, n, d
+            else:
+                m = d < best_d
+                best_q = torch.where(m[..., None], q, best_q)
+                best_n = torch.where(m[..., None], n, best_n)
+                best_d = torch.minimum(d, best_d)
+        return best_q, best_n
+
+    def contains(self, p):
+        out = torch.zeros(p.shape[:-1], dtype=torch.bool, device=p.device)
+        for s in self.spheres:
+            out |= s.contains(p)
+        return out
+
+
+def parse_transform(spec) -> np.ndarray:
+    """A rigid transform from a YAML/CLI value: ``None`` (identity), a 4x4 matrix (16 numbers,
+    row-major, or nested), or ``[x, y, z, roll, pitch, yaw]`` (m, rad; R = Rz(yaw) Ry(pitch) Rx(roll)).
+    Returns a ``(4, 4)`` float64 array; raises ``ValueError`` naming ``mesh_transform``."""
+    if spec is None:
+        return np.eye(4)
+    if isinstance(spec, str):
+        try:
+            spec = [float(v) for v in spec.replace(",", " ").split()]
+        except ValueError:
+            raise ValueError(f"mesh_transform: expected numbers, got {spec!r}") from None
+    a = np.asarray(spec, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(a)):
+        raise ValueError("mesh_transform: contains NaN or inf")
+    if a.size == 6:
+        x, y, z, r, pt, yw = a
+        cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(pt), math.sin(pt), math.cos(yw), math.sin(yw)
+        R = np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                      [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                      [-sp, cp * sr, cp * cr]])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, [x, y, z]
+        return T
+    if a.size == 16:
+        T = a.reshape(4, 4)
+        R = T[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+            raise ValueError("mesh_transform: the 4x4 matrix is not a rigid transform")
+        return T
+    raise ValueError(f"mesh_transform: expected 6 numbers (x y z roll pitch yaw) or 16 (4x4), got {a.size}")
+
+
+class TriangleMesh(Surface):
+    """A triangle mesh, open or closed (``vertices (V, 3)`` m, ``faces (F, 3)`` int).
+
+    ``inside`` is decided by the generalized winding number ``w(p)`` (Jacobson et al. 2013):
+    ``|w| > 0.5``. That is robust for meshes with holes, such as a pleural cavity open where the
+    robot enters. Normals are oriented into the enclosed region (the cavity) automatically.
+    """
+
+    def __init__(self, vertices, faces, name: str = "mesh", chunk: int = 400_000, _oriented: bool = False):
+        V = _t(vertices)
+        Fi = torch.as_tensor(np.asarray(faces, dtype=np.int64))
+        if V.ndim != 2 or V.shape[1] != 3 or Fi.ndim != 2 or Fi.shape[1] != 3 or len(Fi) == 0:
+            raise ValueError(f"{name}: expected vertices (V, 3) and faces (F, 3), got {tuple(V.shape)}, {tuple(Fi.shape)}")
+        if int(Fi.min()) < 0 or int(Fi.max()) >= len(V):
+            raise ValueError(f"{name}: face indices out of range")
+        if not bool(torch.isfinite(V).all()):
+            raise ValueError(f"{name}: vertices contain NaN or inf")
+        self.name = name
+        self.vertices, self.faces = V, Fi
+        self._chunk = chunk
+        self._tri()
+        if _oriented:
+            return
+        # Orientation: the winding number is ~+1 inside an outward-wound surface and ~-1 inside an
+        # inward-wound one; probing both sides of a face gives ~+1 or ~-1 in sum. Flip if < 0.
+        sub = slice(None, None, max(1, len(self.faces) // 256))
+        c, fn = self.triangles.mean(1)[sub], self._fn[sub]
+        eps = 1e-3 * float(torch.sqrt(self._area2.mean()))
+        side = self.winding_number(c - eps * fn) + self.winding_number(c + eps * fn)
+        if float(side.mean()) < 0:
+            self.faces = self.faces[:, [0, 2, 1]]
+            self._tri()
+
+    def _tri(self):
+        self.triangles = self.vertices[self.faces]  # (F, 3, 3)
+        n = torch.linalg.cross(self.triangles[:, 1] - self.triangles[:, 0], self.triangles[:, 2] - self.triangles[:, 0])
+        self._area2 = torch.linalg.vector_norm(n, dim=-1)
+        self._fn = n / self._area2.clamp_min(1e-300)[:, None]  # outward for a positively wound mesh
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def from_file(cls, path, scale: float = 1.0, transform=None) -> "TriangleMesh":
+        """Load STL/OBJ/PLY (anything trimesh reads). ``scale`` multiplies the file's units into
+        metres (3D Slicer exports millimetres: 0.001); ``transform`` (see :func:`parse_transform`)
+        then maps the scaled mesh into the robot base frame."""
+        import trimesh
+
+        path = Path(path)
+        if not path.exists():
+            raise ValueError(f"mesh: file not found: {path}")
+        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
+            raise ValueError(f"mesh_scale: must be a positive number, got {scale!r}")
+        try:
+            m = trimesh.load(str(path), force="mesh")
+        except Exception as e:  # trimesh raises many types for unreadable files
+            raise ValueError(f"mesh: cannot read {path}: {e}") from None
+        if not hasattr(m, "faces") or len(m.faces) == 0:
+            raise ValueError(f"mesh: {path} holds no triangles")
+        T = parse_transform(transform)
+        V = np.asarray(m.vertices, dtype=np.float64) * float(scale)
+        V = V @ T[:3, :3].T + T[:3, 3]
+        return cls(V, np.asarray(m.faces), name=str(path))
+
+    def scaled(self, s: float, about=(0.0, 0.0, 0.0)) -> "TriangleMesh":
+        """The mesh scaled by ``s`` about the point ``about`` (m)."""
+        if not s > 0:
+            raise ValueError(f"scale: must be positive, got {s}")
+        a = _t(about)
+        return TriangleMesh(a + s * (self.vertices - a), self.faces, name=self.name, _oriented=True)
+
+    def save(self, path) -> None:
+        """Write STL/OBJ/PLY via trimesh, atomically."""
+        import os
+        import tempfile
+
+        import trimesh
+
+        path = Path(path)
+        m = trimesh.Trimesh(self.vertices.numpy(), self.faces.numpy(), process=False)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
+        os.close(fd)
+        try:
+            m.export(tmp)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    # ------------------------------------------------------------------ queries
+    def closest_point(self, p):
+        shape = p.shape[:-1]
+        P = p.reshape(-1, 3).to(torch.float64)
+        F = len(self.faces)
+        step = max(1, self._chunk // F)
+        qs, ns = [], []
+        for c in P.split(step):
+            q, fi = _closest_on_triangles(c, self.triangles)
+            qs.append(q)
+            ns.append(-self._fn[fi])  # into the cavity
+        q = torch.cat(qs).reshape(*shape, 3).to(p)
+        n = torch.cat(ns).reshape(*shape, 3).to(p)
+        return q, n
+
+    def winding_number(self, p: Tensor) -> Tensor:
+        """Generalized winding number ``(...)`` (1 inside a closed positively-wound mesh, 0 outside)."""
+        shape = p.shape[:-1]
+        P = p.reshape(-1, 3).to(torch.float64)
+        step = max(1, self._chunk // len(self.faces))
+        out = []
+        for c in P.split(step):
+            a = self.triangles[None, :, 0] - c[:, None]
+            b = self.triangles[None, :, 1] - c[:, None]
+            d = self.triangles[None, :, 2] - c[:, None]
+            la, lb, ld = (torch.linalg.vector_norm(x, dim=-1) for x in (a, b, d))
+            num = (a * torch.linalg.cross(b, d)).sum(-1)
+            den = la * lb * ld + (a * b).sum(-1) * ld + (a * d).sum(-1) * lb + (b * d).sum(-1) * la
+            out.append(torch.atan2(num, den).sum(-1) / (2 * math.pi))
+        return torch.cat(out).reshape(shape).to(p)
+
+    def contains(self, p):
+        return self.winding_number(p).abs() > 0.5
+
+    @property
+    def bounds(self) -> Tensor:
+        """``(2, 3)``: min and max corner (m)."""
+        return torch.stack((self.vertices.min(0).values, self.vertices.max(0).values))
+
+
+def _closest_on_triangles(p: Tensor, tri: Tensor) -> tuple[Tensor, Tensor]:
+    """Closest point over all triangles (Ericson, *Real-Time Collision Detection* 5.1.5).
+
+    ``p (P, 3)``, ``tri (F, 3, 3)`` -> closest point ``(P, 3)`` and the triangle index ``(P,)``.
+    """
+    a, b, c = tri[None, :, 0], tri[None, :, 1], tri[None, :, 2]
+    x = p[:, None]
+    ab, ac, ax = b - a, c - a, x - a
+    d1, d2 = (ab * ax).sum(-1), (ac * ax).sum(-1)
+    bx = x - b
+    d3, d4 = (ab * bx).sum(-1), (ac * bx).sum(-1)
+    cx = x - c
+    d5, d6 = (ab * cx).sum(-1), (ac * cx).sum(-1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    eps = 1e-300
+    # interior (barycentric) solution, then overwrite by the edge/vertex regions
+    den = (va + vb + vc)
+    den = torch.where(den.abs() < eps, torch.full_like(den, eps), den)
+    v = vb / den
+    w = vc / den
+    q = a + ab * v[..., None] + ac * w[..., None]
+
+    def put(mask, val):
+        nonlocal q
+        q = torch.where(mask[..., None], val, q)
+
+    # edge BC
+    e = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    t = (d4 - d3) / ((d4 - d3) + (d5 - d6)).clamp_min(eps)
+    put(e, b + (c - b) * t[..., None])
+    # edge AC
+    e = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    t = d2 / (d2 - d6).clamp_min(eps)
+    put(e, a + ac * t[..., None])
+    # edge AB
+    e = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    t = d1 / (d1 - d3).clamp_min(eps)
+    put(e, a + ab * t[..., None])
+    # vertices
+    put((d6 >= 0) & (d5 <= d6), c.expand_as(q))
+    put((d3 >= 0) & (d4 <= d3), b.expand_as(q))
+    put((d1 <= 0) & (d2 <= 0), a.expand_as(q))
+    dist = torch.linalg.vector_norm(q - x, dim=-1)
+    i = dist.argmin(1)
+    return q[torch.arange(len(p)), i], i

@@ -1,0 +1,155 @@
+"""A diamond on the interior surface of a pleural space (paper_pleural robot, with insertion and
+base rotation).
+
+Context ``κ = [p_ref (3), s, 1]``: ``s ~ U(0.5, 1.5)`` scales the anatomy about the robot's
+entry point (the base frame origin); ``p_ref`` is the nominal start point (scaled by ``s``)
+perturbed by ``U(−0.01, 0.01) m`` per axis and projected onto the scaled surface. (A given
+nominal start is snapped onto the surface first.)
+
+The ideal curve is a diamond in the wall's tangent plane at ``p_ref``, projected onto the
+surface: with ``n`` the inward normal, ``e1`` the robot's +z projected onto the tangent plane and
+``e2 = n × e1``, the vertices are ``p_ref``, ``p_ref + a e1 + b e2``, ``p_ref + 2a e1``,
+``p_ref + a e1 − b e2`` (``a, b`` = half-diagonals × ``s``), traced once round and then back
+the other way to ``p_ref``.
+
+The anatomy is the project's deterministic stand-in (:mod:`tdcr_torch.tasks.anatomy`) unless a
+mesh file is given (``mesh``, ``mesh_scale``, ``mesh_transform``). Without a ``start``, the task
+picks a reachable nominal start on the surface itself (:meth:`PleuralTask.choose_start`).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import torch
+
+from .anatomy import default_pleural_mesh
+from .base import ContextField, Protocol, Task, resample_polyline
+from .geometry import TriangleMesh
+
+__all__ = ["PleuralTask"]
+
+DEFAULT_START = (0.0692, 0.0, 0.0586)  # on the stand-in's +x wall (m, at s = 1), reachable for s in [0.5, 1.5]
+
+
+@dataclass
+class PleuralTask(Task):
+    robot: str = "paper_pleural"
+    protocol: Protocol = Protocol(20, 10, 9)
+    mesh: TriangleMesh = None
+    start_point: tuple[float, float, float] | None = None
+    scale_range: tuple[float, float] = (0.5, 1.5)
+    start_noise: float = 0.01  # m, per axis
+    half_diagonals: tuple[float, float] = (0.015, 0.012)  # a (along e1), b (along e2) at s = 1 (m)
+
+    name = "pleural"
+    closed = True
+
+    def __post_init__(self):
+        if self.mesh is None:
+            self.mesh = default_pleural_mesh()
+            if self.start_point is None:
+                self.start_point = DEFAULT_START
+        self._scaled: dict[float, TriangleMesh] = {}
+        if self.start_point is not None:  # a given start is snapped onto the surface
+            p = torch.tensor(self.start_point, dtype=torch.float64)[None]
+            self.start_point = tuple(self.mesh.project(p)[0].tolist())
+
+    @property
+    def fields(self):
+        lo, hi = self.scale_range
+        return [ContextField("p_ref", 3, "m"), ContextField("s", 1, "1", (lo,), (hi,)),
+                ContextField("bias", 1, "1", (1.0,), (1.0,))]
+
+    def anatomy(self, s: float) -> TriangleMesh:
+        """The anatomy scaled by ``s`` about the entry point (cached)."""
+        s = float(s)
+        if not s > 0:
+            raise ValueError(f"context: anatomy scale s must be positive, got {s}")
+        if s not in self._scaled:
+            if len(self._scaled) > 64:
+                self._scaled.clear()
+            self._scaled[s] = self.mesh if s == 1.0 else self.mesh.scaled(s)
+        return self._scaled[s]
+
+    def nominal_start(self) -> torch.Tensor:
+        if self.start_point is None:
+            self.start_point = tuple(self.choose_start().tolist())
+        return torch.tensor(self.start_point, dtype=torch.float64)
+
+    def sample_contexts(self, n, generator):
+        lo, hi = self.scale_range
+        u = torch.rand(n, 4, generator=generator, dtype=torch.float64)
+        s = lo + (hi - lo) * u[:, 0]
+        p0 = self.nominal_start()
+        out = []
+        for i in range(n):  # one surface projection per context (its own scaled mesh)
+            p = s[i] * p0 + (u[i, 1:] * 2 - 1) * self.start_noise
+            out.append(self.anatomy(float(s[i])).project(p[None])[0])
+        p = torch.stack(out)
+        return torch.cat((p, s[:, None], torch.ones(n, 1, dtype=torch.float64)), -1)
+
+    def environment(self, kappa):
+        k = self.check_context(kappa)
+        return self.anatomy(float(k[3]))
+
+    def _frame(self, surf, p):
+        q, n = surf.closest_point(p[None])
+        q, n = q[0], n[0]
+        z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        e1 = z - (z @ n) * n
+        if float(e1.norm()) < 1e-6:  # wall facing straight down/up: use x instead
+            x = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+            e1 = x - (x @ n) * n
+        e1 = e1 / e1.norm()
+        return q, n, e1, torch.linalg.cross(n, e1)
+
+    def ideal_curve(self, kappa, n_points=400):
+        k = self.check_context(kappa)
+        surf = self.environment(k)
+        p, n, e1, e2 = self._frame(surf, k[:3])
+        a, b = (h * float(k[3]) for h in self.half_diagonals)
+        V = torch.stack((p, p + a * e1 + b * e2, p + 2 * a * e1, p + a * e1 - b * e2))
+        loop = [0, 1, 2, 3, 0, 3, 2, 1, 0]
+        n_seg = len(loop) - 1
+        per = max(8, n_points // 2)
+        t = torch.linspace(0, 1, per + 1, dtype=torch.float64)[:-1, None]
+        pts = [V[loop[i]] + t * (V[loop[i + 1]] - V[loop[i]]) for i in range(n_seg)]
+        dense = surf.project(torch.cat(pts + [V[:1]], 0))
+        curve = surf.project(resample_polyline(dense, n_points))
+        curve[0] = curve[-1] = p
+        return curve
+
+    def choose_start(self, n_candidates: int = 96, seed: int = 0) -> torch.Tensor:
+        """A reachable nominal start on the (unscaled) mesh: IK from rest to a spread of
+        surface points (face centroids, inward side); among those reached to 1e-4 m whose diamond
+        corners are reached too, the one nearest the centroid of the reached set."""
+        from ..robot import TendonRobot
+        from ..robot.ik import solve_ik
+
+        robot = TendonRobot(self.robot)
+        m = self.mesh
+        g = torch.Generator().manual_seed(seed)
+        idx = torch.randperm(len(m.faces), generator=g)[:n_candidates]
+        cand = m.triangles[idx].mean(1)
+        print(f"[pleural] choosing a reachable start among {len(cand)} surface points ...", file=sys.stderr)
+        res = solve_ik(robot, cand, restarts=2, seed=seed)
+        ok = res.error < 1e-4
+        if not bool(ok.any()):
+            raise ValueError(f"mesh: no reachable surface point found for robot {self.robot!r} on {m.name}; "
+                             "give start_point in the task config or check mesh_scale/mesh_transform")
+        pts = cand[ok]
+        good = []
+        for p, q0 in zip(pts, res.q[ok]):
+            _, n, e1, e2 = self._frame(m, p)
+            a, b = self.half_diagonals
+            corners = torch.stack((p + a * e1 + b * e2, p + 2 * a * e1, p + a * e1 - b * e2))
+            corners = m.project(corners)
+            r2 = solve_ik(robot, corners, q0, restarts=1, seed=seed)
+            good.append(bool((r2.error < 1e-4).all()))
+        good = torch.tensor(good)
+        if bool(good.any()):
+            pts = pts[good]
+        c = pts.mean(0)
+        return pts[(pts - c).norm(dim=-1).argmin()]

@@ -1,0 +1,193 @@
+"""Scripted demonstrator, dataset format (round trip, crash safety, validation), resampling,
+reference curve, Fréchet distance."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import ROOT
+from tdcr_torch.demos import (DatasetWriter, DemonstratorConfig, ScriptedDemonstrator, load_dataset,
+                              reference_curve, spread_to_ideal)
+from tdcr_torch.evaluation import frechet
+from tdcr_torch.robot import TendonRobot
+from tdcr_torch.tasks import load_task, resample_polyline
+
+FAST = dict(duration=2.5, rate_hz=12.0)  # short demonstrations keep the tests quick
+
+
+@pytest.fixture(scope="module")
+def eight():
+    return load_task("eight")
+
+
+@pytest.fixture(scope="module")
+def demos(eight, plane):
+    dem = ScriptedDemonstrator(eight, plane, DemonstratorConfig(**FAST))
+    k = eight.sample_contexts(3, torch.Generator().manual_seed(0))
+    return k, dem.demonstrate(k, [11, 12, 13], progress=False)
+
+
+def test_demonstrations_are_feasible(demos, plane):
+    _, recs = demos
+    for r in recs:
+        assert r.q.shape == (len(r.t), plane.n_q) and r.tip.shape == (len(r.t), 3)
+        assert (r.q >= plane.q_lower - 1e-12).all() and (r.q <= plane.q_upper + 1e-12).all()
+        assert (plane.fk(r.q).tip - r.tip).abs().max() < 1e-12  # recorded tip = FK(recorded q)
+        assert r.error.max() < 1e-4  # the commanded targets were tracked
+        assert (torch.diff(r.t) > 0).all()
+
+
+def test_demonstrations_deterministic_and_batch_independent(eight, plane, demos):
+    k, recs = demos
+    dem = ScriptedDemonstrator(eight, plane, DemonstratorConfig(**FAST))
+    again = dem.demonstrate(k[1:2], [12], progress=False)[0]
+    assert torch.equal(again.target, recs[1].target)  # same seed, other batch: same commands
+    assert (again.q - recs[1].q).abs().max() < 1e-9 and (again.tip - recs[1].tip).abs().max() < 1e-12
+    other = dem.demonstrate(k[1:2], [99], progress=False)[0]
+    assert (resample_polyline(other.target, 50) - resample_polyline(recs[1].target, 50)).abs().max() > 1e-4
+
+
+def test_variation_level(eight, plane):
+    k = eight.sample_contexts(1, torch.Generator().manual_seed(1))
+    ideal = ScriptedDemonstrator(eight, plane, DemonstratorConfig(level=0.0, **FAST))
+    human = ScriptedDemonstrator(eight, plane, DemonstratorConfig(**FAST))
+    a = ideal.demonstrate(k, [1], progress=False)[0]
+    b = human.demonstrate(k, [1], progress=False)[0]
+    fa = spread_to_ideal(eight, k, [a.tip])[0].item()
+    fb = spread_to_ideal(eight, k, [b.tip])[0].item()
+    # level 0 follows the ideal curve up to the IK tolerance and the sampling of the curve
+    assert fa < 1.5e-3 and 1e-3 < fb < 1.5e-2, (fa, fb)
+    t, x = human.targets(k[0], 5)
+    assert eight.plane.distance(x).max() < 2e-3  # small normal deviation only
+
+
+def test_dataset_round_trip(tmp_path, eight, plane, demos):
+    k, recs = demos
+    w = DatasetWriter(tmp_path / "ds", eight, plane.spec)
+    for r, sp in zip(recs, ("train", "train", "test")):
+        w.append(t=r.t, tip=r.tip, q=r.q, target=r.target, context=r.context, split=sp, seed=r.seed)
+    ds = load_dataset(tmp_path / "ds")
+    assert len(ds) == 3 and len(ds.split("train")) == 2 and len(ds.split("test")) == 1
+    for d, r in zip(ds, recs):
+        for key in ("t", "tip", "q", "target", "context"):
+            assert torch.equal(getattr(d, key), getattr(r, key))
+        assert d.meta["seed"] == r.seed and d.meta["source"] == "scripted" and d.meta["task"] == "eight"
+        assert d.meta["context"]["w"] == pytest.approx(float(r.context[3]))
+    assert ds.keyframes(9, "train").shape == (2, 9, 3) and ds.contexts("test").shape == (1, 6)
+    assert ds.robot_spec().digest() == plane.spec.digest()
+    # plain numpy reads it without pickle
+    with np.load(ds[0].path, allow_pickle=False) as z:
+        assert json.loads(str(z["meta"]))["index"] == 0
+    # reopening appends and checks task/robot
+    w2 = DatasetWriter(tmp_path / "ds", eight, plane.spec)
+    p = w2.append(t=recs[0].t, tip=recs[0].tip, q=recs[0].q, context=recs[0].context)
+    assert p.name == "000003.npz"
+    with pytest.raises(ValueError, match="task"):
+        DatasetWriter(tmp_path / "ds", load_task("double_sphere"), plane.spec)
+
+
+def test_corrupt_or_mismatched_files_are_named(tmp_path, eight, plane, demos):
+    _, recs = demos
+    w = DatasetWriter(tmp_path / "ds", eight, plane.spec)
+    for r in recs[:2]:
+        w.append(t=r.t, tip=r.tip, q=r.q, context=r.context)
+    bad = tmp_path / "ds" / "demos" / "000001.npz"
+    bad.write_bytes(bad.read_bytes()[:100])
+    with pytest.raises(ValueError, match="000001.npz"):
+        load_dataset(tmp_path / "ds")
+    bad.unlink()
+    np.savez(bad, t=np.arange(3.0), tip=np.zeros((2, 3)), q=np.zeros((3, 5)), target=np.zeros((3, 3)),
+             context=np.zeros(6), meta=np.array(json.dumps({"task": "eight", "robot_digest": w.header["robot_digest"]})))
+    with pytest.raises(ValueError, match=r"000001.npz.*tip"):
+        load_dataset(tmp_path / "ds")
+    with pytest.raises(ValueError, match="q: expected"):
+        w.append(t=recs[0].t, tip=recs[0].tip, q=recs[0].q[:, :3], context=recs[0].context)
+    with pytest.raises(ValueError, match="not a dataset"):
+        load_dataset(tmp_path)
+
+
+_WRITER = r"""
+import sys, torch
+sys.path.insert(0, {root!r})
+from tdcr_torch.demos import DatasetWriter
+from tdcr_torch.robot import load_robot
+from tdcr_torch.tasks import load_task
+w = DatasetWriter({out!r}, load_task("eight"), load_robot("paper_plane"))
+T = 20000  # large files: the kill lands mid-write
+t = torch.arange(T, dtype=torch.float64) * 0.01
+print("ready", flush=True)
+i = 0
+while True:
+    w.append(t=t, tip=torch.full((T, 3), float(i)), q=torch.zeros(T, 5),
+             context=torch.tensor([0.1, 0.0, 0.1, 0.02, 0.02, 1.0]))
+    i += 1
+"""
+
+
+def test_killed_writer_loses_nothing_saved(tmp_path):
+    out = tmp_path / "ds"
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER.format(root=str(ROOT), out=str(out))],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    deadline = time.time() + 60
+    while len(list((out / "demos").glob("*.npz"))) < 3 and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.13)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    ds = load_dataset(out)  # every visible demonstration is complete and valid
+    assert len(ds) >= 3
+    for i, d in enumerate(ds):
+        assert d.meta["index"] == i and float(d.tip[0, 0]) == float(i)
+
+
+def test_resampling_by_arc_length_ignores_pauses():
+    p = torch.tensor([[0, 0, 0], [1, 0, 0], [1, 0, 0], [1, 0, 0], [3, 0, 0]], dtype=torch.float64)
+    r = resample_polyline(p, 4)
+    assert torch.allclose(r[:, 0], torch.tensor([0.0, 1.0, 2.0, 3.0], dtype=torch.float64), atol=1e-15)
+
+
+def test_reference_curve_known_answer(eight):
+    """Constructed case. Two demonstrations of reference size (w = h = 0.025 m, so the reference
+    map is the identity) at different starts: a circle in the plane sampled with equal chords,
+    plus a ramp ±δ·j/(M−1) along the plane normal. The ramp keeps every chord equal, so arc-length
+    resampling returns the points unchanged. Known answer: the mean displacement is the circle's
+    exactly, and each demonstration's Fréchet distance to it is exactly δ (the identity coupling
+    attains δ, and the last points must be coupled)."""
+    M, delta, R = 101, 0.002, 0.01
+    P = eight.plane
+    ang = torch.linspace(0, 2 * torch.pi, M, dtype=torch.float64)
+    circle = R * (torch.cos(ang)[:, None] - 1) * P.width + R * torch.sin(ang)[:, None] * P.height
+    ramp = torch.linspace(0, 1, M, dtype=torch.float64)[:, None] * delta * P.normal
+    k = torch.tensor([[0.09, 0.01, 0.12, 0.025, 0.025, 1.0], [0.10, -0.02, 0.13, 0.025, 0.025, 1.0]],
+                     dtype=torch.float64)
+    tips = [k[0, :3] + circle + ramp, k[1, :3] + circle - ramp]
+    ref = reference_curve(eight, k, tips, m=M)
+    assert (ref.displacement - circle).abs().max() < 1e-15
+    assert torch.allclose(ref.scores, torch.full((2,), delta, dtype=torch.float64), atol=1e-15)
+    assert ref.mean == pytest.approx(delta, abs=1e-15) and ref.std == pytest.approx(0.0, abs=1e-15)
+    # a demonstration of another size is normalized first: twice as large in w, h -> same answer
+    k2 = k.clone()
+    k2[1, 3:5] = 0.05
+    big = k2[1, :3] + 2 * circle - ramp
+    ref2 = reference_curve(eight, k2, [tips[0], big], m=M)
+    assert (ref2.displacement - circle).abs().max() < 1e-15 and ref2.scores.sub(delta).abs().max() < 1e-15
+
+
+def test_frechet_matches_similaritymeasures():
+    sm = pytest.importorskip("similaritymeasures")
+    g = np.random.default_rng(0)
+    for n, m in ((1, 1), (1, 7), (9, 1), (23, 31), (60, 45)):
+        P, Q = g.normal(size=(n, 3)), g.normal(size=(m, 3))
+        assert float(frechet(torch.tensor(P), torch.tensor(Q))) == pytest.approx(sm.frechet_dist(P, Q), abs=1e-12)
+    P = torch.randn(8, 30, 3, dtype=torch.float64)
+    Q = torch.randn(8, 20, 3, dtype=torch.float64)
+    batch = frechet(P, Q)
+    assert torch.allclose(batch, torch.stack([frechet(P[i], Q[i]) for i in range(8)]), atol=0)
