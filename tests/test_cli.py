@@ -41,3 +41,30 @@ def test_atomic_json_write(tmp_path):
     write_json_atomic(p, {"a": 2})
     assert json.loads(p.read_text()) == {"a": 2}
     assert [f.name for f in p.parent.iterdir()] == ["x.json"]  # no temporary files left
+
+
+def test_demos_generate_and_show_cli(tmp_path, capsys):
+    from tdcr_torch.cli import main
+
+    out = tmp_path / "eight"
+    assert main(["demos", "generate", "--task", "eight", "--n", "2", "--seed", "3", "--out", str(out), "--quiet"]) == 0
+    gen = json.loads(capsys.readouterr().out)
+    assert gen["n_train"] == 2 and gen["task"] == "eight"
+    assert main(["demos", "generate", "--task", "eight", "--n", "1", "--split", "test", "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["demos", "show", str(out), "--png", str(tmp_path / "d.png"), "--panels", "1"]) == 0
+    show = json.loads(capsys.readouterr().out)
+    assert show["splits"] == {"train": 2, "test": 1} and show["max_ik_error_m"] < 1e-4
+    assert 1e-3 < show["frechet_to_ideal_m"]["mean"] < 2e-2
+    assert (tmp_path / "d.png").stat().st_size > 10_000
+
+
+def test_demos_cli_errors(tmp_path, capsys):
+    from tdcr_torch.cli import main
+
+    assert main(["demos", "generate", "--task", "nine", "--out", str(tmp_path / "x")]) == 2
+    assert "task" in capsys.readouterr().err
+    assert main(["demos", "show", str(tmp_path)]) == 2
+    assert "not a dataset" in capsys.readouterr().err
+    assert main(["demos", "generate", "--task", "pleural", "--mesh-scale", "0.001", "--out", str(tmp_path / "y")]) == 2
+    assert "--mesh" in capsys.readouterr().err

@@ -18,7 +18,10 @@ Variation (each scaled by ``level``; ``level = 0`` traces the ideal curve exactl
 * **start**: the first point is off by ``start_rms`` in the tangent plane; the offset fades out
   over the first 10 % of the curve.
 
-Each demonstration has its own generator seeded from ``(seed, index)``, so a demonstration is
+Tracking is a local IK solve from the previous configuration (continuous motion); where that
+gets stuck more than ``10 ik_tol`` away (a local minimum or a tension bound), the step is solved
+again with random restarts and the better solution kept. Each demonstration has its own generator
+seeded from ``(seed, index)``, so a demonstration is
 reproducible whatever the batch it was generated in. Demonstrations of one call are tracked in
 parallel: one warm-started IK per time step for the whole batch.
 """
@@ -216,13 +219,21 @@ class ScriptedDemonstrator:
         Tmax = max(lengths)
         X = torch.stack([torch.cat((p[1], p[1][-1:].expand(Tmax - len(p[1]), 3))) for p in plans])  # (B, Tmax, 3)
         X = X.to(robot.dtype)
-        start = solve_ik(robot, X[:, 0], tol=c.ik_tol)  # from rest, with restarts
+        start = solve_ik(robot, X[:, 0], tol=c.ik_tol, restarts=16)  # from rest, with random restarts
         q = start.q
         Q, TIP, ERR = [q], [start.tip], [start.error]
         bar = _progress(Tmax - 1, f"demos {self.task.name} x{len(seeds)}", progress)
         for i in range(1, Tmax):
             # a person moves continuously: local solve from the previous configuration only
             res = solve_ik(robot, X[:, i], q, tol=c.ik_tol, max_iter=c.ik_max_iter, restarts=0)
+            lost = (res.error > 10 * c.ik_tol).nonzero()[:, 0]
+            if lost.numel():  # stuck (a local minimum or a bound): search again, keep the better
+                again = solve_ik(robot, X[lost, i], q[lost], tol=c.ik_tol, max_iter=c.ik_max_iter, restarts=8,
+                                 seed=i)
+                better = again.error < res.error[lost]
+                sel = lost[better]
+                for f in ("q", "tip", "error"):
+                    getattr(res, f)[sel] = getattr(again, f)[better]
             q = res.q
             Q.append(q)
             TIP.append(res.tip)

@@ -72,7 +72,7 @@ def tip_jacobian(
         # one vmapped backward over the three output coordinates
         eye = torch.eye(3, dtype=tip.dtype, device=tip.device)[:, None, :].expand(3, *tip.shape)
         (g,) = torch.autograd.grad(tip, qg, grad_outputs=eye, is_grads_batched=True, create_graph=create_graph)
-    J = g.movedim(0, 1)
+    J = g.movedim(0, 1)  # (B, 3, n_q)
     return (tip if create_graph else tip.detach()), J
 
 
@@ -102,43 +102,47 @@ def _lm_step(robot, q, J, err_vec, lam):
     return project_q(robot, q + dq)
 
 
+def _jac_from_graph(tip: Tensor, qg: Tensor) -> Tensor:
+    """``J (B, 3, n)`` from a recorded ``tip (B, 3)`` of ``qg (B, n)``: one vmapped backward."""
+    eye = torch.eye(3, dtype=tip.dtype, device=tip.device)[:, None, :].expand(3, *tip.shape)
+    (g,) = torch.autograd.grad(tip, qg, grad_outputs=eye, is_grads_batched=True)
+    return g.movedim(0, 1)
+
+
 def _lm(robot, x, q, tol, max_iter, lam0, n_nodes):
     """Batched LM loop on flat tensors ``x (B, 3)``, ``q (B, n_q)``.
 
-    Trial points are evaluated by FK alone; the Jacobian (one vmapped backward) is computed only
-    where a step was accepted and the target is still active, so a rejected step or the final,
-    converged step costs no backward pass.
+    Each trial point is evaluated by one FK that records the graph; the backward pass for its
+    Jacobian runs only if some trial was accepted and its target is still active, so rejected
+    steps and the final, converged step cost no backward pass.
     """
     B = x.shape[0]
     lam = torch.full((B,), lam0, dtype=robot.dtype, device=robot.device)
     iters = torch.zeros(B, dtype=torch.long, device=robot.device)
-    with torch.no_grad():
-        tip = robot.fk(q, n_nodes=n_nodes).tip
-    J = torch.zeros(B, 3, robot.n_q, dtype=robot.dtype, device=robot.device)
-    J_ok = torch.zeros(B, dtype=torch.bool, device=robot.device)
+    tip, J = tip_jacobian(robot, q, n_nodes=n_nodes)
     err = torch.linalg.vector_norm(x - tip, dim=-1)
     active = err > tol
     for _ in range(max_iter):
         if not bool(active.any()):
             break
-        need = (active & ~J_ok).nonzero()[:, 0]
-        if need.numel():
-            _, J[need] = tip_jacobian(robot, q[need], n_nodes=n_nodes)
-            J_ok[need] = True
         idx = active.nonzero()[:, 0]
         qa, xa = q[idx], x[idx]
         q_try = _lm_step(robot, qa, J[idx], xa - tip[idx], lam[idx])
-        with torch.no_grad():
-            tip_try = robot.fk(q_try, n_nodes=n_nodes).tip
+        with torch.enable_grad():
+            qg = q_try.detach().requires_grad_(True)
+            tip_g = robot.fk(qg, n_nodes=n_nodes).tip
+        tip_try = tip_g.detach()
         err_try = torch.linalg.vector_norm(xa - tip_try, dim=-1)
         better = err_try < err[idx]
         iters[idx] += 1
         acc = idx[better]
         q[acc], tip[acc], err[acc] = q_try[better], tip_try[better], err_try[better]
-        J_ok[acc] = False
         lam[idx] = torch.where(better, (lam[idx] / 3).clamp_min(1e-9), lam[idx] * 4)
         # Done: reached, or damping so large that no step helps any more (stalled at the boundary).
         active = (err > tol) & (lam < 1e8)
+        need = better & active[idx]
+        if bool(need.any()):
+            J[idx[need]] = _jac_from_graph(tip_g, qg)[need]
     return q, tip, err, iters
 
 
