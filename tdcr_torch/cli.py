@@ -6,6 +6,8 @@
     tdcr demos generate --task eight --n 50 --seed 0 --out data/eight [--protocol] [--split test]
                         [--mesh FILE --mesh-scale 0.001 --mesh-transform "x y z roll pitch yaw"]
     tdcr demos show DIR [--png FILE]  # summary JSON + a PNG of the demonstrations with the environment
+    tdcr fit|validate|test|predict --config configs/<task>/<model>.yaml   (LightningCLI)
+    tdcr plan --ckpt PATH --context k1,k2,... [--out plan.json|plan.csv]
 
 ``FILE`` is a project YAML, a lab TOML, or a shipped name (``paper_plane``, ``paper_pleural``).
 Results are printed as JSON. Bad input prints one line ``tdcr: error: ...`` and exits with code 2.
@@ -142,6 +144,27 @@ def _cmd_demos_show(args) -> dict:
     return dataset_summary(args.dir, png=args.png, max_panels=args.panels)
 
 
+def _cmd_plan(args) -> dict:
+    import warnings
+
+    from .planning import load_planner
+
+    planner = load_planner(args.ckpt)
+    ctx = _floats(args.context, "--context")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # reported in the JSON instead
+        t = time.perf_counter()
+        plan = planner.plan(ctx)
+        dt = time.perf_counter() - t
+    out = {"ckpt": str(args.ckpt), "model": planner.kind, "task": planner.info.get("task"),
+           "context_names": planner.context_names, **plan.to_dict(), "seconds": dt}
+    if args.out:
+        out["out"] = str(plan.save(args.out))
+    for w in plan.warnings:
+        print(f"tdcr: warning: {w}", file=sys.stderr)
+    return out
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tdcr", description="tdcr_torch: tendon-robot kinematics and learned planning")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -160,6 +183,10 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--float32", action="store_true")
     d = sub.add_parser("demo", help="quick-start job: FK and IK on a paper robot, with timing")
     d.add_argument("--robot", default="paper_plane")
+    pl = sub.add_parser("plan", help="plan with a trained checkpoint: waypoints, IK configurations, executed tip")
+    pl.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) of any model type")
+    pl.add_argument("--context", required=True, help="context vector, comma-separated (SI units, bias 1 last)")
+    pl.add_argument("--out", default=None, help="also write plan.json or plan.csv")
     dm = sub.add_parser("demos", help="scripted demonstrations: generate and inspect datasets")
     dsub = dm.add_subparsers(dest="demos_cmd", required=True)
     g = dsub.add_parser("generate", help="record scripted demonstrations into a dataset folder")
@@ -183,12 +210,21 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("fit", "validate", "test", "predict"):
+        from .training.cli import lightning_main
+
+        try:
+            return lightning_main(argv)
+        except ValueError as e:
+            print(f"tdcr: error: {e}", file=sys.stderr)
+            return 2
     args = _parser().parse_args(argv)
     try:
         if args.cmd == "demos":
             out = {"generate": _cmd_demos_generate, "show": _cmd_demos_show}[args.demos_cmd](args)
         else:
-            out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo}[args.cmd](args)
+            out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo, "plan": _cmd_plan}[args.cmd](args)
     except (_UsageError, ValueError) as e:
         print(f"tdcr: error: {e}", file=sys.stderr)
         return 2

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["plot_demos", "save_figure"]
+__all__ = ["plot_demos", "save_figure", "curves_figure"]
 
 
 def _plt():
@@ -112,3 +112,27 @@ def plot_demos(task, demos, robot=None, path: str | Path = "demos.png", max_pane
                     azim=float(np.degrees(np.arctan2(ny, nx))) + 25)
         a.legend(fontsize=7, loc="upper left")
     return save_figure(fig, path)
+
+
+def curves_figure(pred, demo, executed=None, title: str = ""):
+    """Figure of predicted ``(B, M, 3)`` vs demonstrated ``(B, M, 3)`` waypoints (and optionally
+    executed tips), one 3D panel per curve. Returns the matplotlib figure (not saved)."""
+    plt = _plt()
+    B = len(pred)
+    fig = plt.figure(figsize=(4 * max(B, 1), 4))
+    for i in range(B):
+        a = fig.add_subplot(1, max(B, 1), i + 1, projection="3d")
+        d, p = np.asarray(demo[i]), np.asarray(pred[i])
+        a.plot(d[:, 0], d[:, 1], d[:, 2], "o-", color="tab:blue", ms=3, label="demonstrated")
+        a.plot(p[:, 0], p[:, 1], p[:, 2], "s--", color="tab:orange", ms=3, label="predicted")
+        pts = [d, p]
+        if executed is not None:
+            e = np.asarray(executed[i])
+            a.plot(e[:, 0], e[:, 1], e[:, 2], "-", color="tab:green", label="executed")
+            pts.append(e)
+        _equal(a, np.concatenate(pts))
+        if i == 0:
+            a.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    return fig

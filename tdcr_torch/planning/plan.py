@@ -1,0 +1,158 @@
+"""Load any trained model from a checkpoint and plan: context -> waypoints -> IK -> executed tip.
+
+    >>> planner = load_planner("checkpoints/eight_mlp.ckpt")
+    >>> plan = planner.plan([0.09, 0.0, 0.12, 0.02, 0.03, 1.0])
+    >>> plan.waypoints.shape, plan.q.shape, plan.executed.shape, plan.ik_error.shape
+    (torch.Size([9, 3]), torch.Size([9, 5]), torch.Size([9, 3]), torch.Size([9]))
+
+Checkpoints are read with ``torch.load(weights_only=True)``: the model type and its
+hyperparameters are plain types stored under ``checkpoint["tdcr"]``, so no class needs to be
+named and nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..models import TrajectoryModel, build_model
+from ..robot import TendonRobot, robot_from_dict
+from ..robot.ik import solve_ik, solve_ik_trajectory
+from ..utils.io import write_text_atomic
+
+__all__ = ["Plan", "Planner", "load_planner"]
+
+
+@dataclass
+class Plan:
+    """``waypoints (M, 3)`` predicted (m); ``q (M, n_q)`` the IK configuration trajectory;
+    ``executed (M, 3)`` the tip at those configurations (m); ``ik_error (M,)`` (m);
+    ``warnings``: e.g. a context outside the training range."""
+
+    context: Tensor
+    waypoints: Tensor
+    q: Tensor
+    executed: Tensor
+    ik_error: Tensor
+    q_names: list[str]
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"context": self.context.tolist(), "waypoints": self.waypoints.tolist(), "q_names": self.q_names,
+                "q": self.q.tolist(), "executed": self.executed.tolist(), "ik_error": self.ik_error.tolist(),
+                "max_ik_error": float(self.ik_error.max()), "warnings": self.warnings}
+
+    def save(self, path: str | Path) -> Path:
+        """``.json`` (everything) or ``.csv`` (one row per waypoint); written atomically."""
+        path = Path(path)
+        if path.suffix.lower() == ".csv":
+            buf = io.StringIO()
+            w = csv.writer(buf)
+            w.writerow(["waypoint", "x", "y", "z", *self.q_names, "executed_x", "executed_y", "executed_z",
+                        "ik_error"])
+            for j in range(len(self.waypoints)):
+                w.writerow([j, *self.waypoints[j].tolist(), *self.q[j].tolist(), *self.executed[j].tolist(),
+                            float(self.ik_error[j])])
+            write_text_atomic(path, buf.getvalue())
+        elif path.suffix.lower() == ".json":
+            write_text_atomic(path, json.dumps(self.to_dict(), indent=2))
+        else:
+            raise ValueError(f"--out: expected a .json or .csv path, got {path}")
+        return path
+
+
+class Planner:
+    """A trained model with its task/robot description."""
+
+    def __init__(self, model: TrajectoryModel, task_info: dict, kind: str):
+        self.model = model.eval()
+        self.info = task_info or {}
+        self.kind = kind
+        self.robot = TendonRobot(robot_from_dict(self.info["robot"], "checkpoint")) if "robot" in self.info else None
+
+    @property
+    def context_names(self) -> list[str]:
+        return list(self.info.get("context_names", []))
+
+    def check_context(self, context) -> Tensor:
+        try:
+            k = torch.as_tensor(context, dtype=torch.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"context: expected numbers, got {context!r}") from None
+        if k.ndim == 1:
+            k = k[None]
+        n = self.model.context_dim
+        if k.ndim != 2 or k.shape[-1] != n:
+            names = f" {self.context_names}" if self.context_names else ""
+            raise ValueError(f"context: expected {n} values{names}, got shape {tuple(k.shape)}")
+        if not bool(torch.isfinite(k).all()):
+            raise ValueError("context: contains NaN or inf")
+        return k
+
+    def range_warnings(self, k: Tensor) -> list[str]:
+        lo, hi = self.info.get("context_min"), self.info.get("context_max")
+        if lo is None:
+            return []
+        lo, hi = torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64)
+        span = (hi - lo).clamp_min(1e-12)
+        out = []
+        for i, kk in enumerate(k):
+            bad = ((kk < lo - 1e-9 * span) | (kk > hi + 1e-9 * span)).nonzero()[:, 0].tolist()
+            if bad:
+                names = [self.context_names[j] if j < len(self.context_names) else str(j) for j in bad]
+                out.append(f"context {i}: {', '.join(names)} outside the training range "
+                           f"[{', '.join(f'{float(lo[j]):.4g}..{float(hi[j]):.4g}' for j in bad)}]; extrapolating")
+        return out
+
+    @torch.no_grad()
+    def predict(self, context) -> Tensor:
+        """Waypoints ``(B, M, 3)`` for contexts ``(B, k)`` or ``(k,)``."""
+        return self.model(self.check_context(context)).double()
+
+    @torch.no_grad()
+    def plan(self, context, ik_restarts: int = 8) -> Plan | list[Plan]:
+        """Predict, then execute by bounded IK (sequential, warm-started); one :class:`Plan` per
+        context (a single one for a ``(k,)`` context)."""
+        if self.robot is None:
+            raise ValueError("checkpoint: no robot recorded; cannot execute a plan")
+        single = torch.as_tensor(context).ndim == 1
+        k = self.check_context(context)
+        warns = self.range_warnings(k)
+        for w in warns:
+            warnings.warn(w, stacklevel=2)
+        W = self.model(k).double()
+        first = solve_ik(self.robot, W[:, 0], restarts=ik_restarts)
+        rest = solve_ik_trajectory(self.robot, W[:, 1:], first.q, restarts=2)
+        q = torch.cat((first.q[:, None], rest.q), 1)
+        tip = torch.cat((first.tip[:, None], rest.tip), 1)
+        err = torch.cat((first.error[:, None], rest.error), 1)
+        plans = [Plan(k[i], W[i], q[i], tip[i], err[i], list(self.robot.spec.q_names),
+                      [w for w in warns if w.startswith(f"context {i}:")]) for i in range(len(k))]
+        return plans[0] if single else plans
+
+
+def load_planner(path: str | Path) -> Planner:
+    """Restore any of the three model types from a checkpoint (``weights_only=True``)."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"--ckpt: file not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # corrupt file, or one that needs unpickling
+        raise ValueError(f"{path}: not a readable tdcr checkpoint ({type(e).__name__}: {e})") from None
+    meta = ckpt.get("tdcr") if isinstance(ckpt, dict) else None
+    if not meta:
+        raise ValueError(f"{path}: not a tdcr checkpoint (no 'tdcr' metadata)")
+    model = build_model(meta["kind"], **meta["model_hparams"])
+    state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+    model.load_state_dict(state)
+    if model.closed_form and not bool(model.fitted):
+        raise ValueError(f"{path}: the {meta['kind']} model in this checkpoint was never fitted")
+    return Planner(model.double() if meta["kind"] != "mlp" else model, meta.get("task_info") or {}, meta["kind"])

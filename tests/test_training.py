@@ -1,0 +1,104 @@
+"""One Lightning loop for all models: fit -> checkpoint -> load (weights_only) -> plan."""
+
+import json
+
+import pytest
+import torch
+
+from tdcr_torch.cli import main
+from tdcr_torch.demos import DatasetWriter
+from tdcr_torch.planning import load_planner
+from tdcr_torch.robot import load_robot
+from tdcr_torch.tasks import load_task
+
+
+@pytest.fixture(scope="module")
+def tiny_eight(tmp_path_factory):
+    """24 train + 6 test 'demonstrations': the ideal curves of sampled contexts (fast)."""
+    root = tmp_path_factory.mktemp("data") / "eight"
+    task = load_task("eight")
+    w = DatasetWriter(root, task, load_robot("paper_plane"))
+    g = torch.Generator().manual_seed(0)
+    for split, n in (("train", 24), ("test", 6)):
+        for k in task.sample_contexts(n, g):
+            tip = task.ideal_curve(k, 60)
+            w.append(t=torch.arange(60, dtype=torch.float64) * 0.05, tip=tip, q=torch.zeros(60, 5), context=k,
+                     split=split, seed=0)
+    return root
+
+
+def _fit(tmp_path, data, kind, extra=()):
+    args = ["fit", "--model.kind", kind, "--data.data_dir", str(data), "--trainer.default_root_dir", str(tmp_path),
+            "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"), "--trainer.enable_progress_bar", "false",
+            *extra]
+    assert main(args) == 0
+    ck = sorted((tmp_path / "runs").rglob("last.ckpt"))
+    assert len(ck) == 1, ck
+    return ck[0]
+
+
+@pytest.mark.parametrize("kind, extra", [
+    ("ridge", ["--trainer.max_epochs", "1", "--model.alpha", "0.01"]),
+    ("kernel_ridge", ["--trainer.max_epochs", "1", "--model.alpha", "0.01", "--model.gamma", "10"]),
+    ("mlp", ["--trainer.max_epochs", "60", "--model.width", "32", "--model.standardize", "true",
+             "--model.lr", "0.01"]),
+])
+def test_fit_checkpoint_load_plan(tmp_path, tiny_eight, kind, extra):
+    ck = _fit(tmp_path, tiny_eight, kind, extra)
+    raw = torch.load(ck, map_location="cpu", weights_only=True)  # plain types only
+    assert raw["tdcr"]["kind"] == kind and raw["hyper_parameters"]["kind"] == kind
+    cfg = (ck.parent.parent / "config.yaml").read_text()  # the resolved config, with the seed
+    assert "seed_everything: 0" in cfg and f"kind: {kind}" in cfg
+    planner = load_planner(ck)  # no class given
+    task = load_task("eight")
+    k = task.sample_contexts(1, torch.Generator().manual_seed(5))[0]
+    plan = planner.plan(k)
+    assert plan.waypoints.shape == (9, 3) and plan.q.shape == (9, 5) and plan.executed.shape == (9, 3)
+    assert plan.ik_error.max() < 1e-4  # predicted waypoints lie in the workspace and are executed
+    ideal = task.ideal_curve(k, 400)
+    from tdcr_torch.evaluation import frechet
+    from tdcr_torch.tasks import resample_polyline
+
+    err = frechet(plan.waypoints, resample_polyline(ideal, 9)).item()
+    assert err < {"ridge": 0.04, "kernel_ridge": 0.02, "mlp": 0.03}[kind], err
+    # validation metrics were logged for every model type
+    metrics = [p for p in (tmp_path / "runs").rglob("events.out.tfevents*")]
+    assert metrics
+
+
+def test_closed_form_validation_sees_the_solved_model(tmp_path, tiny_eight):
+    from tdcr_torch.models import LinearRidge
+    from tdcr_torch.training import DemoDataModule
+
+    ck = _fit(tmp_path, tiny_eight, "ridge", ["--trainer.max_epochs", "1", "--model.alpha", "0.01"])
+    dm = DemoDataModule(str(tiny_eight))
+    ref = LinearRidge(6, 9, alpha=0.01).fit(*dm.train_data)
+    planner = load_planner(ck)
+    assert torch.allclose(planner.predict(dm.val_data[0]), ref(dm.val_data[0]), atol=1e-12)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ev = EventAccumulator(str(ck.parent.parent))
+    ev.Reload()
+    val = ev.Scalars("val/loss")[-1].value
+    want = ((ref(dm.val_data[0]) - dm.val_data[1]) ** 2).mean().item()
+    assert val == pytest.approx(want, rel=1e-5)
+    assert "hp_metric" not in ev.Tags()["scalars"]
+
+
+def test_plan_cli_and_errors(tmp_path, tiny_eight, capsys):
+    ck = _fit(tmp_path, tiny_eight, "kernel_ridge", ["--trainer.max_epochs", "1"])
+    out = tmp_path / "plan.json"
+    ctx = "0.094,0.0,0.125,0.02,0.02,1"
+    assert main(["plan", "--ckpt", str(ck), "--context", ctx, "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert len(d["waypoints"]) == 9 and len(d["q"][0]) == 5 and d["max_ik_error"] < 1e-4
+    assert main(["plan", "--ckpt", str(ck), "--context", ctx, "--out", str(tmp_path / "plan.csv")]) == 0
+    assert (tmp_path / "plan.csv").read_text().splitlines()[0].startswith("waypoint,x,y,z")
+    capsys.readouterr()
+    assert main(["plan", "--ckpt", str(ck), "--context", "0.1,0.0,0.12"]) == 2
+    assert "expected 6 values" in capsys.readouterr().err
+    assert main(["plan", "--ckpt", str(ck), "--context", "0.1,a,0.12"]) == 2
+    assert main(["plan", "--ckpt", str(tmp_path / "nope.ckpt"), "--context", ctx]) == 2
+    # outside the training range: a warning in the output
+    assert main(["plan", "--ckpt", str(ck), "--context", "0.3,0.0,0.125,0.02,0.02,1"]) == 0
+    assert "outside the training range" in capsys.readouterr().out
