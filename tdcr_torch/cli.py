@@ -8,6 +8,8 @@
     tdcr demos show DIR [--png FILE]  # summary JSON + a PNG of the demonstrations with the environment
     tdcr fit|validate|test|predict --config configs/<task>/<model>.yaml   (LightningCLI)
     tdcr plan --ckpt PATH --context k1,k2,... [--out plan.json|plan.csv]
+    tdcr pipeline [--task eight] [--out runs/pipeline]   # the main job: demos -> 3 models -> test -> plan
+    tdcr sweep --data data/eight --model all [--out sweep.csv]   # hyperparameter grids, validation selection
 
 ``FILE`` is a project YAML, a lab TOML, or a shipped name (``paper_plane``, ``paper_pleural``).
 Results are printed as JSON. Bad input prints one line ``tdcr: error: ...`` and exits with code 2.
@@ -165,6 +167,20 @@ def _cmd_plan(args) -> dict:
     return out
 
 
+def _cmd_pipeline(args) -> dict:
+    from .apps.pipeline import run_pipeline
+
+    return run_pipeline(args.task, args.out, seed=args.seed)
+
+
+def _cmd_sweep(args) -> dict:
+    from .apps.sweep import run_sweep
+
+    models = ["ridge", "kernel_ridge", "mlp"] if args.model == "all" else [args.model]
+    rows = run_sweep(args.data, models, args.out, epochs=args.epochs, progress=not args.quiet)
+    return {"out": args.out, "selected": [r for r in rows if r.get("selected")], "n_points": len(rows)}
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tdcr", description="tdcr_torch: tendon-robot kinematics and learned planning")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -183,6 +199,16 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--float32", action="store_true")
     d = sub.add_parser("demo", help="quick-start job: FK and IK on a paper robot, with timing")
     d.add_argument("--robot", default="paper_plane")
+    pp = sub.add_parser("pipeline", help="the main job: generate demos, fit the 3 models, test, plan, report")
+    pp.add_argument("--task", default="eight")
+    pp.add_argument("--out", default="runs/pipeline")
+    pp.add_argument("--seed", type=int, default=0)
+    sw = sub.add_parser("sweep", help="hyperparameter grids selected on the validation split, CSV out")
+    sw.add_argument("--data", required=True, help="dataset folder")
+    sw.add_argument("--model", default="all", help="ridge | kernel_ridge | mlp | all")
+    sw.add_argument("--out", default="sweep.csv")
+    sw.add_argument("--epochs", type=int, default=None, help="network epochs (default 400)")
+    sw.add_argument("--quiet", action="store_true")
     pl = sub.add_parser("plan", help="plan with a trained checkpoint: waypoints, IK configurations, executed tip")
     pl.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) of any model type")
     pl.add_argument("--context", required=True, help="context vector, comma-separated (SI units, bias 1 last)")
@@ -224,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "demos":
             out = {"generate": _cmd_demos_generate, "show": _cmd_demos_show}[args.demos_cmd](args)
         else:
-            out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo, "plan": _cmd_plan}[args.cmd](args)
+            out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo, "plan": _cmd_plan,
+                   "pipeline": _cmd_pipeline, "sweep": _cmd_sweep}[args.cmd](args)
     except (_UsageError, ValueError) as e:
         print(f"tdcr: error: {e}", file=sys.stderr)
         return 2

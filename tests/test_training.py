@@ -67,10 +67,13 @@ def test_fit_checkpoint_load_plan(tmp_path, tiny_eight, kind, extra):
 
 
 def test_closed_form_validation_sees_the_solved_model(tmp_path, tiny_eight):
+    """Validation metrics are those of the solved model, and an optimizer block (here on the
+    command line, as from YAML) does not break a model without parameters."""
     from tdcr_torch.models import LinearRidge
     from tdcr_torch.training import DemoDataModule
 
-    ck = _fit(tmp_path, tiny_eight, "ridge", ["--trainer.max_epochs", "1", "--model.alpha", "0.01"])
+    ck = _fit(tmp_path, tiny_eight, "ridge", ["--trainer.max_epochs", "1", "--model.alpha", "0.01",
+                                              "--optimizer", "Adam"])
     dm = DemoDataModule(str(tiny_eight))
     ref = LinearRidge(6, 9, alpha=0.01).fit(*dm.train_data)
     planner = load_planner(ck)
@@ -102,3 +105,37 @@ def test_plan_cli_and_errors(tmp_path, tiny_eight, capsys):
     # outside the training range: a warning in the output
     assert main(["plan", "--ckpt", str(ck), "--context", "0.3,0.0,0.125,0.02,0.02,1"]) == 0
     assert "outside the training range" in capsys.readouterr().out
+
+
+def test_sweep_selects_on_validation(tmp_path, tiny_eight, capsys):
+    import csv
+
+    out = tmp_path / "sweep.csv"
+    assert main(["sweep", "--data", str(tiny_eight), "--model", "ridge", "--out", str(out), "--quiet"]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert [float(r["alpha"]) for r in rows] == [0.01, 0.1, 1.0, 10.0]
+    vals = [float(r["val_frechet_m"]) for r in rows]
+    sel = [r for r in rows if r["selected"] == "True"]
+    assert len(sel) == 1 and float(sel[0]["val_frechet_m"]) == min(vals)
+    assert main(["sweep", "--data", str(tiny_eight), "--model", "svm", "--out", str(out), "--quiet"]) == 2
+
+
+@pytest.mark.parametrize("task_name", ["eight", "double_sphere", "pleural"])
+def test_shipped_checkpoints_plan(task_name):
+    """Every shipped checkpoint loads (weights_only) and plans a feasible, task-like curve for a
+    fresh context."""
+    from conftest import ROOT
+    from tdcr_torch.demos.generate import context_stream
+    from tdcr_torch.evaluation import frechet
+    from tdcr_torch.tasks import resample_polyline
+
+    task = load_task(task_name)
+    k = context_stream(task, 1, 777, "test")[0]
+    for kind in ("ridge", "kernel_ridge", "mlp"):
+        planner = load_planner(ROOT / "checkpoints" / f"{task_name}_{kind}.ckpt")
+        assert planner.kind == kind and planner.info["task"] == task_name
+        plan = planner.plan(k)
+        M = task.protocol.keyframes
+        assert plan.waypoints.shape == (M, 3) and plan.ik_error.max() < 1e-4
+        err = frechet(plan.executed, resample_polyline(task.ideal_curve(k, 400), M)).item()
+        assert err < 0.03, (kind, err)

@@ -55,7 +55,7 @@ from torch import Tensor
 
 from ..robot.spec import RobotSpec, robot_from_dict
 from ..tasks.base import Task, resample_polyline
-from ..utils.io import write_json_atomic
+from ..utils.io import default_file_mode, write_json_atomic
 
 __all__ = ["FORMAT", "VERSION", "Demo", "DemoDataset", "DatasetWriter", "load_dataset"]
 
@@ -211,6 +211,7 @@ class DatasetWriter:
                     f.write(buf.getvalue())
                     f.flush()
                     os.fsync(f.fileno())
+                os.chmod(tmp, default_file_mode())
                 try:
                     os.link(tmp, final)  # fails if another writer took this index
                 except FileExistsError:

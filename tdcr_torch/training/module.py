@@ -40,14 +40,15 @@ class TrajectoryLearner(pl.LightningModule):
         standardize: z-score contexts and waypoints inside the model.
         lr, weight_decay: Adam settings (network only).
         executed_every_n_epochs: evaluate executed curves (IK on the robot) every N epochs
-            (0: only at the end of fitting and at test).
+            (0: only in the last epoch of fitting; always at test).
+        validate_executed: ``False`` skips executed curves during fitting altogether (sweeps).
         task_info: task/robot description from the data module (saved in the checkpoint).
     """
 
     def __init__(self, kind: str = "mlp", context_dim: int = 6, n_waypoints: int = 9, alpha: float = 0.1,
                  gamma: float = 10.0, n_centers: int | None = None, depth: int = 2, width: int = 128,
                  standardize: bool = False, lr: float = 1e-3, weight_decay: float = 0.0,
-                 executed_every_n_epochs: int = 0, task_info: dict | None = None):
+                 executed_every_n_epochs: int = 0, validate_executed: bool = True, task_info: dict | None = None):
         super().__init__()
         self.save_hyperparameters()
         self.automatic_optimization = False
@@ -139,7 +140,7 @@ class TrajectoryLearner(pl.LightningModule):
 
     def _executed_now(self) -> bool:
         N = self.hparams.executed_every_n_epochs
-        if self.trainer.sanity_checking:
+        if self.trainer.sanity_checking or not self.hparams.validate_executed:
             return False
         last = self.current_epoch + 1 >= (self.trainer.max_epochs or 1)
         return last or (N > 0 and (self.current_epoch + 1) % N == 0)

@@ -8,7 +8,15 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["write_text_atomic", "write_json_atomic"]
+__all__ = ["write_text_atomic", "write_json_atomic", "default_file_mode"]
+
+
+def default_file_mode() -> int:
+    """``0o666`` minus the process umask: the mode ``open()`` would give a new file
+    (``mkstemp`` creates ``0o600`` files)."""
+    um = os.umask(0)
+    os.umask(um)
+    return 0o666 & ~um
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
@@ -21,6 +29,7 @@ def write_text_atomic(path: str | Path, text: str) -> None:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, default_file_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -1,0 +1,147 @@
+"""The main job (``tdcr pipeline``): the whole learn-and-execute pipeline on one task.
+
+1. generate the paper protocol of scripted demonstrations (skipped if the dataset exists);
+2. fit the three models in the one Lightning loop (ridge, RBF kernel ridge, trajectory network);
+3. test each on the fresh test contexts: predicted and executed (IK on the robot) Fréchet;
+4. plan for a new context with each model (waypoints, IK configurations, executed tip);
+5. write ``report.md`` (table + human band) and ``pipeline.png`` (plans vs the ideal curve).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..utils.io import write_json_atomic, write_text_atomic
+
+__all__ = ["run_pipeline"]
+
+MODEL_ARGS = {
+    "ridge": dict(kind="ridge", alpha=0.1),
+    "kernel_ridge": dict(kind="kernel_ridge", alpha=0.01, gamma=10.0),
+    "mlp": dict(kind="mlp", depth=2, width=128, standardize=True, lr=0.003, executed_every_n_epochs=100),
+}
+EPOCHS = {"ridge": 1, "kernel_ridge": 1, "mlp": 400}
+
+
+def _log(msg: str) -> None:
+    print(f"[pipeline] {msg}", file=sys.stderr, flush=True)
+
+
+def fit_and_test(data_dir: Path, runs: Path, name: str, epochs: int, seed: int = 0, test: bool = True,
+                 **model_args):
+    """Fit one model with the shared Lightning loop and (unless ``test=False``) test it.
+    Returns (best checkpoint, metrics): ``val/best_frechet`` always, ``test/...`` when tested."""
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    from ..training import DemoDataModule, TrajectoryLearner
+
+    pl.seed_everything(seed, verbose=False)
+    dm = DemoDataModule(str(data_dir))
+    module = TrajectoryLearner(context_dim=dm.context_dim, n_waypoints=dm.M, task_info=dm.task_info, **model_args)
+    ck = ModelCheckpoint(monitor="val/frechet", mode="min", save_last=True, filename="best-{epoch}")
+    trainer = pl.Trainer(max_epochs=epochs, logger=TensorBoardLogger(str(runs), name=name, default_hp_metric=False),
+                         callbacks=[ck], enable_progress_bar=False, enable_model_summary=False, log_every_n_steps=1,
+                         accelerator="cpu", deterministic=True, inference_mode=False)
+    trainer.fit(module, datamodule=dm)
+    best = ck.best_model_path or ck.last_model_path
+    out = {"val/best_frechet": float(ck.best_model_score) if ck.best_model_score is not None else float("nan")}
+    if test:
+        res = trainer.test(module, datamodule=dm, ckpt_path=best, verbose=False)[0]
+        out.update({k: float(v) for k, v in res.items()})
+    return Path(best), out
+
+
+def run_pipeline(task_name: str = "eight", out: str | Path = "runs/pipeline", seed: int = 0) -> dict[str, Any]:
+    from ..demos import generate, load_dataset, reference_curve
+    from ..demos.generate import context_stream
+    from ..evaluation import frechet
+    from ..planning import load_planner
+    from ..tasks import load_task, resample_polyline
+    from .plots import _equal, _plt, save_figure
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    task = load_task(task_name)
+    data = out / "data" / task_name
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    if not (data / "dataset.json").exists() or len(load_dataset(data)) == 0:
+        _log(f"1/5 generating the {task_name} protocol ({task.protocol.n_train} train + {task.protocol.n_test} test)")
+        generate(task, seed=seed, out=data, protocol=True, progress=True)
+    else:
+        _log(f"1/5 using the existing dataset {data}")
+    timings["demonstrations_s"] = time.perf_counter() - t
+    ds = load_dataset(data)
+    test = ds.split("test")
+    human = reference_curve(task, torch.stack([d.context for d in test]), [d.tip for d in test]) if task_name == "eight" else None
+
+    results: dict[str, Any] = {}
+    for i, (name, args) in enumerate(MODEL_ARGS.items()):
+        _log(f"2-3/5 fitting and testing {name} ({i + 1}/3)")
+        t = time.perf_counter()
+        ck, metrics = fit_and_test(data, out / "runs", f"{task_name}_{name}", EPOCHS[name], seed, **args)
+        results[name] = {"checkpoint": str(ck), **metrics, "fit_and_test_s": time.perf_counter() - t}
+
+    _log("4/5 planning for a new context")
+    g_ctx = context_stream(task, 1, seed + 12345, "test")[0]
+    ideal = task.ideal_curve(g_ctx, 400)
+    plans = {}
+    for name, r in results.items():
+        plan = load_planner(r["checkpoint"]).plan(g_ctx)
+        plan.save(out / f"plan_{name}.json")
+        plans[name] = plan
+        r["new_context_frechet_to_ideal_m"] = float(frechet(plan.executed, resample_polyline(ideal, len(plan.executed))))
+        r["new_context_max_ik_error_m"] = float(plan.ik_error.max())
+
+    _log("5/5 writing the report and figure")
+    plt = _plt()
+    fig = plt.figure(figsize=(6, 5.5))
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    ax.plot(*ideal.T.numpy(), "k--", lw=1, label="ideal curve")
+    pts = [ideal.numpy()]
+    for (name, plan), c in zip(plans.items(), ("tab:red", "tab:green", "tab:blue")):
+        e = plan.executed.numpy()
+        ax.plot(*e.T, "o-", color=c, ms=3, lw=1.2, label=f"{name} (executed)")
+        pts.append(e)
+    import numpy as np
+
+    _equal(ax, np.concatenate(pts))
+    ax.legend(fontsize=8)
+    names = task.context_dict(g_ctx)
+    ax.set_title(f"{task_name}: plans for a new context\n" + ", ".join(
+        f"{k}={np.round(v, 3).tolist()}" for k, v in names.items() if k != "bias"), fontsize=9)
+    fig_path = save_figure(fig, out / "pipeline.png")
+
+    from ..training import DemoDataModule
+
+    n_val = DemoDataModule(str(data)).task_info["n_val"]
+    lines = [f"# tdcr pipeline: {task_name}", "",
+             f"Demonstrations: {len(ds.split('train'))} train (of which {n_val} held out for validation, "
+             f"used for checkpoint selection), {len(test)} fresh test contexts, from `{data}`.", "",
+             "| model | test Fréchet, predicted (m) | test Fréchet, executed (m) | max IK error (m) | fit + test (s) |",
+             "|---|---|---|---|---|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | {r['test/frechet']:.4f} | {r['test/executed_frechet']:.4f} | "
+                     f"{r['test/ik_error']:.1e} | {r['fit_and_test_s']:.1f} |")
+    if human is not None:
+        lines += ["", f"Human band (paper's reference-curve score on the test demonstrations): "
+                      f"{human.mean:.4f} ± {human.std:.4f} m."]
+    lines += ["", f"![plans]({fig_path.name})", "",
+              "Fréchet: discrete Fréchet distance between the M predicted (or executed) waypoints and the "
+              "demonstration's M arc-length keyframes, averaged over the test demonstrations."]
+    write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    summary = {"task": task_name, "out": str(out), "report": str(out / "report.md"), "figure": str(fig_path),
+               "models": results, "new_context": g_ctx.tolist(),
+               "human_band_m": None if human is None else {"mean": human.mean, "std": human.std},
+               "timings": {**timings, "total_s": time.perf_counter() - t0}}
+    write_json_atomic(out / "summary.json", summary)
+    return summary
