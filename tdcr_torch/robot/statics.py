@@ -124,6 +124,45 @@ def _residual_and_jacobian(x, tau, r, rd, kse, kbt, jacobian: bool = True):
     return F, J, na[..., None]
 
 
+def _gg(r: Tensor) -> Tensor:
+    """``G_i G_iᵀ`` with ``G_i = [I; r̂_i]``: ``(..., P, N, 6, 6)``, constant for a fixed grid."""
+    from .lie import hat
+
+    R = hat(r)  # (..., 3, 3)
+    eye = torch.eye(3, dtype=r.dtype, device=r.device).expand(R.shape)
+    top = torch.cat((eye, R.mT), -1)
+    bot = torch.cat((R, R @ R.mT), -1)
+    return torch.cat((top, bot), -2)
+
+
+def _residual_and_jacobian_dense(x, tau, r, rd, kse, kbt, jacobian: bool = True, gg: Tensor | None = None):
+    """Same as :func:`_residual_and_jacobian`, written with few, larger ops (vector/einsum form).
+
+    Faster when the batch is small and per-op overhead dominates (a single configuration, the
+    IK of one target); the component-wise form wins for large batches.
+    """
+    v = x[..., None, :3]
+    u = x[..., None, 3:]
+    a = v + torch.linalg.cross(*torch.broadcast_tensors(u, r)) + rd  # (..., P, N, 3)
+    na = torch.linalg.vector_norm(a, dim=-1, keepdim=True)
+    t = a / na
+    tb = tau[..., None, :, None]
+    w = torch.linalg.cross(*torch.broadcast_tensors(r, t))
+    y = torch.cat((t, w), -1)  # (..., P, N, 6)
+    k = torch.cat((kse, kbt))
+    x0 = torch.zeros(6, dtype=x.dtype, device=x.device)
+    x0[2] = 1
+    F = k * (x - x0) + (tb * y).sum(-2)
+    if not jacobian:
+        return F, None, na
+    c = (tb / na)[..., 0]  # (..., P, N)
+    if gg is None:
+        gg = _gg(r)
+    J = torch.diag_embed(k.expand_as(F)) + torch.einsum("...n,...nij->...ij", c, gg) \
+        - torch.einsum("...n,...ni,...nj->...ij", c, y, y)
+    return F, J, na
+
+
 def strain_jacobian(x, tau, r, rd, kse, kbt) -> Tensor:
     """Analytic ``∂F/∂x`` of shape ``(..., P, 6, 6)`` (symmetric positive definite)."""
     return _residual_and_jacobian(x, tau, r, rd, kse, kbt)[1]
@@ -152,6 +191,7 @@ def solve_strains(
     max_iter: int = 30,
     grad_mode: str = "implicit",
     x0: Tensor | None = None,
+    dense_below: int = 512,
 ) -> StrainSolution:
     """Solve the local equilibrium for the strains at every point.
 
@@ -166,12 +206,17 @@ def solve_strains(
         max_iter: iteration limit.
         grad_mode: ``"implicit"`` or ``"unroll"`` (see module docstring).
         x0: optional warm start ``(..., P, 6)``.
+        dense_below: batch × points up to which the few-op dense residual/Jacobian is used
+            (same values, less per-op overhead); above it the component-wise form.
     """
     if grad_mode not in ("implicit", "unroll"):
         raise ValueError(f"grad_mode must be 'implicit' or 'unroll', got {grad_mode!r}")
     if tol is None:
         tol = 1e-12 if tau.dtype == torch.float64 else 1e-5
     needs_graph = torch.is_grad_enabled() and (tau.requires_grad or r.requires_grad or rd.requires_grad)
+    # few-op dense form for small problems (op overhead dominates), component-wise otherwise
+    n_pts = tau.shape[:-1].numel() * r.shape[-3]
+    fj = _residual_and_jacobian_dense if n_pts <= dense_below else _residual_and_jacobian
     record = needs_graph and grad_mode == "unroll"
     with torch.set_grad_enabled(record):
         x = linear_strain_guess(tau, r, kse, kbt) if x0 is None else x0
@@ -184,7 +229,7 @@ def solve_strains(
             # factors (error ~1e-6 by then, so one chord step contracts like a Newton step),
             # refreshed whenever a chord step contracts by less than 10x.
             chord = lu is not None and it >= 2
-            F, J, na = _residual_and_jacobian(x, tau, r, rd, kse, kbt, jacobian=not chord)
+            F, J, na = fj(x, tau, r, rd, kse, kbt, jacobian=not chord)
             if not chord:
                 lu = torch.linalg.lu_factor(J)
             dx = torch.linalg.lu_solve(*lu, F[..., None])[..., 0]
@@ -200,6 +245,6 @@ def solve_strains(
     if needs_graph and not record:
         # One Newton step at the solution with the graph: the IFT derivative.
         x = x.detach()
-        F, J, na = _residual_and_jacobian(x, tau, r, rd, kse, kbt)
+        F, J, na = fj(x, tau, r, rd, kse, kbt)
         x = x - torch.linalg.solve(J.detach(), F[..., None])[..., 0]
     return StrainSolution(x=x, step=step, iterations=it)
