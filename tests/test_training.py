@@ -139,3 +139,23 @@ def test_shipped_checkpoints_plan(task_name):
         assert plan.waypoints.shape == (M, 3) and plan.ik_error.max() < 1e-4
         err = frechet(plan.executed, resample_polyline(task.ideal_curve(k, 400), M)).item()
         assert err < 0.03, (kind, err)
+
+
+def test_pipeline_main_job_end_to_end(tmp_path, tiny_eight):
+    """The README main job on a small existing dataset: 3 models fitted and tested, a plan per
+    model for a new context, the report, figure and summary written."""
+    import shutil
+
+    from tdcr_torch.apps.pipeline import run_pipeline
+
+    out = tmp_path / "pipe"
+    shutil.copytree(tiny_eight, out / "data" / "eight")
+    summary = run_pipeline("eight", out)
+    assert set(summary["models"]) == {"ridge", "kernel_ridge", "mlp"}
+    for name, r in summary["models"].items():
+        assert r["test/ik_error"] < 1e-4 and r["new_context_max_ik_error_m"] < 1e-4
+        assert (out / f"plan_{name}.json").exists()
+    assert summary["models"]["kernel_ridge"]["test/frechet"] < summary["models"]["ridge"]["test/frechet"]
+    assert (out / "report.md").read_text().startswith("# tdcr pipeline: eight")
+    assert (out / "pipeline.png").stat().st_size > 10_000
+    assert json.loads((out / "summary.json").read_text())["task"] == "eight"
