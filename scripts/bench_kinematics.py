@@ -25,7 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tdcr_torch.utils.io import write_json_atomic  # noqa: E402
 from tdcr_torch.robot import TendonRobot, load_robot  # noqa: E402
-from tdcr_torch.robot.ik import solve_ik  # noqa: E402
+from tdcr_torch.robot.ik import seed_table, solve_ik  # noqa: E402
 
 
 def _time(fn, reps: int) -> float:
@@ -78,8 +78,14 @@ def main() -> None:
     q = _random_q(robot, 1, seed=7)
     tgt = robot.fk(q).tip
     reps = 3 if args.quick else 10
+    t = time.perf_counter()
+    seed_table(robot)  # the cold-start table, built once per robot
+    t_table = time.perf_counter() - t
     t1 = _time(lambda: solve_ik(robot, tgt), reps)
     r1 = solve_ik(robot, tgt)
+    home = robot.home()
+    t0 = _time(lambda: solve_ik(robot, tgt, home), reps)
+    r0 = solve_ik(robot, tgt, home)
     n = 200 if args.quick else 1000
     qs = _random_q(robot, n, seed=8)
     tgts = robot.fk(qs).tip
@@ -87,9 +93,12 @@ def main() -> None:
     rb = solve_ik(robot, tgts)
     tb = time.perf_counter() - t
     result["ik"] = {
-        "single_from_rest_ms": 1e3 * t1,
+        "seed_table_build_s": t_table,
+        "single_cold_start_ms": 1e3 * t1,
         "single_iterations": int(r1.iterations),
         "single_error_m": float(r1.error),
+        "single_from_home_ms": 1e3 * t0,
+        "single_from_home_iterations": int(r0.iterations),
         "batch_targets": n,
         "batch_total_s": tb,
         "batch_ms_per_target": 1e3 * tb / n,

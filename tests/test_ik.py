@@ -87,3 +87,21 @@ def test_bad_target_errors(plane):
         solve_ik(plane, torch.zeros(2, dtype=torch.float64))
     with pytest.raises(ValueError, match="target: contains NaN"):
         solve_ik(plane, torch.tensor([0.0, float("nan"), 0.1], dtype=torch.float64))
+
+
+def test_cold_start_table(pleural):
+    from tdcr_torch.robot.ik import seed_table
+
+    q, tip = seed_table(pleural)
+    assert q.shape == (2048, pleural.n_q) and tip.shape == (2048, 3)
+    assert (q >= pleural.q_lower).all() and (q <= pleural.q_upper).all()
+    q2, _ = seed_table(pleural)
+    assert q2 is q  # built once per robot
+    assert torch.allclose(pleural.fk(q[:8]).tip, tip[:8], atol=1e-14)
+    # a cold start from the nearest table entry needs fewer iterations than from home
+    qs = random_q(pleural, 30, seed=21)
+    tgt = pleural.fk(qs).tip
+    cold = solve_ik(pleural, tgt, restarts=0)
+    home = solve_ik(pleural, tgt, pleural.home(), restarts=0)
+    assert cold.converged.float().mean() >= home.converged.float().mean()
+    assert cold.iterations.float().mean() < home.iterations.float().mean()

@@ -219,7 +219,8 @@ class ScriptedDemonstrator:
         Tmax = max(lengths)
         X = torch.stack([torch.cat((p[1], p[1][-1:].expand(Tmax - len(p[1]), 3))) for p in plans])  # (B, Tmax, 3)
         X = X.to(robot.dtype)
-        start = solve_ik(robot, X[:, 0], tol=c.ik_tol, restarts=16)  # from rest, with random restarts
+        # the robot starts at rest (home) and is brought to the start point, with random restarts
+        start = solve_ik(robot, X[:, 0], robot.home((X.shape[0],)), tol=c.ik_tol, restarts=16)
         q = start.q
         Q, TIP, ERR = [q], [start.tip], [start.error]
         bar = _progress(Tmax - 1, f"demos {self.task.name} x{len(seeds)}", progress)

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from .robot import TendonRobot
 
-__all__ = ["IKResult", "tip_jacobian", "project_q", "solve_ik", "solve_ik_trajectory", "ik_unrolled"]
+__all__ = ["IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory", "ik_unrolled"]
 
 
 @dataclass
@@ -146,6 +146,27 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes):
     return q, tip, err, iters
 
 
+def seed_table(robot: TendonRobot, n: int = 2048, seed: int = 0) -> tuple[Tensor, Tensor]:
+    """A cold-start table: ``n`` configurations spread over the bounds (seeded, deterministic)
+    and their tips, ``q (n, n_q)``, ``tip (n, 3)``. Built once per robot and cached on it.
+
+    Tensions are drawn sparse (each tendon slack with probability 1/2), as most of the
+    workspace is reached with a few tendons pulled."""
+    key = (n, seed, robot.dtype, str(robot.device))
+    cache = getattr(robot, "_ik_seed_table", None)
+    if cache is not None and cache[0] == key:
+        return cache[1], cache[2]
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(n, robot.n_q, generator=g, dtype=torch.float64)
+    slack = torch.rand(n, robot.n_tendons, generator=g) < 0.5
+    u[:, : robot.n_tendons] = torch.where(slack, torch.zeros_like(u[:, : robot.n_tendons]), u[:, : robot.n_tendons])
+    q = robot.q_lower + (robot.q_upper - robot.q_lower) * u.to(robot.dtype).to(robot.device)
+    with torch.no_grad():
+        tip = robot.fk(q).tip
+    robot._ik_seed_table = (key, q, tip)
+    return q, tip
+
+
 def solve_ik(
     robot: TendonRobot,
     target: Tensor,
@@ -163,8 +184,9 @@ def solve_ik(
     Args:
         robot: the robot.
         target: tip targets ``(..., 3)`` (m).
-        q0: warm start ``(..., n_q)`` or ``(n_q,)`` (default: :meth:`TendonRobot.home`); projected
-            into the bounds first.
+        q0: warm start ``(..., n_q)`` or ``(n_q,)``, projected into the bounds first. Default
+            (a cold start): the configuration of :func:`seed_table` (built once per robot) whose
+            tip is nearest the target.
         tol: position tolerance (m).
         max_iter: iteration limit per target and start.
         lam0: initial damping (relative to ``diag(JᵀJ)``).
@@ -181,7 +203,8 @@ def solve_ik(
     x = target.reshape(-1, 3)
     B = x.shape[0]
     if q0 is None:
-        q = robot.home((B,))
+        tq, tt = seed_table(robot)
+        q = tq[torch.cdist(x, tt).argmin(1)].clone()
     else:
         q0 = robot.check_q(torch.as_tensor(q0, dtype=robot.dtype, device=robot.device), "q0")
         q = q0.expand(*batch, robot.n_q).reshape(B, robot.n_q).clone()
