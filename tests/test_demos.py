@@ -191,3 +191,15 @@ def test_frechet_matches_similaritymeasures():
     Q = torch.randn(8, 20, 3, dtype=torch.float64)
     batch = frechet(P, Q)
     assert torch.allclose(batch, torch.stack([frechet(P[i], Q[i]) for i in range(8)]), atol=0)
+
+
+def test_demonstrator_config_errors_name_the_field():
+    assert DemonstratorConfig.from_dict({"level": 0.5}).level == 0.5
+    with pytest.raises(ValueError, match="'demonstrator.bogus'"):
+        DemonstratorConfig.from_dict({"bogus": 1}, "eight.yaml")
+    with pytest.raises(ValueError, match="'demonstrator.drift_rms'"):
+        DemonstratorConfig.from_dict({"drift_rms": -0.001})
+    with pytest.raises(ValueError, match="'demonstrator.pause_s'"):
+        DemonstratorConfig.from_dict({"pause_s": [0.5, 0.1]})
+    with pytest.raises(ValueError, match="'demonstrator.rate_hz'"):
+        DemonstratorConfig.from_dict({"rate_hz": "fast"})
