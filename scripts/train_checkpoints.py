@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
 import sys
 import tempfile
 import time
@@ -22,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from tdcr_torch.apps.pipeline import EPOCHS, MODEL_ARGS, fit_and_test  # noqa: E402
 from tdcr_torch.demos import generate, load_dataset  # noqa: E402
-from tdcr_torch.utils.io import write_json_atomic, write_text_atomic  # noqa: E402
+from tdcr_torch.utils.io import write_bytes_atomic, write_json_atomic, write_text_atomic  # noqa: E402
 
 
 def main() -> None:
@@ -46,9 +44,7 @@ def main() -> None:
                 t = time.perf_counter()
                 ck, m = fit_and_test(data, Path(runs), f"{task}_{name}", EPOCHS[name], 0, **margs)
                 dst = out / f"{task}_{name}.ckpt"
-                tmp = dst.with_suffix(".tmp")
-                shutil.copyfile(ck, tmp)
-                os.replace(tmp, dst)
+                write_bytes_atomic(dst, ck.read_bytes())
                 metrics[f"{task}_{name}"] = {**m, "fit_and_test_s": time.perf_counter() - t,
                                              "demonstrations_s": gen_s, "checkpoint": dst.name}
                 print(f"{task} {name}: {m}", flush=True)

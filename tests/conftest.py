@@ -17,6 +17,19 @@ def shared_file(rel: str) -> Path:
     return p
 
 
+def assert_yaml_error_names(tmp_path, d, mutate, field, loader, filename):
+    """Mutate the config mapping ``d``, write it as ``filename`` and check that ``loader(path)``
+    raises a ValueError naming both the field and the file."""
+    import yaml
+
+    mutate(d)
+    p = tmp_path / filename
+    p.write_text(yaml.safe_dump(d))
+    with pytest.raises(ValueError) as e:
+        loader(p)
+    assert f"'{field}'" in str(e.value) and filename in str(e.value)
+
+
 @pytest.fixture(scope="session")
 def plane():
     return TendonRobot(load_robot(ROOT / "configs/robots/paper_plane.yaml"))

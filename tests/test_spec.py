@@ -4,7 +4,7 @@ import pytest
 import torch
 import yaml
 
-from conftest import ROOT, shared_file
+from conftest import ROOT, assert_yaml_error_names, shared_file
 from tdcr_torch.robot import TendonRobot, load_robot, robot_from_dict
 
 
@@ -68,13 +68,7 @@ def _base():
     (lambda d: d.update(insertion={"enabled": True, "min": 0.1, "max": 0.5}), "insertion"),
 ])
 def test_yaml_validation_names_field_and_file(tmp_path, mutate, field):
-    d = _base()
-    mutate(d)
-    p = tmp_path / "bad_robot.yaml"
-    p.write_text(yaml.safe_dump(d))
-    with pytest.raises(ValueError) as e:
-        load_robot(p)
-    assert f"'{field}'" in str(e.value) and "bad_robot.yaml" in str(e.value)
+    assert_yaml_error_names(tmp_path, _base(), mutate, field, load_robot, "bad_robot.yaml")
 
 
 def test_toml_validation(tmp_path):

@@ -7,7 +7,7 @@ import pytest
 import torch
 import yaml
 
-from conftest import ROOT, shared_file
+from conftest import ROOT, assert_yaml_error_names, shared_file
 from tdcr_torch.robot import TendonRobot
 from tdcr_torch.robot.ik import solve_ik, solve_ik_trajectory
 from tdcr_torch.tasks import PleuralTask, TriangleMesh, load_task, parse_transform
@@ -211,12 +211,7 @@ def test_real_segmented_mesh_works():
 ])
 def test_task_config_errors_name_field_and_file(tmp_path, mutate, field):
     d = yaml.safe_load((ROOT / "configs/tasks/eight.yaml").read_text())
-    mutate(d)
-    f = tmp_path / "bad_task.yaml"
-    f.write_text(yaml.safe_dump(d))
-    with pytest.raises(ValueError) as e:
-        load_task(f)
-    assert f"'{field}'" in str(e.value) and "bad_task.yaml" in str(e.value)
+    assert_yaml_error_names(tmp_path, d, mutate, field, load_task, "bad_task.yaml")
 
 
 def test_context_validation(tasks):

@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -65,7 +64,7 @@ def run_pipeline(task_name: str = "eight", out: str | Path = "runs/pipeline", se
     from ..evaluation import frechet
     from ..planning import load_planner
     from ..tasks import load_task, resample_polyline
-    from .plots import _equal, _plt, save_figure
+    from .plots import plot_plans
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -103,23 +102,11 @@ def run_pipeline(task_name: str = "eight", out: str | Path = "runs/pipeline", se
         r["new_context_max_ik_error_m"] = float(plan.ik_error.max())
 
     _log("5/5 writing the report and figure")
-    plt = _plt()
-    fig = plt.figure(figsize=(6, 5.5))
-    ax = fig.add_subplot(1, 1, 1, projection="3d")
-    ax.plot(*ideal.T.numpy(), "k--", lw=1, label="ideal curve")
-    pts = [ideal.numpy()]
-    for (name, plan), c in zip(plans.items(), ("tab:red", "tab:green", "tab:blue")):
-        e = plan.executed.numpy()
-        ax.plot(*e.T, "o-", color=c, ms=3, lw=1.2, label=f"{name} (executed)")
-        pts.append(e)
-    import numpy as np
-
-    _equal(ax, np.concatenate(pts))
-    ax.legend(fontsize=8)
     names = task.context_dict(g_ctx)
-    ax.set_title(f"{task_name}: plans for a new context\n" + ", ".join(
-        f"{k}={np.round(v, 3).tolist()}" for k, v in names.items() if k != "bias"), fontsize=9)
-    fig_path = save_figure(fig, out / "pipeline.png")
+    title = f"{task_name}: plans for a new context\n" + ", ".join(
+        f"{k}={[round(x, 3) for x in v] if isinstance(v, list) else round(v, 3)}" for k, v in names.items()
+        if k != "bias")
+    fig_path = plot_plans(ideal.numpy(), plans, title, out / "pipeline.png")
 
     from ..training import DemoDataModule
 

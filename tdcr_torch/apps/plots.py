@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-__all__ = ["plot_demos", "save_figure", "curves_figure"]
+__all__ = ["plot_demos", "save_figure", "curves_figure", "plot_plans"]
 
 
 def _plt():
@@ -23,22 +22,18 @@ def _plt():
 
 
 def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
-    """Save atomically (temporary file + rename) and close the figure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-        from ..utils.io import default_file_mode
+    """Save as PNG atomically and close the figure."""
+    import io
 
-        os.chmod(tmp, default_file_mode())
-        os.replace(tmp, path)
+    from ..utils.io import write_bytes_atomic
+
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         _plt().close(fig)
-    return path
+    write_bytes_atomic(path, buf.getvalue())
+    return Path(path)
 
 
 def _draw_env(ax, task, kappa, span):
@@ -139,3 +134,21 @@ def curves_figure(pred, demo, executed=None, title: str = ""):
     if title:
         fig.suptitle(title)
     return fig
+
+
+def plot_plans(ideal, plans: dict, title: str, path: str | Path) -> Path:
+    """Executed tips of several plans ``{name: Plan}`` against the ideal curve ``(P, 3)``; PNG."""
+    plt = _plt()
+    fig = plt.figure(figsize=(6, 5.5))
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    ideal = np.asarray(ideal)
+    ax.plot(*ideal.T, "k--", lw=1, label="ideal curve")
+    pts = [ideal]
+    for (name, plan), c in zip(plans.items(), ("tab:red", "tab:green", "tab:blue", "tab:purple")):
+        e = plan.executed.numpy()
+        ax.plot(*e.T, "o-", color=c, ms=3, lw=1.2, label=f"{name} (executed)")
+        pts.append(e)
+    _equal(ax, np.concatenate(pts))
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    return save_figure(fig, path)

@@ -16,6 +16,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from tqdm.auto import tqdm
+
 from ..utils.io import write_text_atomic
 from .pipeline import EPOCHS, MODEL_ARGS, fit_and_test
 
@@ -31,16 +33,12 @@ GRIDS = {
 
 def run_sweep(data_dir: str | Path, models: list[str], out_csv: str | Path, epochs: int | None = None,
               progress: bool = True) -> list[dict]:
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = None
     unknown = [m for m in models if m not in GRIDS]
     if unknown:
         raise ValueError(f"--model: expected ridge, kernel_ridge, mlp or all, got {unknown}")
     points = [(m, hp) for m in models for hp in GRIDS[m]]
     rows: list[dict] = []
-    bar = tqdm(points, desc="sweep", file=sys.stderr) if (tqdm and progress) else points
+    bar = tqdm(points, desc="sweep", file=sys.stderr, disable=not progress)
     with tempfile.TemporaryDirectory() as runs:
         for i, (m, hp) in enumerate(bar):
             args = {**MODEL_ARGS[m], **hp, "validate_executed": False}

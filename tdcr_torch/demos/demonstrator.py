@@ -35,6 +35,7 @@ from typing import Any, Mapping
 
 import torch
 from torch import Tensor
+from tqdm.auto import tqdm
 
 from ..robot import TendonRobot
 from ..robot.ik import solve_ik
@@ -223,7 +224,8 @@ class ScriptedDemonstrator:
         start = solve_ik(robot, X[:, 0], robot.home((X.shape[0],)), tol=c.ik_tol, restarts=16)
         q = start.q
         Q, TIP, ERR = [q], [start.tip], [start.error]
-        bar = _progress(Tmax - 1, f"demos {self.task.name} x{len(seeds)}", progress)
+        bar = tqdm(total=Tmax - 1, desc=f"demos {self.task.name} x{len(seeds)}", file=sys.stderr, leave=False,
+                   disable=not progress)
         for i in range(1, Tmax):
             # a person moves continuously: local solve from the previous configuration only
             res = solve_ik(robot, X[:, i], q, tol=c.ik_tol, max_iter=c.ik_max_iter, restarts=0)
@@ -248,25 +250,3 @@ class ScriptedDemonstrator:
             out.append(Recording(t=t, q=Q[b, :T].double(), tip=TIP[b, :T].double(), target=X[b, :T].double(),
                                  error=ERR[b, :T].double(), context=contexts[b], seed=int(seeds[b])))
         return out
-
-
-class _progress:
-    """tqdm when available and wanted, otherwise silent."""
-
-    def __init__(self, total, desc, enabled):
-        self.bar = None
-        if enabled:
-            try:
-                from tqdm.auto import tqdm
-
-                self.bar = tqdm(total=total, desc=desc, file=sys.stderr, leave=False)
-            except ImportError:  # pragma: no cover
-                self.bar = None
-
-    def update(self, n=1):
-        if self.bar is not None:
-            self.bar.update(n)
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()

@@ -27,7 +27,22 @@ from ..robot import TendonRobot, robot_from_dict
 from ..robot.ik import solve_ik, solve_ik_trajectory
 from ..utils.io import write_text_atomic
 
-__all__ = ["Plan", "Planner", "load_planner"]
+__all__ = ["Plan", "Planner", "load_planner", "execute_waypoints"]
+
+
+def execute_waypoints(robot: TendonRobot, waypoints: Tensor, first_restarts: int = 8, restarts: int = 2):
+    """Execute planned waypoints ``(B, M, 3)`` as the paper does: the first by a cold-start IK
+    (with ``first_restarts`` random restarts), each following one warm-started from the previous
+    solution. Returns ``q (B, M, n_q)``, executed ``tip (B, M, 3)`` and ``error (B, M)`` (m)."""
+    # IK takes autograd Jacobians: leave any inference mode / no_grad of the caller for it
+    with torch.inference_mode(False), torch.enable_grad():
+        W = waypoints.detach().clone().to(dtype=robot.dtype, device=robot.device)
+        first = solve_ik(robot, W[:, 0], restarts=first_restarts)
+        rest = solve_ik_trajectory(robot, W[:, 1:], first.q, restarts=restarts)
+        q = torch.cat((first.q[:, None], rest.q), 1)
+        tip = torch.cat((first.tip[:, None], rest.tip), 1)
+        err = torch.cat((first.error[:, None], rest.error), 1)
+    return q, tip, err
 
 
 @dataclass
@@ -128,11 +143,7 @@ class Planner:
         for w in warns:
             warnings.warn(w, stacklevel=2)
         W = self.model(k).double()
-        first = solve_ik(self.robot, W[:, 0], restarts=ik_restarts)
-        rest = solve_ik_trajectory(self.robot, W[:, 1:], first.q, restarts=2)
-        q = torch.cat((first.q[:, None], rest.q), 1)
-        tip = torch.cat((first.tip[:, None], rest.tip), 1)
-        err = torch.cat((first.error[:, None], rest.error), 1)
+        q, tip, err = execute_waypoints(self.robot, W, first_restarts=ik_restarts)
         plans = [Plan(k[i], W[i], q[i], tip[i], err[i], list(self.robot.spec.q_names),
                       [w for w in warns if w.startswith(f"context {i}:")]) for i in range(len(k))]
         return plans[0] if single else plans

@@ -61,6 +61,14 @@ def project_q(robot: TendonRobot, q: Tensor) -> Tensor:
     return out
 
 
+def _jac_from_graph(tip: Tensor, qg: Tensor, create_graph: bool = False) -> Tensor:
+    """``J (B, 3, n)`` from a recorded ``tip (B, 3)`` of ``qg (B, n)``: one backward, vmapped over
+    the three output coordinates."""
+    eye = torch.eye(3, dtype=tip.dtype, device=tip.device)[:, None, :].expand(3, *tip.shape)
+    (g,) = torch.autograd.grad(tip, qg, grad_outputs=eye, is_grads_batched=True, create_graph=create_graph)
+    return g.movedim(0, 1)
+
+
 def tip_jacobian(
     robot: TendonRobot, q: Tensor, *, create_graph: bool = False, n_nodes: int | None = None,
     grad_mode: str = "implicit",
@@ -69,10 +77,7 @@ def tip_jacobian(
     with torch.enable_grad():
         qg = q if (create_graph and q.requires_grad) else q.detach().requires_grad_(True)
         tip = robot.fk(qg, n_nodes=n_nodes, grad_mode=grad_mode).tip
-        # one vmapped backward over the three output coordinates
-        eye = torch.eye(3, dtype=tip.dtype, device=tip.device)[:, None, :].expand(3, *tip.shape)
-        (g,) = torch.autograd.grad(tip, qg, grad_outputs=eye, is_grads_batched=True, create_graph=create_graph)
-    J = g.movedim(0, 1)  # (B, 3, n_q)
+        J = _jac_from_graph(tip, qg, create_graph=create_graph)  # (B, 3, n_q)
     return (tip if create_graph else tip.detach()), J
 
 
@@ -100,13 +105,6 @@ def _lm_step(robot, q, J, err_vec, lam):
     rhs = (Jf.mT @ err_vec[..., None])[..., 0]
     dq = torch.linalg.solve(A, rhs[..., None])[..., 0]
     return project_q(robot, q + dq)
-
-
-def _jac_from_graph(tip: Tensor, qg: Tensor) -> Tensor:
-    """``J (B, 3, n)`` from a recorded ``tip (B, 3)`` of ``qg (B, n)``: one vmapped backward."""
-    eye = torch.eye(3, dtype=tip.dtype, device=tip.device)[:, None, :].expand(3, *tip.shape)
-    (g,) = torch.autograd.grad(tip, qg, grad_outputs=eye, is_grads_batched=True)
-    return g.movedim(0, 1)
 
 
 def _lm(robot, x, q, tol, max_iter, lam0, n_nodes):

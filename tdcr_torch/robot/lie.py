@@ -116,9 +116,8 @@ def compose_chain(R0: Tensor, R: Tensor, t: Tensor, scan_below: int = 64) -> tup
             d *= 2
         Rc = R0[:, None] @ T[..., :3, :3]
         pc = (R0[:, None] @ T[..., :3, 3:])[..., 0]
-        eye = R0[:, None]
         zero = torch.zeros(B, 1, 3, dtype=t.dtype, device=t.device)
-        return torch.cat((eye, Rc), 1), torch.cat((zero, pc), 1)
+        return torch.cat((R0[:, None], Rc), 1), torch.cat((zero, pc), 1)
     Rk = R0
     p = torch.zeros(B, 3, dtype=t.dtype, device=t.device)
     Rs, ps = [Rk], [p]

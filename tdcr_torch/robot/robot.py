@@ -185,7 +185,6 @@ class TendonRobot(nn.Module):
                 w = torch.tensor(clenshaw_curtis_weights(n_colloc), **kw)
             else:
                 frac, M, w = torch.linspace(0, 1, G, **kw), None, None
-            fixed = None
             sp = (frac * L)[None]
             r, rd = routing(self.theta_c, self.dist_c, sp)
             fixed = (torch.full((1,), L / (S - 1), **kw), sp, sp, r, rd)
@@ -272,18 +271,14 @@ class TendonRobot(nn.Module):
         if M is None:  # Simpson on the grid
             simpson = (na[:, 0:-1:2] + 4 * na[:, 1::2] + na[:, 2::2]).sum(1) * (hb / 6)
             bb_len = (nv[:, 0:-1:2] + 4 * nv[:, 1::2] + nv[:, 2::2]).sum(1) * (hb[:, 0] / 6)
+            s_nodes, sig_nodes = s_pts[:, ::2], sigma[:, ::2]
         else:  # Clenshaw–Curtis on the collocation points; exposed length = (S-1) h
             lb = hb * (S - 1)
             simpson = (na * w[:, None]).sum(1) * lb
             bb_len = (nv * w).sum(1) * lb[:, 0]
-        nodes = X[:, ::2]
-        if M is None:
-            s_nodes, sig_nodes = s_pts[:, ::2], sigma[:, ::2]
-        else:
-            frac = torch.linspace(0, 1, S, dtype=q.dtype, device=q.device)
-            lb = hb * (S - 1)
-            s_nodes = lb * frac
+            s_nodes = lb * torch.linspace(0, 1, S, dtype=q.dtype, device=q.device)
             sig_nodes = (self.length - lb) + s_nodes
+        nodes = X[:, ::2]
         return dict(
             tip=ps[:, -1],
             positions=ps,

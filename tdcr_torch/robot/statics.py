@@ -141,11 +141,7 @@ def _residual_and_jacobian_dense(x, tau, r, rd, kse, kbt, jacobian: bool = True,
     Faster when the batch is small and per-op overhead dominates (a single configuration, the
     IK of one target); the component-wise form wins for large batches.
     """
-    v = x[..., None, :3]
-    u = x[..., None, 3:]
-    a = v + torch.linalg.cross(*torch.broadcast_tensors(u, r)) + rd  # (..., P, N, 3)
-    na = torch.linalg.vector_norm(a, dim=-1, keepdim=True)
-    t = a / na
+    na, t = tendon_tangents(x, r, rd)  # (..., P, N, 1), (..., P, N, 3)
     tb = tau[..., None, :, None]
     w = torch.linalg.cross(*torch.broadcast_tensors(r, t))
     y = torch.cat((t, w), -1)  # (..., P, N, 6)

@@ -72,14 +72,20 @@ def _plane(v, src, fld):
     return Plane(o, w, h)
 
 
+def _vec3(v, src, fld):
+    return _vec(v, 3, src, fld)
+
+
 _COMMON = {"task", "robot", "protocol", "demonstrator"}
-_KEYS = {
-    "eight": {"plane", "p_ref_size", "size_range"},
-    "double_sphere": {"patch", "patch_size", "radius_range", "start_elevation", "sweep_azimuth", "end_elevation",
-                      "end_azimuth"},
-    "pleural": {"mesh", "mesh_scale", "mesh_transform", "start_point", "scale_range", "start_noise",
-                "half_diagonals"},
+# per task: config key -> parser(value, source, field) giving the dataclass argument
+_PARSERS = {
+    "eight": {"plane": _plane, "p_ref_size": _sizes, "size_range": _range},
+    "double_sphere": {"patch": _plane, "patch_size": _sizes, "radius_range": _range, "start_elevation": _num,
+                      "sweep_azimuth": _num, "end_elevation": _num, "end_azimuth": _num},
+    "pleural": {"start_point": _vec3, "scale_range": _range, "start_noise": _num, "half_diagonals": _sizes},
 }
+_MESH_KEYS = {"mesh", "mesh_scale", "mesh_transform"}  # pleural only, parsed together
+_KEYS = {k: set(v) | (_MESH_KEYS if k == "pleural" else set()) for k, v in _PARSERS.items()}
 
 
 def task_from_dict(d: Mapping[str, Any], source: str = "<task config>", base_dir: Path | None = None) -> Task:
@@ -109,24 +115,10 @@ def task_from_dict(d: Mapping[str, Any], source: str = "<task config>", base_dir
                 raise _fail(source, f"protocol.{k}", f"expected an integer >= {2 if k == 'keyframes' else 0}, got {v!r}")
             vals[k] = v
         kw["protocol"] = Protocol(**vals)
-    if name == "eight":
-        if "plane" in d:
-            kw["plane"] = _plane(d["plane"], source, "plane")
-        if "p_ref_size" in d:
-            kw["p_ref_size"] = _sizes(d["p_ref_size"], source, "p_ref_size")
-        if "size_range" in d:
-            kw["size_range"] = _range(d["size_range"], source, "size_range")
-    elif name == "double_sphere":
-        if "patch" in d:
-            kw["patch"] = _plane(d["patch"], source, "patch")
-        if "patch_size" in d:
-            kw["patch_size"] = _sizes(d["patch_size"], source, "patch_size")
-        if "radius_range" in d:
-            kw["radius_range"] = _range(d["radius_range"], source, "radius_range")
-        for k in ("start_elevation", "sweep_azimuth", "end_elevation", "end_azimuth"):
-            if k in d:
-                kw[k] = _num(d[k], source, k)
-    else:
+    for k, parse in _PARSERS[name].items():
+        if d.get(k) is not None:  # null keeps the default (pleural start_point: chosen automatically)
+            kw[k] = parse(d[k], source, k)
+    if name == "pleural":
         if d.get("mesh") is not None:
             mp = Path(str(d["mesh"]))
             if not mp.is_absolute() and base_dir is not None and not mp.exists():
@@ -138,14 +130,6 @@ def task_from_dict(d: Mapping[str, Any], source: str = "<task config>", base_dir
                 raise ValueError(f"{source}: {e}") from None
         elif d.get("mesh_scale") not in (None, 1, 1.0) or d.get("mesh_transform") is not None:
             raise _fail(source, "mesh", "mesh_scale/mesh_transform given without a mesh file")
-        if d.get("start_point") is not None:
-            kw["start_point"] = _vec(d["start_point"], 3, source, "start_point")
-        if "scale_range" in d:
-            kw["scale_range"] = _range(d["scale_range"], source, "scale_range")
-        if "start_noise" in d:
-            kw["start_noise"] = _num(d["start_noise"], source, "start_noise")
-        if "half_diagonals" in d:
-            kw["half_diagonals"] = _sizes(d["half_diagonals"], source, "half_diagonals")
     task = TASKS[name](**kw)
     task.config = {k: v for k, v in d.items()}
     return task

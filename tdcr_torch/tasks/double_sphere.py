@@ -68,9 +68,7 @@ class DoubleSphereTask(Task):
 
     def sample_contexts(self, n, generator):
         u = torch.rand(n, 4, generator=generator, dtype=torch.float64)
-        a = (u[:, 0] - 0.5) * self.patch_size[0]
-        b = (u[:, 1] - 0.5) * self.patch_size[1]
-        p = self.patch.from_plane(torch.stack((a, torch.zeros_like(a), b), -1))
+        p = self.patch.rectangle_points(u[:, 0], u[:, 1], self.patch_size)
         lo, hi = self.radius_range
         r = lo + (hi - lo) * u[:, 2:4]
         return torch.cat((p, r, torch.ones(n, 1, dtype=torch.float64)), -1)

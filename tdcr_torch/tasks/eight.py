@@ -59,9 +59,7 @@ class EightTask(Task):
 
     def sample_contexts(self, n, generator):
         u = torch.rand(n, 4, generator=generator, dtype=torch.float64)
-        a = (u[:, 0] - 0.5) * self.p_ref_size[0]
-        b = (u[:, 1] - 0.5) * self.p_ref_size[1]
-        p = self.plane.from_plane(torch.stack((a, torch.zeros_like(a), b), -1))
+        p = self.plane.rectangle_points(u[:, 0], u[:, 1], self.p_ref_size)
         lo, hi = self.size_range
         wh = lo + (hi - lo) * u[:, 2:4]
         return torch.cat((p, wh, torch.ones(n, 1, dtype=torch.float64)), -1)

@@ -83,6 +83,13 @@ class Plane(Surface):
         return torch.stack(((d * self.width.to(p)).sum(-1), (d * self.normal.to(p)).sum(-1),
                             (d * self.height.to(p)).sum(-1)), -1)
 
+    def rectangle_points(self, ua: Tensor, ub: Tensor, size: tuple[float, float]) -> Tensor:
+        """Points ``(n, 3)`` on the plane in the ``size = (width, height)`` rectangle centred on
+        ``origin``, from unit samples ``ua, ub (n,)`` in ``[0, 1)``."""
+        a = (ua - 0.5) * size[0]
+        b = (ub - 0.5) * size[1]
+        return self.from_plane(torch.stack((a, torch.zeros_like(a), b), -1))
+
     def from_plane(self, c: Tensor) -> Tensor:
         """Inverse of :meth:`to_plane`."""
         return (self.origin.to(c) + c[..., :1] * self.width.to(c) + c[..., 1:2] * self.normal.to(c)

@@ -85,18 +85,11 @@ class TrajectoryLearner(pl.LightningModule):
             self._robot = TendonRobot(robot_from_dict(info["robot"], "checkpoint"))
         return self._robot
 
-    @torch.no_grad()
     def execute(self, waypoints: Tensor) -> Tensor:
         """Executed tip positions ``(B, M, 3)``: bounded IK along the waypoints, warm-started."""
-        from ..robot.ik import solve_ik, solve_ik_trajectory
+        from ..planning.plan import execute_waypoints
 
-        robot = self.robot()
-        # IK takes autograd Jacobians: leave Lightning's inference mode / no_grad for it
-        with torch.inference_mode(False), torch.enable_grad():
-            w = waypoints.detach().clone().to(robot.dtype).cpu()
-            first = solve_ik(robot, w[:, 0], restarts=8)
-            rest = solve_ik_trajectory(robot, w[:, 1:], first.q, restarts=2)
-            return torch.cat((first.tip[:, None], rest.tip), 1)
+        return execute_waypoints(self.robot(), waypoints.cpu())[1]
 
     # ------------------------------------------------------------------ fit
     def on_fit_start(self) -> None:
