@@ -1,12 +1,14 @@
 #!/usr/bin/env python
 """Benchmark FK and IK; prints JSON.
 
-    python scripts/bench_kinematics.py [--robot paper_plane] [--out bench.json] [--quick]
+    python scripts/bench_kinematics.py [--robot paper_plane] [--out bench.json] [--quick] [--compile]
 
 FK: configurations per second at B = 1, 64, 4096 in float64 and float32 (random tensions in the
 bounds, the robot's default discretization). IK: milliseconds per target for one target from
 rest, and for 1000 targets solved as one batch (targets are FK of random configurations, so all
-are reachable). Times are medians of repeated runs after a warm-up.
+are reachable). Times are medians of repeated runs after a warm-up. ``--compile`` adds the same
+FK rows and the 1000-target IK with ``TendonRobot(compile=True)``, and the one-off compilation
+time of the first calls.
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ def main() -> None:
     ap.add_argument("--robot", default="paper_plane")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     ap.add_argument("--quick", action="store_true", help="fewer repetitions and IK targets")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time TendonRobot(compile=True) (TorchInductor kernels; needs a C++ compiler)")
     args = ap.parse_args()
     spec = load_robot(args.robot)
     result: dict = {
@@ -65,15 +69,24 @@ def main() -> None:
         "fk": [],
         "ik": {},
     }
-    for dtype in (torch.float64, torch.float32):
-        robot = TendonRobot(spec, dtype=dtype)
-        for B in (1, 64, 4096):
-            q = _random_q(robot, B, seed=B)
-            reps = 3 if args.quick else (50 if B == 1 else 20 if B == 64 else 5)
-            with torch.no_grad():
-                dt = _time(lambda: robot.fk(q), reps)
-            result["fk"].append({"dtype": str(dtype).replace("torch.", ""), "batch": B, "ms_per_call": 1e3 * dt,
-                                 "fk_per_second": B / dt})
+    modes = [False] + ([True] if args.compile else [])
+    result["compile_first_call_s"] = {}
+    for compiled in modes:
+        for dtype in (torch.float64, torch.float32):
+            robot = TendonRobot(spec, dtype=dtype, compile=compiled)
+            if compiled:  # one-off TorchInductor compilation (warm or cold on-disk cache)
+                t = time.perf_counter()
+                with torch.no_grad():
+                    robot.fk(_random_q(robot, 2, seed=0))
+                    robot.fk(_random_q(robot, 1, seed=0))
+                result["compile_first_call_s"][str(dtype).replace("torch.", "")] = time.perf_counter() - t
+            for B in (1, 64, 4096):
+                q = _random_q(robot, B, seed=B)
+                reps = 3 if args.quick else (50 if B == 1 else 20 if B == 64 else 5)
+                with torch.no_grad():
+                    dt = _time(lambda: robot.fk(q), reps)
+                result["fk"].append({"dtype": str(dtype).replace("torch.", ""), "compiled": compiled, "batch": B,
+                                     "ms_per_call": 1e3 * dt, "fk_per_second": B / dt})
     robot = TendonRobot(spec)
     q = _random_q(robot, 1, seed=7)
     tgt = robot.fk(q).tip
@@ -92,6 +105,15 @@ def main() -> None:
     t = time.perf_counter()
     rb = solve_ik(robot, tgts)
     tb = time.perf_counter() - t
+    if args.compile:  # the same 1000 targets with the compiled FK inside the LM loop
+        rc = TendonRobot(spec, compile=True)
+        seed_table(rc)
+        solve_ik(rc, tgts[:8])
+        t = time.perf_counter()
+        rbc = solve_ik(rc, tgts)
+        result["ik_compiled"] = {"batch_total_s": time.perf_counter() - t,
+                                 "batch_converged_fraction": float(rbc.converged.double().mean()),
+                                 "single_cold_start_ms": 1e3 * _time(lambda: solve_ik(rc, tgt), reps)}
     result["ik"] = {
         "seed_table_build_s": t_table,
         "single_cold_start_ms": 1e3 * t1,

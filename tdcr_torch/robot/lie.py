@@ -118,12 +118,22 @@ def compose_chain(R0: Tensor, R: Tensor, t: Tensor, scan_below: int = 64) -> tup
         pc = (R0[:, None] @ T[..., :3, 3:])[..., 0]
         zero = torch.zeros(B, 1, 3, dtype=t.dtype, device=t.device)
         return torch.cat((R0[:, None], Rc), 1), torch.cat((zero, pc), 1)
-    Rk = R0
-    p = torch.zeros(B, 3, dtype=t.dtype, device=t.device)
-    Rs, ps = [Rk], [p]
+    Rs = torch.empty(B, K + 1, 3, 3, dtype=t.dtype, device=t.device)
+    ps = torch.empty(B, K + 1, 3, dtype=t.dtype, device=t.device)
+    if torch.is_grad_enabled() and (R0.requires_grad or R.requires_grad or t.requires_grad):
+        Rk = R0
+        p = torch.zeros(B, 3, dtype=t.dtype, device=t.device)
+        Rl, pl = [Rk], [p]
+        for j in range(K):
+            p = p + (Rk @ t[:, j, :, None])[..., 0]
+            Rk = Rk @ R[:, j]
+            Rl.append(Rk)
+            pl.append(p)
+        return torch.stack(Rl, 1), torch.stack(pl, 1)
+    # no graph: write in place (no list of intermediates, no final stack)
+    Rs[:, 0] = R0
+    ps[:, 0] = 0
     for j in range(K):
-        p = p + (Rk @ t[:, j, :, None])[..., 0]
-        Rk = Rk @ R[:, j]
-        Rs.append(Rk)
-        ps.append(p)
-    return torch.stack(Rs, 1), torch.stack(ps, 1)
+        torch.baddbmm(ps[:, j, :, None], Rs[:, j], t[:, j, :, None], out=ps[:, j + 1, :, None])
+        torch.bmm(Rs[:, j], R[:, j], out=Rs[:, j + 1])
+    return Rs, ps

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 import numpy as np
 
 from .collocation import clenshaw_curtis_weights, interp_matrix, lobatto_points
+from . import kernels
 from .lie import compose_chain, magnus4_simpson, rot_z, se3_exp
 from .routing import poly_coeffs, routing
 from .spec import RobotSpec, load_robot
@@ -81,10 +82,22 @@ class TendonRobot(nn.Module):
     """
 
     def __init__(
-        self, spec: RobotSpec | str, dtype: torch.dtype = torch.float64, device=None, n_colloc: int | None = None
+        self, spec: RobotSpec | str, dtype: torch.dtype = torch.float64, device=None, n_colloc: int | None = None,
+        compile: bool = False,
     ):
-        """``n_colloc`` overrides the spec's ``backbone.n_colloc`` (strain-solve points)."""
+        """``n_colloc`` overrides the spec's ``backbone.n_colloc`` (strain-solve points).
+        ``compile=True`` runs the gradient-free parts of FK (the Newton iterations, and the pose
+        integration when no gradient is needed) as TorchInductor kernels
+        (:mod:`tdcr_torch.robot.kernels`): several times faster on large batches, after a
+        one-off compilation of about 10–15 s per dtype (seconds with a warm on-disk cache)."""
         super().__init__()
+        if compile:
+            from .kernels import compile_available
+
+            if not compile_available():
+                raise ValueError("compile: TorchInductor needs a C++ compiler (g++/clang++) on PATH; "
+                                 "use compile=False")
+        self.compile = bool(compile)
         if not isinstance(spec, RobotSpec):
             spec = load_robot(spec)
         if dtype not in (torch.float32, torch.float64):
@@ -236,8 +249,8 @@ class TendonRobot(nn.Module):
             nc = 0
         batch = q.shape[:-1]
         qf = q.reshape(-1, self.n_q)
-        if chunk_size is None:
-            chunk_size = max(1, 16384 // (2 * S - 1))
+        if chunk_size is None:  # fused kernels keep no large intermediates: bigger chunks
+            chunk_size = max(1, (2**20 if self.compile else 16384) // (2 * S - 1))
         parts = [self._fk_flat(c, S, nc, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
         out = {}
         for k in parts[0]:
@@ -254,30 +267,23 @@ class TendonRobot(nn.Module):
         B = q.shape[0]
         tau, ell, beta = self.split_q(q)
         h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc)
-        sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode)
+        fused = self.compile
+        sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode,
+                            step_fn=kernels.compiled("newton_step") if fused else None)
         Xc = sol.x  # (B, P, 6) at the solve points
-        X = Xc if M is None else M @ Xc  # (B, 2S-1, 6) on the integration grid
         hb = h.expand(B)[:, None]
-        rho, phi = magnus4_simpson(X[:, 0:-1:2], X[:, 1::2], X[:, 2::2], hb.expand(B, S - 1))
-        Rj, tj = se3_exp(rho, phi)  # (B, S-1, 3, 3), (B, S-1, 3)
+        if fused and not (torch.is_grad_enabled() and (Xc.requires_grad or q.requires_grad)):
+            return self._fk_fused_tail(sol, s_pts, sigma, r, rd, M, w, hb, beta, S)
+        X = Xc if M is None else M @ Xc  # (B, 2S-1, 6) on the integration grid
+        Rj, tj = se3_exp(*magnus4_simpson(X[:, 0:-1:2], X[:, 1::2], X[:, 2::2], hb))  # (B, S-1, 3, 3), (B, S-1, 3)
         if beta is None:
             R0 = torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3)
         else:
             R0 = rot_z(beta)
         Rs, ps = compose_chain(R0, Rj, tj)
-        na, _ = tendon_tangents(Xc, r, rd)  # (B, P, N, 1)
-        na = na[..., 0]
-        nv = torch.linalg.vector_norm(Xc[..., :3], dim=-1)  # (B, P)
-        if M is None:  # Simpson on the grid
-            simpson = (na[:, 0:-1:2] + 4 * na[:, 1::2] + na[:, 2::2]).sum(1) * (hb / 6)
-            bb_len = (nv[:, 0:-1:2] + 4 * nv[:, 1::2] + nv[:, 2::2]).sum(1) * (hb[:, 0] / 6)
-            s_nodes, sig_nodes = s_pts[:, ::2], sigma[:, ::2]
-        else:  # Clenshaw–Curtis on the collocation points; exposed length = (S-1) h
-            lb = hb * (S - 1)
-            simpson = (na * w[:, None]).sum(1) * lb
-            bb_len = (nv * w).sum(1) * lb[:, 0]
-            s_nodes = lb * torch.linspace(0, 1, S, dtype=q.dtype, device=q.device)
-            sig_nodes = (self.length - lb) + s_nodes
+        na, nv = kernels.tendon_speeds(Xc.permute(2, 0, 1), *kernels.routing_soa(r, rd))
+        na = na.permute(1, 2, 0)  # (B, P, N)
+        simpson, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, hb, S)
         nodes = X[:, ::2]
         return dict(
             tip=ps[:, -1],
@@ -292,6 +298,59 @@ class TendonRobot(nn.Module):
             residual=sol.step,
             iterations=sol.iterations,
         )
+
+    def _fk_fused_tail(self, sol, s_pts, sigma, r, rd, M, w, hb, beta, S: int) -> dict:
+        """Gradient-free remainder of :meth:`_fk_flat` with compiled kernels (same outputs)."""
+        Xc = sol.x
+        B = Xc.shape[0]
+        xs = Xc.permute(2, 0, 1)  # (6, B, P)
+        P = xs.shape[-1]
+        if M is None:
+            nodes, mids = Xc[:, ::2].permute(2, 1, 0), Xc[:, 1::2].permute(2, 1, 0)
+        else:  # (6, K, B) batch last for the segment kernel: (Mn @ Xc) per strain component
+            Mn, Mm = self._node_mid_maps(M)
+            xt = Xc.permute(1, 2, 0).reshape(P, 6 * B)
+            nodes = (Mn @ xt).reshape(S, 6, B).transpose(0, 1)
+            mids = (Mm @ xt).reshape(S - 1, 6, B).transpose(0, 1)
+        nodes, mids = nodes.contiguous(), mids.contiguous()
+        R0 = torch.eye(3, dtype=Xc.dtype, device=Xc.device).expand(B, 3, 3) if beta is None else rot_z(beta)
+        Rs, ps = kernels.pose_chain(nodes[:, :-1], mids, nodes[:, 1:], hb.T, R0,
+                                    exp_fn=kernels.compiled("segment_exp"))
+        na, nv = kernels.compiled("tendon_speeds")(xs.contiguous(), *kernels.routing_soa(r, rd))
+        if w is None:
+            lengths, bb_len, s_nodes, sig_nodes = self._lengths(na.permute(1, 2, 0), nv, s_pts, sigma, w, hb, S)
+        else:  # Clenshaw–Curtis straight from the (N, B, P) layout
+            lb = hb * (S - 1)
+            lengths, bb_len = (na @ w).T * lb, (nv @ w) * lb[:, 0]
+            s_nodes = lb * torch.linspace(0, 1, S, dtype=lb.dtype, device=lb.device)
+            sig_nodes = (self.length - lb) + s_nodes
+        nodes_aos = nodes.permute(2, 1, 0)
+        return dict(
+            tip=ps[:, -1], positions=ps, rotations=Rs,
+            s=s_nodes.expand(B, S), sigma=sig_nodes.expand(B, S),
+            v=nodes_aos[..., :3], u=nodes_aos[..., 3:],
+            tendon_lengths=lengths, backbone_length=bb_len,
+            residual=sol.step, iterations=sol.iterations,
+        )
+
+    def _node_mid_maps(self, M: Tensor) -> tuple[Tensor, Tensor]:
+        """Rows of the interpolation matrix at the nodes and at the segment midpoints."""
+        return M[::2].contiguous(), M[1::2].contiguous()
+
+    def _lengths(self, na, nv, s_pts, sigma, w, hb, S: int):
+        """Tendon lengths ``(B, N)``, backbone length ``(B,)`` and node arc lengths from the
+        integrands ``|ṗ_i| (B, P, N)`` and ``|v| (B, P)``: Simpson on the grid, Clenshaw–Curtis
+        on the collocation points."""
+        if w is None:  # Simpson on the grid
+            simpson = (na[:, 0:-1:2] + 4 * na[:, 1::2] + na[:, 2::2]).sum(1) * (hb / 6)
+            bb_len = (nv[:, 0:-1:2] + 4 * nv[:, 1::2] + nv[:, 2::2]).sum(1) * (hb[:, 0] / 6)
+            return simpson, bb_len, s_pts[:, ::2], sigma[:, ::2]
+        lb = hb * (S - 1)  # exposed length = (S-1) h
+        simpson = (na * w[:, None]).sum(1) * lb
+        bb_len = (nv * w).sum(1) * lb[:, 0]
+        s_nodes = lb * torch.linspace(0, 1, S, dtype=na.dtype, device=na.device)
+        sig_nodes = (self.length - lb) + s_nodes
+        return simpson, bb_len, s_nodes, sig_nodes
 
     def forward(self, q: Tensor) -> Tensor:
         """Tip position ``(..., 3)`` for configurations ``(..., n_q)``."""

@@ -166,8 +166,7 @@ def strain_jacobian(x, tau, r, rd, kse, kbt) -> Tensor:
 
 def linear_strain_guess(tau: Tensor, r: Tensor, kse: Tensor, kbt: Tensor) -> Tensor:
     """Strains of the linearized problem (all tendon tangents along e3). ``(..., P, 6)``."""
-    taub = tau[..., None, :, None]
-    tr = (taub * r).sum(-2)  # (..., P, 3)
+    tr = torch.einsum("...n,...pnk->...pk", tau, r)  # Σ τ_i r_i, (..., P, 3)
     ttot = tau.sum(-1)[..., None]  # (..., 1)
     zeros = torch.zeros_like(tr[..., 0])
     v = torch.stack((zeros, zeros, 1 - ttot.expand_as(zeros) / kse[2]), -1)
@@ -188,6 +187,7 @@ def solve_strains(
     grad_mode: str = "implicit",
     x0: Tensor | None = None,
     dense_below: int = 512,
+    step_fn=None,
 ) -> StrainSolution:
     """Solve the local equilibrium for the strains at every point.
 
@@ -204,6 +204,9 @@ def solve_strains(
         x0: optional warm start ``(..., P, 6)``.
         dense_below: batch × points up to which the few-op dense residual/Jacobian is used
             (same values, less per-op overhead); above it the component-wise form.
+        step_fn: optional fused Newton step with the signature of
+            :func:`tdcr_torch.robot.kernels.newton_step` (for example its compiled form), used
+            for the iterations that record no graph.
     """
     if grad_mode not in ("implicit", "unroll"):
         raise ValueError(f"grad_mode must be 'implicit' or 'unroll', got {grad_mode!r}")
@@ -220,7 +223,20 @@ def solve_strains(
         step = torch.full(tau.shape[:-1], float("inf"), dtype=tau.dtype, device=tau.device)
         lu = None
         prev = float("inf")
-        while it < max_iter:
+        if step_fn is not None and not record and tau.ndim == 2:
+            # fused full Newton steps in structure-of-arrays layout (one kernel each when compiled)
+            from .kernels import routing_soa
+
+            parts = routing_soa(r, rd)
+            ts = tau.T[..., None].contiguous()
+            xs = x.expand(*tau.shape[:-1], *x.shape[-2:]).permute(2, 0, 1).contiguous()
+            while it < max_iter:
+                xs, step = step_fn(xs, ts, *parts, kse, kbt)
+                it += 1
+                if float(step.max()) < tol:
+                    break
+            x = xs.permute(1, 2, 0)
+        while it < max_iter and (step_fn is None or record or tau.ndim != 2):
             # Newton for the first two iterations; after that a chord step reusing the last LU
             # factors (error ~1e-6 by then, so one chord step contracts like a Newton step),
             # refreshed whenever a chord step contracts by less than 10x.
