@@ -3,6 +3,7 @@ import torch
 
 from conftest import random_q
 from tdcr_torch.robot.ik import ik_unrolled, project_q, solve_ik, solve_ik_trajectory, tip_jacobian
+from tdcr_torch.robot.sensitivity import _simpson_weights, tip_jacobian_sensitivity
 
 
 @pytest.mark.parametrize("which, n", [("plane", 100), ("pleural", 60)])
@@ -105,3 +106,44 @@ def test_cold_start_table(pleural):
     home = solve_ik(pleural, tgt, pleural.home(), restarts=0)
     assert cold.converged.float().mean() >= home.converged.float().mean()
     assert cold.iterations.float().mean() < home.iterations.float().mean()
+
+
+@pytest.mark.parametrize("which, tol", [("plane", 5e-6), ("pleural", 5e-5)])
+def test_sensitivity_jacobian_matches_autograd(which, tol, plane, pleural):
+    """The forward-sensitivity Jacobian (derivative of the continuum map) equals the autograd
+    derivative of the discrete FK to the discretization error: each column within ``tol``
+    relative (measured over 64 random configurations: plane 2.6e-6, pleural 1.7e-5); the
+    rotation column (e_z × tip) to 1e-12."""
+    rob = plane if which == "plane" else pleural
+    q = random_q(rob, 24, seed=21)
+    t1, J1 = tip_jacobian(rob, q)
+    t2, J2 = tip_jacobian_sensitivity(rob, q)
+    assert (t1 - t2).abs().max() < 1e-15
+    col = (J1 - J2).norm(dim=1) / J1.norm(dim=1)  # (B, n_q)
+    assert col.max() < tol, col.max(0).values
+    if rob.spec.rotation:
+        assert col[:, -1].max() < 1e-12
+    # a finer grid brings the two closer (the difference is discretization error)
+    _, J1f = tip_jacobian(rob, q[:4], n_nodes=2 * rob.spec.backbone.n_nodes - 1)
+    _, J2f = tip_jacobian_sensitivity(rob, q[:4], n_nodes=2 * rob.spec.backbone.n_nodes - 1)
+    fine = ((J1f - J2f).norm(dim=1) / J1f.norm(dim=1)).max()
+    assert fine < col[:4].max() / 4, (fine, col[:4].max())
+
+
+def test_simpson_weights_integrate_cubics():
+    for S in (2, 3, 4, 9, 10, 41):
+        s = torch.linspace(0, 1, S, dtype=torch.float64)
+        w = _simpson_weights(S, torch.float64, "cpu") / (S - 1)
+        assert float(w.sum()) == pytest.approx(1.0, abs=1e-14)
+        if (S - 1) % 2 == 0:
+            assert float(w @ s**3) == pytest.approx(0.25, abs=1e-14)
+
+
+def test_ik_autograd_jacobian_option_and_bad_option(plane):
+    q_true = random_q(plane, 20, seed=4)
+    targets = plane.fk(q_true).tip
+    a = solve_ik(plane, targets, jacobian="autograd")
+    b = solve_ik(plane, targets)
+    assert a.converged.all() and b.converged.all()
+    with pytest.raises(ValueError, match="jacobian"):
+        solve_ik(plane, targets, jacobian="fd")

@@ -6,6 +6,7 @@ import torch
 
 from tdcr_torch.robot import TendonRobot, kernels, statics
 from tdcr_torch.robot.lie import compose_chain, magnus4_simpson, se3_exp
+from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
 
 from conftest import ROOT, random_q
 
@@ -84,4 +85,8 @@ def test_compiled_fk_equals_eager_fk(robot_file, dtype, tol):
     (ga,) = torch.autograd.grad(eager.fk(q).tip.sum(), q)
     (gb,) = torch.autograd.grad(fast.fk(q).tip.sum(), q)
     assert (ga - gb).abs().max() <= 1e3 * tol * float(ga.abs().max())
+    # the sensitivity Jacobian of the IK: fused kernel equals the eager solve
+    _, Ja = tip_jacobian_sensitivity(eager, q.detach())
+    _, Jb = tip_jacobian_sensitivity(fast, q.detach())
+    assert (Ja - Jb).abs().max() <= 1e3 * tol * float(Ja.abs().max())
 

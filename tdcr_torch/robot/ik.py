@@ -20,8 +20,12 @@
     ``q0``. Exact for a reached target with a square free Jacobian; for a redundant robot it is
     the damped minimum-norm sensitivity.
 
-Jacobians come from reverse-mode autograd through the FK (one backward, vmapped over the three
-output coordinates), not finite differences.
+Jacobians (never finite differences): by default forward sensitivities of the FK solution
+(:mod:`tdcr_torch.robot.sensitivity`: the implicit-function-theorem strain sensitivities
+integrated along the backbone, no autograd graph; within ~1e-6 (plane) to ~2e-5 (pleural)
+relative of the discrete FK's derivative); ``jacobian="autograd"`` uses one reverse-mode
+backward through the FK, vmapped over the three output coordinates. The differentiable
+:func:`ik_unrolled` always uses autograd.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import torch
 from torch import Tensor
 
 from .robot import TendonRobot
+from .sensitivity import tip_jacobian_sensitivity
 
 __all__ = ["IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory", "ik_unrolled"]
 
@@ -107,17 +112,23 @@ def _lm_step(robot, q, J, err_vec, lam):
     return project_q(robot, q + dq)
 
 
-def _lm(robot, x, q, tol, max_iter, lam0, n_nodes):
+def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity"):
     """Batched LM loop on flat tensors ``x (B, 3)``, ``q (B, n_q)``.
 
-    Each trial point is evaluated by one FK that records the graph; the backward pass for its
-    Jacobian runs only if some trial was accepted and its target is still active, so rejected
-    steps and the final, converged step cost no backward pass.
+    Each trial point is evaluated by one FK; its Jacobian is formed only if some trial was
+    accepted and its target is still active, so rejected steps and the final, converged step
+    cost no Jacobian. ``jacobian="sensitivity"``: forward sensitivities from the trial's FK
+    solution (:mod:`tdcr_torch.robot.sensitivity`, no graph); ``"autograd"``: the trial FK
+    records a graph and one vmapped backward gives the Jacobian.
     """
+    sens = jacobian == "sensitivity"
     B = x.shape[0]
     lam = torch.full((B,), lam0, dtype=robot.dtype, device=robot.device)
     iters = torch.zeros(B, dtype=torch.long, device=robot.device)
-    tip, J = tip_jacobian(robot, q, n_nodes=n_nodes)
+    if sens:
+        tip, J = tip_jacobian_sensitivity(robot, q, n_nodes=n_nodes)
+    else:
+        tip, J = tip_jacobian(robot, q, n_nodes=n_nodes)
     err = torch.linalg.vector_norm(x - tip, dim=-1)
     active = err > tol
     for _ in range(max_iter):
@@ -126,10 +137,15 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes):
         idx = active.nonzero()[:, 0]
         qa, xa = q[idx], x[idx]
         q_try = _lm_step(robot, qa, J[idx], xa - tip[idx], lam[idx])
-        with torch.enable_grad():
-            qg = q_try.detach().requires_grad_(True)
-            tip_g = robot.fk(qg, n_nodes=n_nodes).tip
-        tip_try = tip_g.detach()
+        if sens:
+            with torch.no_grad():
+                res = robot.fk(q_try, n_nodes=n_nodes)
+            tip_try = res.tip
+        else:
+            with torch.enable_grad():
+                qg = q_try.detach().requires_grad_(True)
+                tip_g = robot.fk(qg, n_nodes=n_nodes).tip
+            tip_try = tip_g.detach()
         err_try = torch.linalg.vector_norm(xa - tip_try, dim=-1)
         better = err_try < err[idx]
         iters[idx] += 1
@@ -140,7 +156,10 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes):
         active = (err > tol) & (lam < 1e8)
         need = better & active[idx]
         if bool(need.any()):
-            J[idx[need]] = _jac_from_graph(tip_g, qg)[need]
+            if sens:
+                J[idx[need]] = tip_jacobian_sensitivity(robot, q_try, n_nodes=n_nodes, fk=res)[1][need]
+            else:
+                J[idx[need]] = _jac_from_graph(tip_g, qg)[need]
     return q, tip, err, iters
 
 
@@ -176,6 +195,7 @@ def solve_ik(
     restarts: int = 4,
     seed: int = 0,
     n_nodes: int | None = None,
+    jacobian: str = "sensitivity",
 ) -> IKResult:
     """Bounded damped least squares on the tip position.
 
@@ -192,10 +212,15 @@ def solve_ik(
             configurations (uniform in the bounds, drawn from ``seed``); the best result is kept.
             ``0`` disables restarts (pure local solve from the warm start).
         n_nodes: FK discretization (default: the spec's).
+        jacobian: ``"sensitivity"`` (default: forward sensitivities of the FK solution, no
+            autograd graph, :mod:`tdcr_torch.robot.sensitivity`) or ``"autograd"`` (one vmapped
+            backward through the FK graph: the exact derivative of the discrete FK).
 
     Returns:
         :class:`IKResult` with the batch shape of ``target``; ``iterations`` counts all starts.
     """
+    if jacobian not in ("sensitivity", "autograd"):
+        raise ValueError(f"jacobian must be 'sensitivity' or 'autograd', got {jacobian!r}")
     target = _check_target(robot, target)
     batch = target.shape[:-1]
     x = target.reshape(-1, 3)
@@ -207,7 +232,7 @@ def solve_ik(
         q0 = robot.check_q(torch.as_tensor(q0, dtype=robot.dtype, device=robot.device), "q0")
         q = q0.expand(*batch, robot.n_q).reshape(B, robot.n_q).clone()
     q = project_q(robot, q.detach())
-    q, tip, err, iters = _lm(robot, x, q, tol, max_iter, lam0, n_nodes)
+    q, tip, err, iters = _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian)
     gen = None
     for _ in range(restarts):
         bad = (err > tol).nonzero()[:, 0]
@@ -217,7 +242,7 @@ def solve_ik(
             gen = torch.Generator(device="cpu").manual_seed(seed)
         u = torch.rand(bad.numel(), robot.n_q, generator=gen, dtype=robot.dtype).to(robot.device)
         qs = robot.q_lower + (robot.q_upper - robot.q_lower) * u
-        q2, tip2, err2, it2 = _lm(robot, x[bad], qs, tol, max_iter, lam0, n_nodes)
+        q2, tip2, err2, it2 = _lm(robot, x[bad], qs, tol, max_iter, lam0, n_nodes, jacobian)
         iters[bad] += it2
         better = err2 < err[bad]
         sel = bad[better]

@@ -13,15 +13,17 @@ same derivatives. Tests check the compiled kernels against the eager ones.
 * :func:`newton_step` — one Newton step of the local equilibrium (same equations as
   :func:`tdcr_torch.robot.statics.strain_residual`), solved by an unrolled ``LDLᵀ``
   factorization of the symmetric positive definite Jacobian.
+* :func:`strain_tangents` — ``∂x/∂τ`` at a solution (for the sensitivity tip Jacobian of
+  :mod:`tdcr_torch.robot.sensitivity`).
 * :func:`tendon_speeds` — the integrands of the tendon and backbone lengths.
-* :func:`pose_chain` — fourth-order Magnus steps, exact SE(3) exponentials and a log-depth prefix
-  product of the segments (:func:`tdcr_torch.robot.lie.magnus4_simpson`, ``se3_exp``,
-  ``compose_chain``).
-
-Layout: structure of arrays, ``(components, B, points)``, so that every load in the compiled loop
-is contiguous.
+* :func:`segment_exp` — fourth-order Magnus step and exact SE(3) exponential of every segment
+  (:func:`tdcr_torch.robot.lie.magnus4_simpson`, ``se3_exp``); :func:`pose_chain` chains them
+  with :func:`tdcr_torch.robot.lie.compose_chain` (left eager: a compiled chain was no faster).
 * :func:`compiled` — the compiled versions (built once per process; ``dynamic=True``, so batch
   size and point count do not trigger recompiles).
+
+Layout: structure of arrays, ``(components, B, points)`` (``(components, segments, B)`` for the
+segments), so that every load in the compiled loop is contiguous.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from torch import Tensor
 
 from .lie import _exp_coeffs, compose_chain
 
-__all__ = ["routing_soa", "newton_step", "tendon_speeds", "segment_exp", "pose_chain", "compiled", "compile_available"]
+__all__ = ["routing_soa", "newton_step", "strain_tangents", "tendon_speeds", "segment_exp", "pose_chain", "compiled", "compile_available"]
 
 # upper-triangle entries (i, j), i <= j, of the 6x6 strain Jacobian
 _UPPER = [(i, j) for i in range(6) for j in range(i, 6)]
@@ -48,9 +50,9 @@ def _gg_entries(rx: Tensor, ry: Tensor) -> dict:
     }
 
 
-def _ldl_solve6(J: dict, F: list) -> list:
-    """``J⁻¹ F`` for a symmetric positive definite 6×6 ``J`` given by its upper entries
-    (``LDLᵀ`` factorization: no square roots)."""
+def _ldl_factor6(J: dict) -> tuple[dict, list]:
+    """``LDLᵀ`` factors of a symmetric positive definite 6×6 ``J`` given by its upper entries
+    (no square roots): unit lower ``L`` (strict entries) and ``1/d``."""
     L, d, inv = {}, [None] * 6, [None] * 6
     for j in range(6):
         s = J[j, j]
@@ -63,6 +65,11 @@ def _ldl_solve6(J: dict, F: list) -> list:
             for k in range(j):
                 s = s - L[i, k] * L[j, k] * d[k]
             L[i, j] = s * inv[j]
+    return L, inv
+
+
+def _ldl_apply6(L: dict, inv: list, F: list) -> list:
+    """``J⁻¹ F`` from the factors of :func:`_ldl_factor6`."""
     y = [None] * 6
     for i in range(6):
         s = F[i]
@@ -76,6 +83,39 @@ def _ldl_solve6(J: dict, F: list) -> list:
             s = s - L[k, i] * out[k]
         out[i] = s
     return out
+
+
+def _assemble(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
+              kse: Tensor, kbt: Tensor) -> tuple[list, dict, list]:
+    """Residual ``F`` (6 components), Jacobian upper entries ``J`` and, per tendon, the
+    residual's derivative with respect to its tension, ``∂F/∂τ_n = y_n = [t_n; r_n × t_n]``.
+    Shapes as in :func:`newton_step`."""
+    vx, vy, vz, ux, uy, uz = x.unbind(0)
+    F = [kse[0] * vx, kse[1] * vy, kse[2] * (vz - 1), kbt[0] * ux, kbt[1] * uy, kbt[2] * uz]
+    J: dict = {}
+    ys = []
+    for n in range(tau.shape[0]):
+        t = tau[n]
+        Rx, Ry = rx[n], ry[n]
+        ax = vx - uz * Ry + rdx[n]
+        ay = vy + uz * Rx + rdy[n]
+        az = vz + ux * Ry - uy * Rx
+        inv = torch.rsqrt(ax * ax + ay * ay + az * az)
+        tx, ty, tz = ax * inv, ay * inv, az * inv
+        y = (tx, ty, tz, Ry * tz, -Rx * tz, Rx * ty - Ry * tx)  # [t; r × t]
+        ys.append(y)
+        for k in range(6):
+            F[k] = F[k] + t * y[k]
+        c = t * inv
+        gg = _gg_entries(Rx, Ry)
+        for ij in _UPPER:
+            term = -(c * y[ij[0]]) * y[ij[1]]
+            if ij in gg:
+                term = term + c * gg[ij]
+            J[ij] = term if ij not in J else J[ij] + term
+    for i, k in enumerate((kse[0], kse[1], kse[2], kbt[0], kbt[1], kbt[2])):
+        J[i, i] = J[i, i] + k
+    return F, J, ys
 
 
 def newton_step(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
@@ -94,33 +134,21 @@ def newton_step(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy
         the updated strains ``(6, B, P)`` and the correction's max-norm relative to
         ``max(1, |x|_∞)`` per batch element ``(B,)``.
     """
-    vx, vy, vz, ux, uy, uz = x.unbind(0)
-    F = [kse[0] * vx, kse[1] * vy, kse[2] * (vz - 1), kbt[0] * ux, kbt[1] * uy, kbt[2] * uz]
-    J: dict = {}
-    for n in range(tau.shape[0]):
-        t = tau[n]
-        Rx, Ry = rx[n], ry[n]
-        ax = vx - uz * Ry + rdx[n]
-        ay = vy + uz * Rx + rdy[n]
-        az = vz + ux * Ry - uy * Rx
-        inv = torch.rsqrt(ax * ax + ay * ay + az * az)
-        tx, ty, tz = ax * inv, ay * inv, az * inv
-        y = (tx, ty, tz, Ry * tz, -Rx * tz, Rx * ty - Ry * tx)  # [t; r × t]
-        for k in range(6):
-            F[k] = F[k] + t * y[k]
-        c = t * inv
-        gg = _gg_entries(Rx, Ry)
-        for ij in _UPPER:
-            term = -(c * y[ij[0]]) * y[ij[1]]
-            if ij in gg:
-                term = term + c * gg[ij]
-            J[ij] = term if ij not in J else J[ij] + term
-    for i, k in enumerate((kse[0], kse[1], kse[2], kbt[0], kbt[1], kbt[2])):
-        J[i, i] = J[i, i] + k
-    dx = torch.stack(_ldl_solve6(J, F), 0)
+    F, J, _ = _assemble(x, tau, rx, ry, rdx, rdy, kse, kbt)
+    dx = torch.stack(_ldl_apply6(*_ldl_factor6(J), F), 0)
     x_new = x - dx
     step = dx.abs().amax((0, 2)) / x_new.abs().amax((0, 2)).clamp_min(1.0)
     return x_new, step
+
+
+def strain_tangents(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
+                    kse: Tensor, kbt: Tensor) -> Tensor:
+    """Sensitivity of the equilibrium strains to the tensions, ``∂x/∂τ_n = −J⁻¹ y_n`` (implicit
+    function theorem at a solution ``x``). Shapes as in :func:`newton_step`; returns
+    ``(N, 6, B, P)``."""
+    _, J, ys = _assemble(x, tau, rx, ry, rdx, rdy, kse, kbt)
+    L, inv = _ldl_factor6(J)
+    return torch.stack([torch.stack(_ldl_apply6(L, inv, [-c for c in y]), 0) for y in ys], 0)
 
 
 def routing_soa(r: Tensor, rd: Tensor) -> list[Tensor]:
@@ -203,18 +231,23 @@ def pose_chain(x0: Tensor, xm: Tensor, x1: Tensor, h: Tensor, R0: Tensor, exp_fn
 
 
 @functools.lru_cache(maxsize=None)
-def compile_available() -> bool:
-    """Whether TorchInductor can build CPU kernels here (it needs a C++ compiler)."""
+def compile_available(device_type: str = "cpu") -> bool:
+    """Whether TorchInductor can build kernels for ``device_type`` here: a C++ compiler for the
+    CPU, triton for CUDA (only the CPU kernels have been measured)."""
+    import importlib.util
     import shutil
 
+    if device_type == "cuda":
+        return importlib.util.find_spec("triton") is not None
     return any(shutil.which(c) for c in ("g++", "c++", "clang++"))
 
 
 @functools.lru_cache(maxsize=None)
 def compiled(name: str):
-    """The ``torch.compile``'d kernel ``name`` (``"newton_step"``, ``"tendon_speeds"``, ``"pose_chain"``).
+    """The ``torch.compile``'d kernel ``name`` (``"newton_step"``, ``"tendon_speeds"``, ``"segment_exp"``).
 
-    Built lazily on first use; the first call per dtype compiles (about 10–15 s on a 2-core CPU,
-    a few seconds when TorchInductor's on-disk cache is warm)."""
-    fn = {"newton_step": newton_step, "tendon_speeds": tendon_speeds, "segment_exp": segment_exp}[name]
+    Built lazily on first use; the first FK calls per dtype compile (measured on the 2-core CPU:
+    about 40–60 s with an empty TorchInductor cache, 4–8 s when its on-disk cache is warm)."""
+    fn = {"newton_step": newton_step, "strain_tangents": strain_tangents, "tendon_speeds": tendon_speeds,
+          "segment_exp": segment_exp}[name]
     return torch.compile(fn, dynamic=True, fullgraph=True)

@@ -27,7 +27,7 @@ from . import kernels
 from .lie import compose_chain, magnus4_simpson, rot_z, se3_exp
 from .routing import poly_coeffs, routing
 from .spec import RobotSpec, load_robot
-from .statics import solve_strains, tendon_tangents
+from .statics import solve_strains
 
 __all__ = ["FKResult", "TendonRobot"]
 
@@ -89,14 +89,15 @@ class TendonRobot(nn.Module):
         ``compile=True`` runs the gradient-free parts of FK (the Newton iterations, and the pose
         integration when no gradient is needed) as TorchInductor kernels
         (:mod:`tdcr_torch.robot.kernels`): several times faster on large batches, after a
-        one-off compilation of about 10–15 s per dtype (seconds with a warm on-disk cache)."""
+        one-off compilation on the first calls (about 40–60 s per dtype with an empty TorchInductor
+        cache, 4–8 s with a warm one, on a 2-core CPU)."""
         super().__init__()
         if compile:
             from .kernels import compile_available
 
-            if not compile_available():
-                raise ValueError("compile: TorchInductor needs a C++ compiler (g++/clang++) on PATH; "
-                                 "use compile=False")
+            if not compile_available(torch.device(device or "cpu").type):
+                raise ValueError("compile: TorchInductor needs a C++ compiler (g++/clang++) on PATH for CPU "
+                                 "kernels and triton for CUDA kernels; use compile=False")
         self.compile = bool(compile)
         if not isinstance(spec, RobotSpec):
             spec = load_robot(spec)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["StrainSolution", "tendon_tangents", "solve_strains", "strain_residual", "strain_jacobian", "linear_strain_guess"]
+__all__ = ["StrainSolution", "tendon_tangents", "solve_strains", "strain_residual", "strain_jacobian", "strain_tangents", "linear_strain_guess"]
 
 
 @dataclass
@@ -162,6 +162,19 @@ def _residual_and_jacobian_dense(x, tau, r, rd, kse, kbt, jacobian: bool = True,
 def strain_jacobian(x, tau, r, rd, kse, kbt) -> Tensor:
     """Analytic ``∂F/∂x`` of shape ``(..., P, 6, 6)`` (symmetric positive definite)."""
     return _residual_and_jacobian(x, tau, r, rd, kse, kbt)[1]
+
+
+def strain_tangents(x: Tensor, tau: Tensor, r: Tensor, rd: Tensor, kse: Tensor, kbt: Tensor,
+                    dense_below: int = 512) -> Tensor:
+    """Sensitivity of the equilibrium strains to the tensions at a solution ``x (..., P, 6)``:
+    ``∂x/∂τ_n = −J⁻¹ ∂F/∂τ_n`` with ``∂F/∂τ_n = [t_n; r_n × t_n]`` (implicit function theorem).
+    Returns ``(..., P, 6, N)``."""
+    n_pts = x.shape[:-1].numel()
+    fj = _residual_and_jacobian_dense if n_pts <= dense_below else _residual_and_jacobian
+    _, J, _ = fj(x, tau, r, rd, kse, kbt)
+    _, t = tendon_tangents(x, r, rd)
+    Y = torch.cat((t, torch.linalg.cross(*torch.broadcast_tensors(r, t))), -1)  # (..., P, N, 6)
+    return -torch.linalg.solve(J, Y.transpose(-1, -2))
 
 
 def linear_strain_guess(tau: Tensor, r: Tensor, kse: Tensor, kbt: Tensor) -> Tensor:

@@ -1,0 +1,99 @@
+"""Tip Jacobian by forward sensitivities (no autograd graph, no finite differences).
+
+For the unloaded rod the strains at each arc length are a local function of the tensions and the
+material coordinate, so all derivatives of the tip position follow from the FK solution itself:
+
+* tensions: the implicit function theorem gives the strain sensitivity at every node,
+  ``∂x/∂τ_n = −J⁻¹ [t_n; r_n × t_n]`` (:func:`tdcr_torch.robot.statics.strain_tangents`, or the
+  fused kernel when the robot is compiled). A strain perturbation ``(δv, δu)`` at ``s`` moves the
+  tip by ``R(s) δv + (R(s) δu) × (p_tip − p(s))`` per unit length, so
+
+      ∂p_tip/∂τ_n = ∫_0^ℓ R ∂v/∂τ_n + (R ∂u/∂τ_n) × (p_tip − p) ds     (Simpson on the nodes);
+
+* insertion ``ℓ``: more material leaves the base with the strains it already has (they depend on
+  the material coordinate only), i.e. a segment ``ds`` is prepended at the base:
+  ``∂p_tip/∂ℓ = R_0 v(0) + (R_0 u(0)) × p_tip``;
+* base rotation ``β``: ``∂p_tip/∂β = e_z × p_tip``.
+
+These are the derivatives of the continuum map, evaluated with the FK's own discretization, so
+they differ from the derivative of the discrete FK (what autograd gives) by the discretization
+error (about 1e-7 relative for the paper robots at their default grids; `tests/test_ik.py` checks
+them against autograd). The IK (:func:`tdcr_torch.robot.ik.solve_ik`, ``jacobian="sensitivity"``)
+uses them: convergence is always judged on the FK's own tip, so the small difference changes
+only the path, not the accuracy of the solution. Cost: one extra linear solve per node with N
+right-hand sides and a quadrature, instead of a backward pass through the whole FK graph.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from . import kernels
+from .robot import FKResult, TendonRobot
+from .routing import routing
+from .statics import strain_tangents
+
+__all__ = ["tip_jacobian_sensitivity"]
+
+
+def _simpson_weights(S: int, dtype, device) -> Tensor:
+    """Composite Simpson weights on ``S`` equally spaced nodes of unit spacing (trapezoid on the
+    last interval when ``S − 1`` is odd). ``(S,)``."""
+    w = torch.zeros(S, dtype=dtype, device=device)
+    m = (S - 1) // 2 * 2  # intervals covered by Simpson
+    if m:
+        w[0:m + 1:2] += 2.0 / 3.0
+        w[1:m:2] += 4.0 / 3.0
+        w[0] -= 1.0 / 3.0
+        w[m] -= 1.0 / 3.0
+    if m < S - 1:
+        w[m] += 0.5
+        w[m + 1] += 0.5
+    return w
+
+
+def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | None = None,
+                             fk: FKResult | None = None) -> tuple[Tensor, Tensor]:
+    """Tip position and Jacobian from forward sensitivities.
+
+    Args:
+        robot: the robot.
+        q: configurations ``(B, n_q)``.
+        n_nodes: FK discretization (default: the spec's).
+        fk: an already computed ``robot.fk(q, n_nodes=...)`` to reuse.
+
+    Returns:
+        ``tip (B, 3)`` and ``J (B, 3, n_q)`` (columns ordered as ``q``), without autograd graphs.
+    """
+    with torch.no_grad():
+        res = robot.fk(q, n_nodes=n_nodes) if fk is None else fk
+        tau, ell, beta = robot.split_q(q)
+        B, S = res.positions.shape[:2]
+        r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
+        x = torch.cat((res.v, res.u), -1)  # (B, S, 6) at the nodes
+        if robot.compile:
+            dx = kernels.compiled("strain_tangents")(
+                x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd),
+                robot.kse, robot.kbt)  # (N, 6, B, S)
+            dx = dx.permute(2, 3, 0, 1)  # (B, S, N, 6)
+        else:
+            dx = strain_tangents(x, tau, r, rd, robot.kse, robot.kbt).transpose(-1, -2)  # (B, S, N, 6)
+        R = res.rotations  # (B, S, 3, 3)
+        a = torch.einsum("bsij,bsnj->bsni", R, dx[..., :3])
+        w = torch.einsum("bsij,bsnj->bsni", R, dx[..., 3:])
+        d = (res.tip[:, None] - res.positions)[:, :, None]  # (B, S, 1, 3)
+        integrand = a + torch.linalg.cross(w, d.expand_as(w))
+        h = res.s[:, 1] - res.s[:, 0]  # (B,)
+        ws = _simpson_weights(S, x.dtype, x.device)
+        cols = [torch.einsum("s,bsnk->bkn", ws, integrand) * h[:, None, None]]  # (B, 3, N)
+        tip = res.tip
+        if ell is not None:
+            R0 = R[:, 0]
+            d_ell = (R0 @ res.v[:, 0, :, None])[..., 0] + torch.linalg.cross((R0 @ res.u[:, 0, :, None])[..., 0], tip)
+            cols.append(d_ell[..., None])
+        if beta is not None:
+            ez = torch.zeros_like(tip)
+            ez[:, 2] = 1
+            cols.append(torch.linalg.cross(ez, tip)[..., None])
+        return tip, torch.cat(cols, -1)
