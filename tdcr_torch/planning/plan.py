@@ -34,7 +34,7 @@ def execute_waypoints(robot: TendonRobot, waypoints: Tensor, first_restarts: int
     """Execute planned waypoints ``(B, M, 3)`` as the paper does: the first by a cold-start IK
     (with ``first_restarts`` random restarts), each following one warm-started from the previous
     solution. Returns ``q (B, M, n_q)``, executed ``tip (B, M, 3)`` and ``error (B, M)`` (m)."""
-    # IK takes autograd Jacobians: leave any inference mode / no_grad of the caller for it
+    # leave any inference mode / no_grad of the caller (solve_ik(jacobian="autograd") needs a graph)
     with torch.inference_mode(False), torch.enable_grad():
         W = waypoints.detach().clone().to(dtype=robot.dtype, device=robot.device)
         first = solve_ik(robot, W[:, 0], restarts=first_restarts)
