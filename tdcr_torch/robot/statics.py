@@ -146,16 +146,16 @@ def _residual_and_jacobian_dense(x, tau, r, rd, kse, kbt, jacobian: bool = True,
     w = torch.linalg.cross(*torch.broadcast_tensors(r, t))
     y = torch.cat((t, w), -1)  # (..., P, N, 6)
     k = torch.cat((kse, kbt))
-    x0 = torch.zeros(6, dtype=x.dtype, device=x.device)
-    x0[2] = 1
-    F = k * (x - x0) + (tb * y).sum(-2)
+    F = k * x + (tb * y).sum(-2)
+    F[..., 2] -= kse[2]  # k (x − e3)
     if not jacobian:
         return F, None, na
     c = (tb / na)[..., 0]  # (..., P, N)
     if gg is None:
         gg = _gg(r)
-    J = torch.diag_embed(k.expand_as(F)) + torch.einsum("...n,...nij->...ij", c, gg) \
-        - torch.einsum("...n,...ni,...nj->...ij", c, y, y)
+    # Σ_n c_n G_n G_nᵀ − Σ_n c_n y_n y_nᵀ as two matmuls (einsum's path search costs more here)
+    cgg = (c[..., None, :] @ gg.reshape(*gg.shape[:-2], 36)).reshape(*F.shape, 6)
+    J = torch.diag_embed(k.expand_as(F)) + cgg - (c[..., None] * y).transpose(-1, -2) @ y
     return F, J, na
 
 
@@ -179,7 +179,7 @@ def strain_tangents(x: Tensor, tau: Tensor, r: Tensor, rd: Tensor, kse: Tensor, 
 
 def linear_strain_guess(tau: Tensor, r: Tensor, kse: Tensor, kbt: Tensor) -> Tensor:
     """Strains of the linearized problem (all tendon tangents along e3). ``(..., P, 6)``."""
-    tr = torch.einsum("...n,...pnk->...pk", tau, r)  # Σ τ_i r_i, (..., P, 3)
+    tr = (r.transpose(-1, -2) @ tau[..., None, :, None])[..., 0]  # Σ τ_i r_i, (..., P, 3)
     ttot = tau.sum(-1)[..., None]  # (..., 1)
     zeros = torch.zeros_like(tr[..., 0])
     v = torch.stack((zeros, zeros, 1 - ttot.expand_as(zeros) / kse[2]), -1)
@@ -228,7 +228,13 @@ def solve_strains(
     needs_graph = torch.is_grad_enabled() and (tau.requires_grad or r.requires_grad or rd.requires_grad)
     # few-op dense form for small problems (op overhead dominates), component-wise otherwise
     n_pts = tau.shape[:-1].numel() * r.shape[-3]
-    fj = _residual_and_jacobian_dense if n_pts <= dense_below else _residual_and_jacobian
+    if n_pts <= dense_below:  # the routing's G Gᵀ is fixed during the solve: build it once
+        gg = _gg(r)
+
+        def fj(x, tau, r, rd, kse, kbt, jacobian=True):
+            return _residual_and_jacobian_dense(x, tau, r, rd, kse, kbt, jacobian, gg=gg)
+    else:
+        fj = _residual_and_jacobian
     record = needs_graph and grad_mode == "unroll"
     with torch.set_grad_enabled(record):
         x = linear_strain_guess(tau, r, kse, kbt) if x0 is None else x0
