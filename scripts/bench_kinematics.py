@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Benchmark FK and IK; prints JSON.
 
-    python scripts/bench_kinematics.py [--robot paper_plane] [--out bench.json] [--quick] [--compile]
+    python scripts/bench_kinematics.py [--robot paper_plane] [--out bench.json] [--quick] [--compile] [--repeat K]
 
 FK: configurations per second at B = 1, 64, 4096 in float64 and float32 (random tensions in the
 bounds, the robot's default discretization). IK: milliseconds per target for one target from
@@ -53,8 +53,37 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions and IK targets")
     ap.add_argument("--compile", action="store_true",
                     help="also time TendonRobot(compile=True) (TorchInductor kernels; needs a C++ compiler)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="repeat the whole measurement K times in one process and report per-entry medians "
+                         "(the runs are kept under 'runs'; compilation time is the first run's)")
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error("--repeat: must be >= 1")
     spec = load_robot(args.robot)
+    runs = [_measure(args, spec) for _ in range(args.repeat)]
+    result = runs[0] if len(runs) == 1 else _median_of(runs)
+    if len(runs) > 1:
+        result["compile_first_call_s"] = runs[0]["compile_first_call_s"]
+        result["repeats"] = len(runs)
+        result["runs"] = runs
+    print(json.dumps(result, indent=2))
+    if args.out:
+        write_json_atomic(args.out, result)
+
+
+def _median_of(items: list):
+    """Per-entry median of structurally equal results (numbers), first value otherwise."""
+    a = items[0]
+    if isinstance(a, dict):
+        return {k: _median_of([x[k] for x in items]) for k in a}
+    if isinstance(a, list):
+        return [_median_of([x[i] for x in items]) for i in range(len(a))]
+    if isinstance(a, (int, float)) and not isinstance(a, bool) and any(x != a for x in items):
+        return statistics.median(items)
+    return a
+
+
+def _measure(args, spec) -> dict:
     result: dict = {
         "robot": spec.name,
         "n_nodes": spec.backbone.n_nodes,
@@ -128,9 +157,7 @@ def main() -> None:
         "batch_reached_1e-4_fraction": float((rb.error <= 1e-4).double().mean()),
         "tolerance_m": 1e-5,
     }
-    print(json.dumps(result, indent=2))
-    if args.out:
-        write_json_atomic(args.out, result)
+    return result
 
 
 if __name__ == "__main__":
