@@ -283,7 +283,6 @@ class TendonRobot(nn.Module):
             R0 = rot_z(beta)
         Rs, ps = compose_chain(R0, Rj, tj)
         na, nv = kernels.tendon_speeds(Xc.permute(2, 0, 1), *kernels.routing_soa(r, rd))
-        na = na.permute(1, 2, 0)  # (B, P, N)
         simpson, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, hb, S)
         nodes = X[:, ::2]
         return dict(
@@ -318,13 +317,7 @@ class TendonRobot(nn.Module):
         Rs, ps = kernels.pose_chain(nodes[:, :-1], mids, nodes[:, 1:], hb.T, R0,
                                     exp_fn=kernels.compiled("segment_exp"))
         na, nv = kernels.compiled("tendon_speeds")(xs.contiguous(), *kernels.routing_soa(r, rd))
-        if w is None:
-            lengths, bb_len, s_nodes, sig_nodes = self._lengths(na.permute(1, 2, 0), nv, s_pts, sigma, w, hb, S)
-        else:  # Clenshaw–Curtis straight from the (N, B, P) layout
-            lb = hb * (S - 1)
-            lengths, bb_len = (na @ w).T * lb, (nv @ w) * lb[:, 0]
-            s_nodes = lb * torch.linspace(0, 1, S, dtype=lb.dtype, device=lb.device)
-            sig_nodes = (self.length - lb) + s_nodes
+        lengths, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, hb, S)
         nodes_aos = nodes.permute(2, 1, 0)
         return dict(
             tip=ps[:, -1], positions=ps, rotations=Rs,
@@ -340,15 +333,15 @@ class TendonRobot(nn.Module):
 
     def _lengths(self, na, nv, s_pts, sigma, w, hb, S: int):
         """Tendon lengths ``(B, N)``, backbone length ``(B,)`` and node arc lengths from the
-        integrands ``|ṗ_i| (B, P, N)`` and ``|v| (B, P)``: Simpson on the grid, Clenshaw–Curtis
+        integrands ``|ṗ_i| (N, B, P)`` and ``|v| (B, P)``: Simpson on the grid, Clenshaw–Curtis
         on the collocation points."""
         if w is None:  # Simpson on the grid
-            simpson = (na[:, 0:-1:2] + 4 * na[:, 1::2] + na[:, 2::2]).sum(1) * (hb / 6)
+            simpson = (na[..., 0:-1:2] + 4 * na[..., 1::2] + na[..., 2::2]).sum(-1).T * (hb / 6)
             bb_len = (nv[:, 0:-1:2] + 4 * nv[:, 1::2] + nv[:, 2::2]).sum(1) * (hb[:, 0] / 6)
             return simpson, bb_len, s_pts[:, ::2], sigma[:, ::2]
         lb = hb * (S - 1)  # exposed length = (S-1) h
-        simpson = (na * w[:, None]).sum(1) * lb
-        bb_len = (nv * w).sum(1) * lb[:, 0]
+        simpson = (na @ w).T * lb
+        bb_len = (nv @ w) * lb[:, 0]
         s_nodes = lb * torch.linspace(0, 1, S, dtype=na.dtype, device=na.device)
         sig_nodes = (self.length - lb) + s_nodes
         return simpson, bb_len, s_nodes, sig_nodes
