@@ -157,7 +157,7 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity"):
         need = better & active[idx]
         if bool(need.any()):
             if sens:
-                J[idx[need]] = tip_jacobian_sensitivity(robot, q_try, n_nodes=n_nodes, fk=res)[1][need]
+                J[idx[need]] = tip_jacobian_sensitivity(robot, q_try[need], n_nodes=n_nodes, fk=res.index(need))[1]
             else:
                 J[idx[need]] = _jac_from_graph(tip_g, qg)[need]
     return q, tip, err, iters

@@ -67,6 +67,12 @@ class FKResult:
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
+    def index(self, idx) -> "FKResult":
+        """The results of the batch elements ``idx`` (an index or mask into the leading batch
+        dimension); ``iterations`` is kept."""
+        return FKResult(**{f.name: (getattr(self, f.name) if f.name == "iterations" else getattr(self, f.name)[idx])
+                           for f in fields(self)})
+
 
 class TendonRobot(nn.Module):
     """A tendon-driven continuum robot built from a :class:`RobotSpec`.
