@@ -275,12 +275,13 @@ class TendonRobot(nn.Module):
         tau, ell, beta = self.split_q(q)
         h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc)
         fused = self.compile
+        parts = kernels.routing_soa(r, rd)  # kernel layout, shared by the solve and the lengths
         sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode,
-                            step_fn=kernels.compiled("newton_step") if fused else None)
+                            step_fn=kernels.compiled("newton_step") if fused else None, routing_parts=parts)
         Xc = sol.x  # (B, P, 6) at the solve points
         hb = h.expand(B)[:, None]
         if fused and not (torch.is_grad_enabled() and (Xc.requires_grad or q.requires_grad)):
-            return self._fk_fused_tail(sol, s_pts, sigma, r, rd, M, w, hb, beta, S)
+            return self._fk_fused_tail(sol, s_pts, sigma, parts, M, w, hb, beta, S)
         X = Xc if M is None else M @ Xc  # (B, 2S-1, 6) on the integration grid
         Rj, tj = se3_exp(*magnus4_simpson(X[:, 0:-1:2], X[:, 1::2], X[:, 2::2], hb))  # (B, S-1, 3, 3), (B, S-1, 3)
         if beta is None:
@@ -288,7 +289,7 @@ class TendonRobot(nn.Module):
         else:
             R0 = rot_z(beta)
         Rs, ps = compose_chain(R0, Rj, tj)
-        na, nv = kernels.tendon_speeds(Xc.permute(2, 0, 1), *kernels.routing_soa(r, rd))
+        na, nv = kernels.tendon_speeds(Xc.permute(2, 0, 1), *parts)
         simpson, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, hb, S)
         nodes = X[:, ::2]
         return dict(
@@ -305,7 +306,7 @@ class TendonRobot(nn.Module):
             iterations=sol.iterations,
         )
 
-    def _fk_fused_tail(self, sol, s_pts, sigma, r, rd, M, w, hb, beta, S: int) -> dict:
+    def _fk_fused_tail(self, sol, s_pts, sigma, parts, M, w, hb, beta, S: int) -> dict:
         """Gradient-free remainder of :meth:`_fk_flat` with compiled kernels (same outputs)."""
         Xc = sol.x
         B = Xc.shape[0]
@@ -322,7 +323,7 @@ class TendonRobot(nn.Module):
         R0 = torch.eye(3, dtype=Xc.dtype, device=Xc.device).expand(B, 3, 3) if beta is None else rot_z(beta)
         Rs, ps = kernels.pose_chain(nodes[:, :-1], mids, nodes[:, 1:], hb.T, R0,
                                     exp_fn=kernels.compiled("segment_exp"))
-        na, nv = kernels.compiled("tendon_speeds")(xs.contiguous(), *kernels.routing_soa(r, rd))
+        na, nv = kernels.compiled("tendon_speeds")(xs.contiguous(), *parts)
         lengths, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, hb, S)
         nodes_aos = nodes.permute(2, 1, 0)
         return dict(

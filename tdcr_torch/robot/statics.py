@@ -201,6 +201,7 @@ def solve_strains(
     x0: Tensor | None = None,
     dense_below: int = 512,
     step_fn=None,
+    routing_parts: list[Tensor] | None = None,
 ) -> StrainSolution:
     """Solve the local equilibrium for the strains at every point.
 
@@ -220,6 +221,8 @@ def solve_strains(
         step_fn: optional fused Newton step with the signature of
             :func:`tdcr_torch.robot.kernels.newton_step` (for example its compiled form), used
             for the iterations that record no graph.
+        routing_parts: ``r, rd`` in the kernel layout (:func:`tdcr_torch.robot.kernels.routing_soa`),
+            if the caller already has them.
     """
     if grad_mode not in ("implicit", "unroll"):
         raise ValueError(f"grad_mode must be 'implicit' or 'unroll', got {grad_mode!r}")
@@ -246,7 +249,7 @@ def solve_strains(
             # fused full Newton steps in structure-of-arrays layout (one kernel each when compiled)
             from .kernels import routing_soa
 
-            parts = routing_soa(r, rd)
+            parts = routing_soa(r, rd) if routing_parts is None else routing_parts
             ts = tau.T[..., None].contiguous()
             xs = x.expand(*tau.shape[:-1], *x.shape[-2:]).permute(2, 0, 1).contiguous()
             while it < max_iter:

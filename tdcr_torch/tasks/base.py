@@ -20,7 +20,8 @@ from torch import Tensor
 
 from .geometry import Surface
 
-__all__ = ["ContextField", "Protocol", "Task", "resample_polyline", "polyline_length"]
+__all__ = ["ContextField", "Protocol", "Task", "resample_polyline", "polyline_length",
+           "point_and_pair_fields", "sample_point_and_pair"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,25 @@ class Protocol:
     n_train: int
     n_test: int
     keyframes: int
+
+
+def point_and_pair_fields(names: tuple[str, str], value_range: tuple[float, float]) -> list[ContextField]:
+    """Context ``[p_ref (3), a, b, bias]``: a start point and two lengths uniform in
+    ``value_range`` (m) — the eight's ``w, h`` and the spheres' ``r1, r2``."""
+    lo, hi = value_range
+    return [ContextField("p_ref", 3, "m"), ContextField(names[0], 1, "m", (lo,), (hi,)),
+            ContextField(names[1], 1, "m", (lo,), (hi,)), ContextField("bias", 1, "1", (1.0,), (1.0,))]
+
+
+def sample_point_and_pair(plane, size: tuple[float, float], value_range: tuple[float, float], n: int,
+                          generator) -> Tensor:
+    """``n`` contexts of :func:`point_and_pair_fields`: ``p_ref`` uniform on the ``size``
+    rectangle of ``plane`` (a :class:`~tdcr_torch.tasks.geometry.Plane`), the pair uniform in
+    ``value_range``. ``(n, 6)``."""
+    u = torch.rand(n, 4, generator=generator, dtype=torch.float64)
+    p = plane.rectangle_points(u[:, 0], u[:, 1], size)
+    lo, hi = value_range
+    return torch.cat((p, lo + (hi - lo) * u[:, 2:4], torch.ones(n, 1, dtype=torch.float64)), -1)
 
 
 def polyline_length(p: Tensor) -> Tensor:

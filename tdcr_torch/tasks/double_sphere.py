@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .base import ContextField, Protocol, Task
+from .base import Protocol, Task, point_and_pair_fields, sample_point_and_pair
 from .geometry import Plane, Sphere, SphereUnion
 
 __all__ = ["DoubleSphereTask"]
@@ -62,16 +62,10 @@ class DoubleSphereTask(Task):
 
     @property
     def fields(self):
-        lo, hi = self.radius_range
-        return [ContextField("p_ref", 3, "m"), ContextField("r1", 1, "m", (lo,), (hi,)),
-                ContextField("r2", 1, "m", (lo,), (hi,)), ContextField("bias", 1, "1", (1.0,), (1.0,))]
+        return point_and_pair_fields(("r1", "r2"), self.radius_range)
 
     def sample_contexts(self, n, generator):
-        u = torch.rand(n, 4, generator=generator, dtype=torch.float64)
-        p = self.patch.rectangle_points(u[:, 0], u[:, 1], self.patch_size)
-        lo, hi = self.radius_range
-        r = lo + (hi - lo) * u[:, 2:4]
-        return torch.cat((p, r, torch.ones(n, 1, dtype=torch.float64)), -1)
+        return sample_point_and_pair(self.patch, self.patch_size, self.radius_range, n, generator)
 
     # frame: n towards the robot (patch normal), e horizontal (patch width), h vertical
     def _dir(self, el, az):

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .base import ContextField, Protocol, Task
+from .base import Protocol, Task, point_and_pair_fields, sample_point_and_pair
 from .geometry import Plane
 
 __all__ = ["EightTask"]
@@ -53,16 +53,10 @@ class EightTask(Task):
 
     @property
     def fields(self):
-        lo, hi = self.size_range
-        return [ContextField("p_ref", 3, "m"), ContextField("w", 1, "m", (lo,), (hi,)),
-                ContextField("h", 1, "m", (lo,), (hi,)), ContextField("bias", 1, "1", (1.0,), (1.0,))]
+        return point_and_pair_fields(("w", "h"), self.size_range)
 
     def sample_contexts(self, n, generator):
-        u = torch.rand(n, 4, generator=generator, dtype=torch.float64)
-        p = self.plane.rectangle_points(u[:, 0], u[:, 1], self.p_ref_size)
-        lo, hi = self.size_range
-        wh = lo + (hi - lo) * u[:, 2:4]
-        return torch.cat((p, wh, torch.ones(n, 1, dtype=torch.float64)), -1)
+        return sample_point_and_pair(self.plane, self.p_ref_size, self.size_range, n, generator)
 
     def environment(self, kappa):
         return self.plane
