@@ -1,14 +1,15 @@
 #!/usr/bin/env python
 """Benchmark FK and IK; prints JSON.
 
-    python scripts/bench_kinematics.py [--robot paper_plane] [--out bench.json] [--quick] [--compile] [--repeat K]
+    python scripts/bench_kinematics.py [--robot paper_plane] [--out bench.json] [--quick] [--compile] [--inductor] [--repeat K]
 
 FK: configurations per second at B = 1, 64, 4096 in float64 and float32 (random tensions in the
 bounds, the robot's default discretization). IK: milliseconds per target for one target from
 rest, and for 1000 targets solved as one batch (targets are FK of random configurations, so all
 are reachable). Times are medians of repeated runs after a warm-up. ``--compile`` adds the same
-FK rows and the 1000-target IK with ``TendonRobot(compile=True)``, and the one-off compilation
-time of the first calls.
+FK rows and the 1000-target IK with ``TendonRobot(compile=True)`` (the C kernels on the CPU), and
+the one-off build time of the first calls; ``--inductor`` adds FK rows with
+``compile="inductor"`` (TorchInductor kernels). Each FK row names its ``backend``.
 """
 
 from __future__ import annotations
@@ -52,7 +53,9 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="also write the JSON here")
     ap.add_argument("--quick", action="store_true", help="fewer repetitions and IK targets")
     ap.add_argument("--compile", action="store_true",
-                    help="also time TendonRobot(compile=True) (TorchInductor kernels; needs a C++ compiler)")
+                    help="also time TendonRobot(compile=True) (C kernels on the CPU; needs a C compiler)")
+    ap.add_argument("--inductor", action="store_true",
+                    help="also time TendonRobot(compile='inductor') (TorchInductor kernels; needs a C++ compiler)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="repeat the whole measurement K times in one process and report per-entry medians "
                          "(the runs are kept under 'runs'; compilation time is the first run's)")
@@ -98,23 +101,25 @@ def _measure(args, spec) -> dict:
         "fk": [],
         "ik": {},
     }
-    modes = [False] + ([True] if args.compile else [])
+    modes = [False] + ([True] if args.compile else []) + (["inductor"] if args.inductor else [])
     result["compile_first_call_s"] = {}
     for compiled in modes:
         for dtype in (torch.float64, torch.float32):
             robot = TendonRobot(spec, dtype=dtype, compile=compiled)
-            if compiled:  # one-off TorchInductor compilation (warm or cold on-disk cache)
+            backend = "eager" if not compiled else "native" if robot.uses_native else "inductor"
+            if compiled:  # one-off build (C kernels) or compilation (TorchInductor, warm or cold cache)
                 t = time.perf_counter()
                 with torch.no_grad():
                     robot.fk(_random_q(robot, 2, seed=0))
                     robot.fk(_random_q(robot, 1, seed=0))
-                result["compile_first_call_s"][str(dtype).replace("torch.", "")] = time.perf_counter() - t
+                result["compile_first_call_s"][f"{backend}_{str(dtype).replace('torch.', '')}"] = time.perf_counter() - t
             for B in (1, 64, 4096):
                 q = _random_q(robot, B, seed=B)
                 reps = 3 if args.quick else (50 if B == 1 else 20 if B == 64 else 5)
                 with torch.no_grad():
                     dt = _time(lambda: robot.fk(q), reps)
-                result["fk"].append({"dtype": str(dtype).replace("torch.", ""), "compiled": compiled, "batch": B,
+                result["fk"].append({"dtype": str(dtype).replace("torch.", ""), "compiled": bool(compiled),
+                                     "backend": backend, "batch": B,
                                      "ms_per_call": 1e3 * dt, "fk_per_second": B / dt})
     robot = TendonRobot(spec)
     q = _random_q(robot, 1, seed=7)
@@ -140,7 +145,8 @@ def _measure(args, spec) -> dict:
         solve_ik(rc, tgts[:8])
         t = time.perf_counter()
         rbc = solve_ik(rc, tgts)
-        result["ik_compiled"] = {"batch_total_s": time.perf_counter() - t,
+        result["ik_compiled"] = {"backend": "native" if rc.uses_native else "inductor",
+                                 "batch_total_s": time.perf_counter() - t,
                                  "batch_converged_fraction": float(rbc.converged.double().mean()),
                                  "single_cold_start_ms": 1e3 * _time(lambda: solve_ik(rc, tgt), reps)}
     result["ik"] = {

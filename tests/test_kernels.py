@@ -1,5 +1,6 @@
 """Fused FK kernels (tdcr_torch.robot.kernels): eager values against the reference forms, and the
-compiled FK (TendonRobot(compile=True)) against the eager FK."""
+TorchInductor-compiled FK (TendonRobot(compile="inductor")) against the eager FK. The C kernels
+(compile=True on the CPU) are tested in test_native.py."""
 
 import pytest
 import torch
@@ -66,12 +67,13 @@ needs_compiler = pytest.mark.skipif(not kernels.compile_available(), reason="no 
     ("paper_plane", torch.float32, 2e-6),
 ])
 def test_compiled_fk_equals_eager_fk(robot_file, dtype, tol):
-    """compile=True (TorchInductor kernels for the gradient-free parts) gives the eager FK's
+    """compile="inductor" (TorchInductor kernels for the gradient-free parts) gives the eager FK's
     results: every output field, float64 to 1e-13 (m, 1/m), float32 to 2e-6; gradients (which
     always come from the eager path) agree too."""
     path = ROOT / "configs/robots" / f"{robot_file}.yaml"
     eager = TendonRobot(path, dtype=dtype)
-    fast = TendonRobot(path, dtype=dtype, compile=True)
+    fast = TendonRobot(path, dtype=dtype, compile="inductor")
+    assert not fast.uses_native
     for B in (1, 37):
         q = random_q(eager, B, seed=B)
         with torch.no_grad():

@@ -242,6 +242,13 @@ def compile_available(device_type: str = "cpu") -> bool:
     return any(shutil.which(c) for c in ("g++", "c++", "clang++"))
 
 
+# Inductor options (measured on the CPU): ``cpp.dynamic_threads`` always emits the OpenMP
+# region (otherwise the parallel/serial choice follows the first call's sizes, and a kernel first
+# compiled for a small batch, then cached on disk, ran single-threaded at every batch size);
+# a larger ``max_fusion_size`` keeps the Newton step in fewer loops (−15 % time).
+_OPTIONS = {"cpp.dynamic_threads": True, "max_fusion_size": 1 << 16}
+
+
 @functools.lru_cache(maxsize=None)
 def compiled(name: str):
     """The ``torch.compile``'d kernel ``name`` (``"newton_step"``, ``"tendon_speeds"``, ``"segment_exp"``).
@@ -250,4 +257,4 @@ def compiled(name: str):
     about 40–60 s with an empty TorchInductor cache, 4–8 s when its on-disk cache is warm)."""
     fn = {"newton_step": newton_step, "strain_tangents": strain_tangents, "tendon_speeds": tendon_speeds,
           "segment_exp": segment_exp}[name]
-    return torch.compile(fn, dynamic=True, fullgraph=True)
+    return torch.compile(fn, dynamic=True, fullgraph=True, options=_OPTIONS)

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 import numpy as np
 
 from .collocation import clenshaw_curtis_weights, interp_matrix, lobatto_points
-from . import kernels
+from . import kernels, native
 from .lie import compose_chain, magnus4_simpson, rot_z, se3_exp
 from .routing import poly_coeffs, routing
 from .spec import RobotSpec, load_robot
@@ -89,26 +89,36 @@ class TendonRobot(nn.Module):
 
     def __init__(
         self, spec: RobotSpec | str, dtype: torch.dtype = torch.float64, device=None, n_colloc: int | None = None,
-        compile: bool = False,
+        compile: bool | str = False,
     ):
         """``n_colloc`` overrides the spec's ``backbone.n_colloc`` (strain-solve points).
-        ``compile=True`` runs the gradient-free parts of FK (the Newton iterations, and the pose
-        integration when no gradient is needed) as TorchInductor kernels
-        (:mod:`tdcr_torch.robot.kernels`): several times faster on large batches, after a
-        one-off compilation on the first calls (about 40–60 s per dtype with an empty TorchInductor
-        cache, 4–8 s with a warm one, on a 2-core CPU)."""
-        super().__init__()
-        if compile:
-            from .kernels import compile_available
 
-            if not compile_available(torch.device(device or "cpu").type):
-                raise ValueError("compile: TorchInductor needs a C++ compiler (g++/clang++) on PATH for CPU "
-                                 "kernels and triton for CUDA kernels; use compile=False")
-        self.compile = bool(compile)
+        ``compile`` runs the gradient-free parts of FK (the Newton iterations, the routing, the
+        pose integration and the length integrands when no gradient is needed) and the IK's
+        strain sensitivities as fused kernels; gradients always come from the eager path.
+
+        * ``True``: on the CPU the C kernels of :mod:`tdcr_torch.robot.native` (built with the
+          system C compiler on first use, about a second, cached on disk; if they cannot be
+          built, a warning and TorchInductor's); on other devices TorchInductor's.
+        * ``"inductor"``: always the ``torch.compile``'d kernels of :mod:`tdcr_torch.robot.kernels`
+          (first calls compile: about 40–60 s per dtype with an empty TorchInductor cache, 4–8 s
+          with a warm one, on a 2-core CPU).
+        * ``False`` (default): eager torch only."""
+        super().__init__()
+        if compile not in (False, True, "inductor"):
+            raise ValueError(f"compile: expected False, True or 'inductor', got {compile!r}")
         if not isinstance(spec, RobotSpec):
             spec = load_robot(spec)
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        dev_type = torch.device(device or "cpu").type
+        if compile:
+            native_ok = compile is True and dev_type == "cpu" and native.available(dtype, spec.n_tendons)
+            if not native_ok and not kernels.compile_available(dev_type):
+                raise ValueError("compile: needs a C compiler (cc/gcc/clang) for the native CPU kernels, or "
+                                 "g++/clang++ (CPU) / triton (CUDA) for TorchInductor's; use compile=False")
+        self.compile = bool(compile)
+        self._inductor_only = compile == "inductor"
         self.spec = spec
         bb = spec.backbone
         kw = dict(dtype=dtype, device=device)
@@ -185,7 +195,7 @@ class TendonRobot(nn.Module):
         return q
 
     # ------------------------------------------------------------------ grids
-    def _grid(self, ell: Tensor | None, S: int, n_colloc: int):
+    def _grid(self, ell: Tensor | None, S: int, n_colloc: int, with_routing: bool = True):
         """Strain-solve points and their map to the half-step integration grid.
 
         Returns ``h (B|1,)`` segment length, ``s, sigma (B|1, P)`` exposed/material arc length of
@@ -214,7 +224,7 @@ class TendonRobot(nn.Module):
             return (*fixed, M, w)
         s = ell[:, None] * frac  # exposed arc length
         sigma = (L - ell)[:, None] + s
-        r, rd = routing(self.theta_c, self.dist_c, sigma)
+        r, rd = routing(self.theta_c, self.dist_c, sigma) if with_routing else (None, None)
         return ell / (S - 1), s, sigma, r, rd, M, w
 
     # ------------------------------------------------------------------ FK
@@ -273,11 +283,17 @@ class TendonRobot(nn.Module):
     def _fk_flat(self, q: Tensor, S: int, n_colloc: int, grad_mode: str, tol, max_iter) -> dict:
         B = q.shape[0]
         tau, ell, beta = self.split_q(q)
-        h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc)
         fused = self.compile
-        parts = kernels.routing_soa(r, rd)  # kernel layout, shared by the solve and the lengths
+        # native, no graph, per-configuration routing: built by the C kernel in its layout
+        native_routing = (ell is not None and self.uses_native
+                          and not (torch.is_grad_enabled() and q.requires_grad))
+        h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc, with_routing=not native_routing)
+        if native_routing:
+            parts = native.routing_soa(self.theta_c, self.dist_c, sigma)
+        else:
+            parts = kernels.routing_soa(r, rd)  # kernel layout, shared by the solve and the lengths
         sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode,
-                            step_fn=kernels.compiled("newton_step") if fused else None, routing_parts=parts)
+                            step_fn=self._step_fn() if fused else None, routing_parts=parts)
         Xc = sol.x  # (B, P, 6) at the solve points
         hb = h.expand(B)[:, None]
         if fused and not (torch.is_grad_enabled() and (Xc.requires_grad or q.requires_grad)):
@@ -306,24 +322,39 @@ class TendonRobot(nn.Module):
             iterations=sol.iterations,
         )
 
+    @property
+    def uses_native(self) -> bool:
+        """Whether ``compile=True`` runs the C kernels (:mod:`tdcr_torch.robot.native`: on the CPU,
+        when they build); otherwise its kernels are TorchInductor's."""
+        return (self.compile and not self._inductor_only and self.device.type == "cpu"
+                and native.available(self.dtype, self.n_tendons))
+
+    def _step_fn(self):
+        """The fused Newton step: the C kernel on the CPU, the TorchInductor one elsewhere."""
+        return native.newton_step if self.uses_native else kernels.compiled("newton_step")
+
     def _fk_fused_tail(self, sol, s_pts, sigma, parts, M, w, hb, beta, S: int) -> dict:
         """Gradient-free remainder of :meth:`_fk_flat` with compiled kernels (same outputs)."""
         Xc = sol.x
         B = Xc.shape[0]
         xs = Xc.permute(2, 0, 1)  # (6, B, P)
         P = xs.shape[-1]
-        if M is None:
-            nodes, mids = Xc[:, ::2].permute(2, 1, 0), Xc[:, 1::2].permute(2, 1, 0)
+        if M is None:  # (6, P, B) batch last, one copy; nodes and midpoints are strided views
+            xt = xs.transpose(1, 2).contiguous()
+            nodes, mids = xt[:, ::2], xt[:, 1::2]
         else:  # (6, K, B) batch last for the segment kernel: (Mn @ Xc) per strain component
             Mn, Mm = self._node_mid_maps(M)
             xt = Xc.permute(1, 2, 0).reshape(P, 6 * B)
             nodes = (Mn @ xt).reshape(S, 6, B).transpose(0, 1)
-            mids = (Mm @ xt).reshape(S - 1, 6, B).transpose(0, 1)
-        nodes, mids = nodes.contiguous(), mids.contiguous()
+            mids = (Mm @ xt).reshape(S - 1, 6, B).transpose(0, 1)  # strided views: read in place by the kernel
         R0 = torch.eye(3, dtype=Xc.dtype, device=Xc.device).expand(B, 3, 3) if beta is None else rot_z(beta)
-        Rs, ps = kernels.pose_chain(nodes[:, :-1], mids, nodes[:, 1:], hb.T, R0,
-                                    exp_fn=kernels.compiled("segment_exp"))
-        na, nv = kernels.compiled("tendon_speeds")(xs.contiguous(), *parts)
+        if self.uses_native:
+            Rs, ps = native.pose_chain(nodes, mids, hb[:, 0], R0)
+            na, nv = native.tendon_speeds(xs, *parts)
+        else:
+            Rs, ps = kernels.pose_chain(nodes[:, :-1].contiguous(), mids.contiguous(), nodes[:, 1:].contiguous(),
+                                        hb.T, R0, exp_fn=kernels.compiled("segment_exp"))
+            na, nv = kernels.compiled("tendon_speeds")(xs.contiguous(), *parts)
         lengths, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, hb, S)
         nodes_aos = nodes.permute(2, 1, 0)
         return dict(

@@ -29,7 +29,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from . import kernels
+from . import kernels, native
 from .robot import FKResult, TendonRobot
 from .routing import routing
 from .statics import strain_tangents
@@ -73,9 +73,9 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
         r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
         x = torch.cat((res.v, res.u), -1)  # (B, S, 6) at the nodes
         if robot.compile:
-            dx = kernels.compiled("strain_tangents")(
-                x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd),
-                robot.kse, robot.kbt)  # (N, 6, B, S)
+            fn = native.strain_tangents if robot.uses_native else kernels.compiled("strain_tangents")
+            dx = fn(x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd),
+                    robot.kse, robot.kbt)  # (N, 6, B, S)
             dx = dx.permute(2, 3, 0, 1)  # (B, S, N, 6)
         else:
             dx = strain_tangents(x, tau, r, rd, robot.kse, robot.kbt).transpose(-1, -2)  # (B, S, N, 6)

@@ -188,6 +188,21 @@ def linear_strain_guess(tau: Tensor, r: Tensor, kse: Tensor, kbt: Tensor) -> Ten
     return torch.cat((v, u), -1)
 
 
+def linear_strain_guess_soa(tau: Tensor, rx: Tensor, ry: Tensor, kse: Tensor, kbt: Tensor) -> Tensor:
+    """:func:`linear_strain_guess` in the kernel layout: tensions ``(B, N)``, in-plane routing
+    components ``(N, B|1, P)`` -> strains ``(6, B, P)``."""
+    B, P = tau.shape[0], rx.shape[-1]
+    if rx.shape[1] == 1:  # routing shared by the batch: Σ τ_i r_i as one matmul
+        sx, sy = tau @ rx[:, 0], tau @ ry[:, 0]
+    else:
+        sx, sy = torch.einsum("bn,nbp->bp", tau, rx), torch.einsum("bn,nbp->bp", tau, ry)
+    xs = torch.zeros(6, B, P, dtype=tau.dtype, device=tau.device)
+    xs[2] = (1 - tau.sum(-1, keepdim=True) / kse[2]).expand(B, P)
+    xs[3] = sy / -kbt[0]
+    xs[4] = sx / kbt[1]
+    return xs
+
+
 def solve_strains(
     tau: Tensor,
     r: Tensor,
@@ -208,7 +223,8 @@ def solve_strains(
     Args:
         tau: tensions ``(..., N)`` (N).
         r, rd: tendon routing and its arc-length derivative, ``(..., P, N, 3)`` (broadcastable
-            against the batch of ``tau``).
+            against the batch of ``tau``); may be ``None`` on the fused path without gradients
+            (``step_fn`` and ``routing_parts`` given).
         kse, kbt: stiffness diagonals ``(3,)``.
         tol: stop when the Newton correction's max-norm is below ``tol · max(1, |x|_∞)``
             (relative for strongly bent robots; default 1e-12 in
@@ -219,8 +235,9 @@ def solve_strains(
         dense_below: batch × points up to which the few-op dense residual/Jacobian is used
             (same values, less per-op overhead); above it the component-wise form.
         step_fn: optional fused Newton step with the signature of
-            :func:`tdcr_torch.robot.kernels.newton_step` (for example its compiled form), used
-            for the iterations that record no graph.
+            :func:`tdcr_torch.robot.kernels.newton_step` (its compiled form, or
+            :func:`tdcr_torch.robot.native.newton_step`, which updates the strains in place),
+            used for the iterations that record no graph.
         routing_parts: ``r, rd`` in the kernel layout (:func:`tdcr_torch.robot.kernels.routing_soa`),
             if the caller already has them.
     """
@@ -228,10 +245,16 @@ def solve_strains(
         raise ValueError(f"grad_mode must be 'implicit' or 'unroll', got {grad_mode!r}")
     if tol is None:
         tol = 1e-12 if tau.dtype == torch.float64 else 1e-5
-    needs_graph = torch.is_grad_enabled() and (tau.requires_grad or r.requires_grad or rd.requires_grad)
+    if r is None and (step_fn is None or routing_parts is None or tau.ndim != 2):
+        raise ValueError("solve_strains: r, rd may be None only with step_fn, routing_parts and tau of shape (B, N)")
+    needs_graph = torch.is_grad_enabled() and (tau.requires_grad or (r is not None and (r.requires_grad or rd.requires_grad)))
+    if r is None and needs_graph:
+        raise ValueError("solve_strains: gradients need the routing r, rd")
     # few-op dense form for small problems (op overhead dominates), component-wise otherwise
-    n_pts = tau.shape[:-1].numel() * r.shape[-3]
-    if n_pts <= dense_below:  # the routing's G Gᵀ is fixed during the solve: build it once
+    n_pts = tau.shape[:-1].numel() * (r.shape[-3] if r is not None else routing_parts[0].shape[-1])
+    if r is None:
+        fj = None
+    elif n_pts <= dense_below:  # the routing's G Gᵀ is fixed during the solve: build it once
         gg = _gg(r)
 
         def fj(x, tau, r, rd, kse, kbt, jacobian=True):
@@ -240,25 +263,29 @@ def solve_strains(
         fj = _residual_and_jacobian
     record = needs_graph and grad_mode == "unroll"
     with torch.set_grad_enabled(record):
-        x = linear_strain_guess(tau, r, kse, kbt) if x0 is None else x0
+        fused = step_fn is not None and not record and tau.ndim == 2
+        x = x0 if x0 is not None or fused else linear_strain_guess(tau, r, kse, kbt)
         it = 0
         step = torch.full(tau.shape[:-1], float("inf"), dtype=tau.dtype, device=tau.device)
         lu = None
         prev = float("inf")
-        if step_fn is not None and not record and tau.ndim == 2:
+        if fused:
             # fused full Newton steps in structure-of-arrays layout (one kernel each when compiled)
             from .kernels import routing_soa
 
             parts = routing_soa(r, rd) if routing_parts is None else routing_parts
             ts = tau.T[..., None].contiguous()
-            xs = x.expand(*tau.shape[:-1], *x.shape[-2:]).permute(2, 0, 1).contiguous()
+            if x0 is None:  # the same linear guess, built in the kernel layout
+                xs = linear_strain_guess_soa(tau, parts[0], parts[1], kse, kbt)
+            else:  # a fresh copy: step_fn may update its input in place
+                xs = x.expand(*tau.shape[:-1], *x.shape[-2:]).permute(2, 0, 1).clone(memory_format=torch.contiguous_format)
             while it < max_iter:
                 xs, step = step_fn(xs, ts, *parts, kse, kbt)
                 it += 1
                 if float(step.max()) < tol:
                     break
             x = xs.permute(1, 2, 0)
-        while it < max_iter and (step_fn is None or record or tau.ndim != 2):
+        while it < max_iter and not fused:
             # Newton for the first two iterations; after that a chord step reusing the last LU
             # factors (error ~1e-6 by then, so one chord step contracts like a Newton step),
             # refreshed whenever a chord step contracts by less than 10x.

@@ -1,0 +1,267 @@
+"""Native (C) kernel of the pose chain, built at first use and called through ``ctypes``.
+
+The pose chain ``g_{j+1} = g_j T_j`` is a short sequential loop along the rod and a wide
+parallel one across the batch. In torch it is ``2K`` batched 3×3 products (``bmm`` of tiny
+matrices: per-call overhead), and TorchInductor turns the unrolled loop into slow code after a
+long compilation. A 60-line C loop (``csrc/pose_chain.c``: segments outside, a block of the batch
+inside, threads across the batch) does it at memory speed and writes the FK output layout
+directly.
+
+It is used by ``TendonRobot(compile=True)`` on the CPU (which already needs a C compiler for
+TorchInductor) when no gradient is recorded. The library is built with the system C compiler
+(``$CC``, ``cc``, ``gcc`` or ``clang``; ``-O3 -march=native``, retried without ``-march=native``)
+into ``$TDCR_CACHE_DIR/native`` (default ``~/.cache/tdcr_torch/native``), keyed by a hash of the
+source, the flags, the compiler and the CPU, and written atomically. If no compiler works,
+:func:`available` is ``False`` (with one warning) and the torch chain is used.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+__all__ = ["available", "newton_step", "strain_tangents", "tendon_speeds", "routing_soa", "pose_chain"]
+
+_CSRC = Path(__file__).with_name("csrc")
+_FLAGS = ["-O3", "-shared", "-fPIC", "-std=c11", "-fno-math-errno"]
+_TYPES = {torch.float64: "double", torch.float32: "float"}
+_P, _I64 = ctypes.c_void_p, ctypes.c_int64
+_SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
+    "pose_chain": [_I64, _I64, _P, _I64, _I64, _P, _I64, _I64, _P, _I64, _P, _I64, _P, _P, ctypes.c_int],
+    "newton_step": [_I64, _I64, _P, _P, _P, _P, _P, _P, _I64, _P, _P, _P, ctypes.c_int],
+    "strain_tangents": [_I64, _I64, _P, _P, _P, _P, _P, _P, _I64, _P, _P, _P, ctypes.c_int],
+    "tendon_speeds": [_I64, _I64, _I64, _P, _P, _P, _P, _P, _I64, _P, _P, ctypes.c_int],
+    "routing": [_I64, _I64, _I64, _I64, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
+}
+_SOURCES = {"pose_chain": "pose_chain.c", "newton_step": "strain_local.c", "strain_tangents": "strain_local.c",
+            "tendon_speeds": "strain_local.c", "routing": "routing.c"}
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("TDCR_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "tdcr_torch")
+    return Path(root) / "native"
+
+
+def _compiler() -> str | None:
+    for c in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if c and shutil.which(c):
+            return shutil.which(c)
+    return None
+
+
+def _cpu_id() -> str:
+    """What ``-march=native`` depends on: the CPU's model and feature flags."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features", "CPU part"))]
+        return "\n".join(sorted(set(keep)))
+    except OSError:
+        return platform.processor() or platform.machine()
+
+
+def _build(cc: str, source: str, defines: dict) -> Path:
+    """Compile ``csrc/<source>`` with ``defines`` unless a cached build exists; returns the
+    library's path."""
+    src_path = _CSRC / source
+    src = src_path.read_bytes()
+    dflags = [f"-D{k}={v}" for k, v in sorted(defines.items())]
+    tag = "_".join([src_path.stem] + [str(v) for _, v in sorted(defines.items())])
+    err = ""
+    for extra in (["-march=native", "-fopenmp"], ["-fopenmp"], []):  # the last: one thread
+        flags = _FLAGS + extra + dflags
+        key = hashlib.sha256(b"\0".join([src, " ".join(flags).encode(), cc.encode(), _cpu_id().encode(),
+                                         platform.machine().encode()])).hexdigest()[:20]
+        out = _cache_dir() / f"tdcr_{tag}_{key}.so"
+        if out.exists():
+            return out
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+        os.close(fd)
+        try:
+            res = subprocess.run([cc, *flags, str(src_path), "-o", tmp], capture_output=True, text=True, timeout=120)
+            if res.returncode == 0:
+                os.replace(tmp, out)  # atomic: a concurrent build or a killed one never leaves a partial file
+                return out
+            err = res.stderr.strip()
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    raise RuntimeError(f"compiling {src_path.name} with {cc} failed: {err[-500:]}")
+
+
+@functools.lru_cache(maxsize=None)
+def _library(source: str, real: str, n_tendons: int):
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler found ($CC, cc, gcc, clang)")
+    defines = {"REAL": real} if n_tendons == 0 else {"REAL": real, "NT": n_tendons}
+    return ctypes.CDLL(str(_build(cc, source, defines)))
+
+
+@functools.lru_cache(maxsize=None)
+def _lib(kernel: str, real: str, n_tendons: int = 0):
+    fn = getattr(_library(_SOURCES[kernel], real, n_tendons), f"tdcr_{kernel}")
+    fn.argtypes = _SIGNATURES[kernel]
+    fn.restype = None
+    return fn
+
+
+@functools.lru_cache(maxsize=None)
+def available(dtype: torch.dtype = torch.float64, n_tendons: int | None = None) -> bool:
+    """Whether the native pose chain (and, given ``n_tendons``, the strain kernels for that many
+    tendons) can be used for ``dtype`` here. Builds them on the first call (about a second in
+    all; then cached on disk)."""
+    if dtype not in _TYPES:
+        return False
+    try:
+        _lib("pose_chain", _TYPES[dtype])
+        _lib("routing", _TYPES[dtype])
+        if n_tendons is not None:
+            _lib("newton_step", _TYPES[dtype], int(n_tendons))
+        return True
+    except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+        warnings.warn(f"tdcr_torch: native kernels unavailable ({e}); using the torch ones", RuntimeWarning)
+        return False
+
+
+def _check_cpu(name: str, *ts: Tensor) -> None:
+    for t in ts:
+        if t.device.type != "cpu" or t.dtype != ts[0].dtype or t.dtype not in _TYPES:
+            raise ValueError(f"native {name}: needs float32/float64 CPU tensors of one dtype, got {t.dtype} on {t.device}")
+
+
+def _routing_args(name: str, N: int, B: int, P: int, parts) -> tuple[list, int]:
+    """Contiguous routing components ``(N, B|1, P)`` and their batch stride (``P`` or 0)."""
+    parts = [c.contiguous() for c in parts]
+    if any(tuple(c.shape) not in ((N, 1, P), (N, B, P)) or c.shape != parts[0].shape for c in parts):
+        raise ValueError(f"native {name}: routing shapes {[tuple(c.shape) for c in parts]} do not match "
+                         f"(N, B|1, P) = ({N}, {B}|1, {P})")
+    return parts, (P if parts[0].shape[1] == B and B > 1 else 0)
+
+
+def newton_step(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
+                kse: Tensor, kbt: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`tdcr_torch.robot.kernels.newton_step` in C, updating ``x`` **in place**.
+
+    Args:
+        x: strains ``(6, B, P)``, contiguous (overwritten with the new strains).
+        tau: tensions ``(N, B, 1)`` or ``(N, B)``.
+        rx, ry, rdx, rdy: routing components ``(N, B|1, P)``.
+        kse, kbt: stiffness diagonals ``(3,)``.
+
+    Returns:
+        ``x`` and the correction's max-norm relative to ``max(1, |x|_∞)`` per batch element
+        ``(B,)`` (NaN where a strain is not finite).
+    """
+    _check_cpu("newton_step", x, tau, rx, ry, rdx, rdy, kse, kbt)
+    _, B, P = x.shape
+    N = tau.shape[0]
+    if not x.is_contiguous():
+        raise ValueError("native newton_step: x must be contiguous (it is updated in place)")
+    parts, rb = _routing_args("newton_step", N, B, P, (rx, ry, rdx, rdy))
+    tau, kse, kbt = tau.reshape(N, B).contiguous(), kse.contiguous(), kbt.contiguous()
+    step = torch.empty(B, dtype=x.dtype)
+    _lib("newton_step", _TYPES[x.dtype], N)(B, P, x.data_ptr(), tau.data_ptr(), *(c.data_ptr() for c in parts), rb,
+                                             kse.data_ptr(), kbt.data_ptr(), step.data_ptr(), torch.get_num_threads())
+    return x, step
+
+
+def strain_tangents(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
+                    kse: Tensor, kbt: Tensor) -> Tensor:
+    """:func:`tdcr_torch.robot.kernels.strain_tangents` in C: ``∂x/∂τ_n`` at a solution
+    ``x (6, B, P)``; returns ``(N, 6, B, P)``."""
+    _check_cpu("strain_tangents", x, tau, rx, ry, rdx, rdy, kse, kbt)
+    _, B, P = x.shape
+    N = tau.shape[0]
+    parts, rb = _routing_args("strain_tangents", N, B, P, (rx, ry, rdx, rdy))
+    x, tau, kse, kbt = x.contiguous(), tau.reshape(N, B).contiguous(), kse.contiguous(), kbt.contiguous()
+    out = torch.empty(N, 6, B, P, dtype=x.dtype)
+    _lib("strain_tangents", _TYPES[x.dtype], N)(B, P, x.data_ptr(), tau.data_ptr(), *(c.data_ptr() for c in parts),
+                                                 rb, kse.data_ptr(), kbt.data_ptr(), out.data_ptr(),
+                                                 torch.get_num_threads())
+    return out
+
+
+def tendon_speeds(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`tdcr_torch.robot.kernels.tendon_speeds` in C: ``|ṗ_i| (N, B, P)`` and
+    ``|v| (B, P)`` from strains ``x (6, B, P)``."""
+    _check_cpu("tendon_speeds", x, rx, ry, rdx, rdy)
+    _, B, P = x.shape
+    N = rx.shape[0]
+    parts, rb = _routing_args("tendon_speeds", N, B, P, (rx, ry, rdx, rdy))
+    x = x.contiguous()
+    na = torch.empty(N, B, P, dtype=x.dtype)
+    nv = torch.empty(B, P, dtype=x.dtype)
+    _lib("tendon_speeds", _TYPES[x.dtype], N)(B, P, 0, x.data_ptr(), *(c.data_ptr() for c in parts), rb,
+                                               na.data_ptr(), nv.data_ptr(), torch.get_num_threads())
+    return na, nv
+
+
+def routing_soa(theta_c: Tensor, dist_c: Tensor, s: Tensor) -> list[Tensor]:
+    """:func:`tdcr_torch.robot.routing.routing` followed by
+    :func:`tdcr_torch.robot.kernels.routing_soa`, in C: ``[r_x, r_y, ṙ_x, ṙ_y]``, each
+    ``(N, B, P)``, at material arc lengths ``s (B, P)`` (m) from the ``(N, K)`` polynomial
+    coefficients of ``θ(σ)`` and ``D(σ)``."""
+    _check_cpu("routing", s, theta_c, dist_c)
+    B, P = s.shape
+    N = theta_c.shape[0]
+    if theta_c.ndim != 2 or dist_c.ndim != 2 or dist_c.shape[0] != N:
+        raise ValueError(f"native routing: theta_c {tuple(theta_c.shape)} and dist_c {tuple(dist_c.shape)} "
+                         "must both be (N, K)")
+    KC = max(theta_c.shape[1], dist_c.shape[1])  # zero-pad the higher orders to a common length
+    theta_c = torch.nn.functional.pad(theta_c, (0, KC - theta_c.shape[1])).contiguous()
+    dist_c = torch.nn.functional.pad(dist_c, (0, KC - dist_c.shape[1])).contiguous()
+    s = s.contiguous()
+    out = torch.empty(4, N, B, P, dtype=s.dtype)
+    _lib("routing", _TYPES[s.dtype])(B, P, N, KC, s.data_ptr(), theta_c.data_ptr(), dist_c.data_ptr(),
+                                     *(out[i].data_ptr() for i in range(4)), torch.get_num_threads())
+    return list(out.unbind(0))
+
+
+def pose_chain(nodes: Tensor, mids: Tensor, h: Tensor, R0: Tensor) -> tuple[Tensor, Tensor]:
+    """Node poses from the strains: the fourth-order Magnus step and exact SE(3) exponential of
+    every segment (:func:`tdcr_torch.robot.kernels.segment_exp`) chained from ``g_0 = (R0, 0)``
+    (:func:`tdcr_torch.robot.lie.compose_chain`), in one C pass. No autograd graph.
+
+    Args:
+        nodes: strains at the nodes ``(6, K+1, B)``; any strides with the batch index contiguous.
+        mids: strains at the segment midpoints ``(6, K, B)``, likewise.
+        h: segment length ``(B,)`` or ``(1,)`` (m).
+        R0: base rotation ``(B, 3, 3)`` (a batch stride of 0, e.g. an expanded identity, is kept).
+
+    Returns:
+        rotations ``(B, K+1, 3, 3)`` and positions ``(B, K+1, 3)`` (``positions[:, 0] = 0``).
+    """
+    _check_cpu("pose_chain", nodes, mids, h, R0)
+    _, S, B = nodes.shape
+    K = S - 1
+    if tuple(mids.shape) != (6, K, B) or tuple(R0.shape) != (B, 3, 3) or h.numel() not in (1, B) or nodes.shape[0] != 6:
+        raise ValueError(f"native pose_chain: shapes nodes {tuple(nodes.shape)}, mids {tuple(mids.shape)}, "
+                         f"h {tuple(h.shape)}, R0 {tuple(R0.shape)} do not match (6, K+1, B), (6, K, B), (B|1,), (B, 3, 3)")
+    if nodes.stride(2) != 1 and B > 1:
+        nodes = nodes.contiguous()
+    if mids.stride(2) != 1 and B > 1:
+        mids = mids.contiguous()
+    h = h.reshape(-1).contiguous()
+    if R0.stride()[1:] != (3, 1) or (B > 1 and R0.stride(0) not in (0, 9)):
+        R0 = R0.contiguous()
+    dt = nodes.dtype
+    Rs = torch.empty(B, S, 3, 3, dtype=dt)
+    ps = torch.empty(B, S, 3, dtype=dt)
+    _lib("pose_chain", _TYPES[dt])(B, K, nodes.data_ptr(), nodes.stride(0), nodes.stride(1), mids.data_ptr(),
+                                   mids.stride(0), mids.stride(1), h.data_ptr(), 1 if h.numel() > 1 else 0,
+                                   R0.data_ptr(), R0.stride(0) if B > 1 else 9, Rs.data_ptr(), ps.data_ptr(),
+                                   torch.get_num_threads())
+    return Rs, ps

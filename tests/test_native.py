@@ -1,0 +1,176 @@
+"""C kernels (tdcr_torch.robot.native, used by TendonRobot(compile=True) on the CPU) against the
+torch references: each kernel alone, then the whole FK and the IK's sensitivity Jacobian."""
+
+import math
+
+import pytest
+import torch
+
+from tdcr_torch.robot import TendonRobot, kernels, native, statics
+from tdcr_torch.robot.lie import compose_chain, magnus4_simpson, se3_exp, so3_exp
+from tdcr_torch.robot.routing import poly_coeffs, routing
+from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+
+from conftest import ROOT, random_q
+
+pytestmark = pytest.mark.skipif(not native.available(torch.float64), reason="no C compiler for the native kernels")
+
+
+def _strain_problem(robot, B, seed, S=21):
+    q = random_q(robot, B, seed=seed)
+    tau, ell, _ = robot.split_q(q)
+    _, _, _, r, rd, _, _ = robot._grid(ell, S, 0)
+    x = statics.linear_strain_guess(tau, r, robot.kse, robot.kbt)
+    x = x + 0.05 * torch.randn(x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype)
+    return tau, r, rd, x
+
+
+@pytest.mark.parametrize("name", ["plane", "pleural"])  # shared routing / per-configuration routing
+def test_native_newton_step_equals_reference(name, request):
+    """x − J⁻¹F with the component-wise residual/Jacobian and a LAPACK solve, to 1e-12 relative;
+    the step size as defined by kernels.newton_step; the input is updated in place."""
+    robot = request.getfixturevalue(name)
+    tau, r, rd, x = _strain_problem(robot, 37, seed=3)
+    F, J, _ = statics._residual_and_jacobian(x, tau, r, rd, robot.kse, robot.kbt)
+    ref = x - torch.linalg.solve(J, F[..., None])[..., 0]
+    xs = x.permute(2, 0, 1).contiguous()
+    out, step = native.newton_step(xs, tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd), robot.kse, robot.kbt)
+    assert out.data_ptr() == xs.data_ptr()
+    out = out.permute(1, 2, 0)
+    scale = ref.abs().amax((-1, -2)).clamp_min(1.0)
+    assert ((out - ref).abs().amax((-1, -2)) / scale).max() < 1e-12
+    want = (ref - x).abs().amax((-1, -2)) / scale
+    assert torch.allclose(step, want, rtol=1e-9, atol=1e-15)
+
+
+def test_native_newton_step_reports_nan(plane):
+    """A non-finite strain makes that configuration's step NaN (so the solve is not 'converged'),
+    the others are unaffected."""
+    tau, r, rd, x = _strain_problem(plane, 5, seed=4)
+    x[2, 3, 0] = float("nan")
+    xs = x.permute(2, 0, 1).contiguous()
+    _, step = native.newton_step(xs, tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd), plane.kse, plane.kbt)
+    assert torch.isnan(step[2]) and bool(torch.isfinite(step[[0, 1, 3, 4]]).all())
+
+
+@pytest.mark.parametrize("name", ["plane", "pleural"])
+def test_native_strain_tangents_and_speeds_equal_reference(name, request):
+    robot = request.getfixturevalue(name)
+    tau, r, rd, x = _strain_problem(robot, 9, seed=5)
+    parts = kernels.routing_soa(r, rd)
+    ref = statics.strain_tangents(x, tau, r, rd, robot.kse, robot.kbt)  # (B, P, 6, N), LAPACK solve
+    got = native.strain_tangents(x.permute(2, 0, 1).contiguous(), tau.T.contiguous(), *parts, robot.kse, robot.kbt)
+    got = got.permute(2, 3, 1, 0)  # (N, 6, B, P) -> (B, P, 6, N)
+    assert (got - ref).abs().max() <= 1e-12 * ref.abs().max()
+    na, nv = native.tendon_speeds(x.permute(2, 0, 1).contiguous(), *parts)
+    na_ref, _ = statics.tendon_tangents(x, r, rd)
+    assert (na.permute(1, 2, 0) - na_ref[..., 0]).abs().max() < 1e-15
+    assert (nv - x[..., :3].norm(dim=-1)).abs().max() < 1e-15
+
+
+def test_native_routing_equals_reference():
+    """General polynomials (cubic θ, quadratic D, different orders): r and ṙ to 1e-15 m."""
+    th = poly_coeffs([(0.3, 20.0, -50.0, 400.0), (1.0,), (-1.5, -50.0)], dtype=torch.float64)
+    dist = poly_coeffs([(0.01, -0.01, 0.05), (0.0025,), (0.003, 0.001)], dtype=torch.float64)
+    s = torch.rand(6, 33, generator=torch.Generator().manual_seed(6), dtype=torch.float64) * 0.2
+    r, rd = routing(th, dist, s)
+    want = kernels.routing_soa(r, rd)
+    got = native.routing_soa(th, dist, s)
+    for a, b in zip(got, want):
+        assert a.shape == b.shape and (a - b).abs().max() < 1e-15
+
+
+@pytest.mark.parametrize("scale", [1.0, 150.0])  # 150: most segments take the sin/cos branch (θ² ≥ 1/4)
+@pytest.mark.parametrize("B", [1, 5, 70])  # below, at and above the kernel's block of 32
+def test_native_pose_chain_equals_magnus_and_compose_chain(B, scale):
+    g = torch.Generator().manual_seed(B)
+    K = 12
+    x = torch.randn(B, 2 * K + 1, 6, generator=g, dtype=torch.float64) * scale
+    x[..., 2] += 1
+    h = 0.002 + 0.01 * torch.rand(B, 1, generator=g, dtype=torch.float64)
+    R0 = so3_exp(torch.randn(B, 3, generator=g, dtype=torch.float64))
+    Rj, tj = se3_exp(*magnus4_simpson(x[:, 0:-1:2], x[:, 1::2], x[:, 2::2], h))
+    theta = (x[:, 1::2, 3:] * h[..., None]).norm(dim=-1)
+    Rref, pref = compose_chain(R0, Rj, tj, scan_below=0)
+    soa = x.permute(2, 1, 0)  # (6, 2K+1, B): strided views, batch index contiguous after the copy below
+    xt = soa.contiguous()
+    for R0_, hh in ((R0, h[:, 0]), (torch.eye(3, dtype=torch.float64).expand(B, 3, 3), h[:1, 0].expand(B))):
+        if R0_ is not R0:  # shared base frame and segment length: stride-0 arguments
+            Rj2, tj2 = se3_exp(*magnus4_simpson(x[:, 0:-1:2], x[:, 1::2], x[:, 2::2], hh[:, None]))
+            Rref, pref = compose_chain(R0_, Rj2, tj2, scan_below=0)
+        R, p = native.pose_chain(xt[:, ::2], xt[:, 1::2], hh, R0_)
+        assert R.shape == (B, K + 1, 3, 3) and p.shape == (B, K + 1, 3)
+        assert (R - Rref).abs().max() < 1e-13 and (p - pref).abs().max() < 1e-13 * max(1.0, float(pref.abs().max()))
+    if scale > 1:
+        assert float((theta**2 >= 0.25).float().mean()) > 0.5
+
+
+def test_native_exp_series_switch_is_continuous():
+    """The Taylor series (θ² < 1/4) and the sin/cos branch meet at θ = 1/2 to 1e-16."""
+    B = 2
+    for th in (0.5 - 1e-9, 0.5 + 1e-9):
+        u = torch.tensor([[0.0, th, 0.0]], dtype=torch.float64)
+        x = torch.zeros(B, 3, 6, dtype=torch.float64)
+        x[..., 3:] = u
+        h = torch.ones(B, dtype=torch.float64)
+        xt = x.permute(2, 1, 0).contiguous()
+        R, p = native.pose_chain(xt[:, ::2], xt[:, 1::2], h, torch.eye(3, dtype=torch.float64).expand(B, 3, 3))
+        # exact: rotation about y by θ, translation of the zero v is 0
+        assert abs(float(R[0, 1, 0, 0]) - math.cos(th)) < 2e-16
+        assert abs(float(R[0, 1, 0, 2]) - math.sin(th)) < 2e-16
+
+
+@pytest.mark.parametrize("robot_file,dtype,tol", [
+    ("paper_plane", torch.float64, 1e-13),
+    ("paper_pleural", torch.float64, 1e-13),
+    ("paper_plane", torch.float32, 2e-6),
+    ("paper_pleural", torch.float32, 2e-6),
+])
+def test_native_fk_equals_eager_fk(robot_file, dtype, tol):
+    """compile=True on the CPU (the C kernels) gives the eager FK's results: every output field,
+    float64 to 1e-13 (m, 1/m, relative to max(1, |x|)), float32 to 2e-6; the IK's sensitivity
+    Jacobian agrees too; gradients come from the eager path."""
+    path = ROOT / "configs/robots" / f"{robot_file}.yaml"
+    eager = TendonRobot(path, dtype=dtype)
+    fast = TendonRobot(path, dtype=dtype, compile=True)
+    assert fast.uses_native
+    for B in (1, 37):
+        q = random_q(eager, B, seed=B)
+        with torch.no_grad():
+            a, b = eager.fk(q), fast.fk(q)
+        for f in ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length"):
+            x, y = getattr(a, f), getattr(b, f)
+            assert x.shape == y.shape, f
+            assert (x - y).abs().max() <= tol * max(1.0, float(x.abs().max())), f
+        assert bool(b.converged.all())
+    q = random_q(eager, 4, seed=9)
+    _, Ja = tip_jacobian_sensitivity(eager, q)
+    _, Jb = tip_jacobian_sensitivity(fast, q)
+    assert (Ja - Jb).abs().max() <= 1e3 * tol * float(Ja.abs().max())
+    q.requires_grad_(True)
+    (ga,) = torch.autograd.grad(eager.fk(q).tip.sum(), q)
+    (gb,) = torch.autograd.grad(fast.fk(q).tip.sum(), q)
+    assert (ga - gb).abs().max() <= 1e3 * tol * float(ga.abs().max())
+
+
+def test_native_build_is_cached_and_atomic(tmp_path, monkeypatch):
+    """A build goes to $TDCR_CACHE_DIR/native under a content key; a second build reuses it; no
+    temporary files are left behind."""
+    monkeypatch.setenv("TDCR_CACHE_DIR", str(tmp_path))
+    cc = native._compiler()
+    a = native._build(cc, "pose_chain.c", {"REAL": "double"})
+    mtime = a.stat().st_mtime_ns
+    b = native._build(cc, "pose_chain.c", {"REAL": "double"})
+    assert a == b and b.stat().st_mtime_ns == mtime and a.parent == tmp_path / "native"
+    assert [p.name for p in a.parent.iterdir()] == [a.name]
+
+
+def test_native_bad_input_named():
+    x = torch.zeros(6, 2, 3, dtype=torch.float64)
+    with pytest.raises(ValueError, match="native newton_step: routing shapes"):
+        native.newton_step(x, torch.zeros(2, 2, 1, dtype=torch.float64), *[torch.zeros(2, 1, 4, dtype=torch.float64)] * 4,
+                           torch.ones(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="float32/float64 CPU"):
+        native.tendon_speeds(x.float(), *[torch.zeros(2, 1, 3, dtype=torch.float64)] * 4)
+    with pytest.raises(ValueError, match="compile: expected"):
+        TendonRobot(ROOT / "configs/robots/paper_plane.yaml", compile="fast")
