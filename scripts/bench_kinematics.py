@@ -121,7 +121,7 @@ def _measure(args, spec) -> dict:
                 result["fk"].append({"dtype": str(dtype).replace("torch.", ""), "compiled": bool(compiled),
                                      "backend": backend, "batch": B,
                                      "ms_per_call": 1e3 * dt, "fk_per_second": B / dt})
-    robot = TendonRobot(spec)
+    robot = TendonRobot(spec, compile=False)  # the eager rows
     q = _random_q(robot, 1, seed=7)
     tgt = robot.fk(q).tip
     reps = 3 if args.quick else 10

@@ -71,7 +71,7 @@ def test_compiled_fk_equals_eager_fk(robot_file, dtype, tol):
     results: every output field, float64 to 1e-13 (m, 1/m), float32 to 2e-6; gradients (which
     always come from the eager path) agree too."""
     path = ROOT / "configs/robots" / f"{robot_file}.yaml"
-    eager = TendonRobot(path, dtype=dtype)
+    eager = TendonRobot(path, dtype=dtype, compile=False)
     fast = TendonRobot(path, dtype=dtype, compile="inductor")
     assert not fast.uses_native
     for B in (1, 37):

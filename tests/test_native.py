@@ -43,6 +43,26 @@ def test_native_newton_step_equals_reference(name, request):
     assert torch.allclose(step, want, rtol=1e-9, atol=1e-15)
 
 
+@pytest.mark.parametrize("name", ["plane", "pleural"])
+def test_native_newton_solve_equals_repeated_steps(name, request):
+    """The in-kernel iterations (each configuration to its own tolerance) reach the strains of
+    repeated single steps to 1e-14 relative, report per-configuration iterations and steps below
+    the tolerance, and stop at max_iter."""
+    robot = request.getfixturevalue(name)
+    tau, r, rd, x = _strain_problem(robot, 23, seed=7)
+    parts, ts = kernels.routing_soa(r, rd), tau.T[..., None].contiguous()
+    xs = x.permute(2, 0, 1).contiguous()
+    ref = xs.clone()
+    for _ in range(8):
+        ref, _ = native.newton_step(ref, ts, *parts, robot.kse, robot.kbt)
+    got, step, its = native.newton_solve(xs.clone(), ts, *parts, robot.kse, robot.kbt, tol=1e-12, max_iter=30)
+    scale = ref.abs().amax((0, 2)).clamp_min(1.0)
+    assert ((got - ref).abs().amax((0, 2)) / scale).max() < 1e-14
+    assert bool((step < 1e-12).all()) and its.dtype == torch.int64 and 2 <= int(its.min()) <= int(its.max()) <= 8
+    _, step2, its2 = native.newton_solve(xs.clone(), ts, *parts, robot.kse, robot.kbt, tol=1e-12, max_iter=2)
+    assert bool((its2 == 2).all()) and bool((step2 > 1e-12).any())
+
+
 def test_native_newton_step_reports_nan(plane):
     """A non-finite strain makes that configuration's step NaN (so the solve is not 'converged'),
     the others are unaffected."""
@@ -131,7 +151,7 @@ def test_native_fk_equals_eager_fk(robot_file, dtype, tol):
     float64 to 1e-13 (m, 1/m, relative to max(1, |x|)), float32 to 2e-6; the IK's sensitivity
     Jacobian agrees too; gradients come from the eager path."""
     path = ROOT / "configs/robots" / f"{robot_file}.yaml"
-    eager = TendonRobot(path, dtype=dtype)
+    eager = TendonRobot(path, dtype=dtype, compile=False)
     fast = TendonRobot(path, dtype=dtype, compile=True)
     assert fast.uses_native
     for B in (1, 37):
@@ -153,6 +173,17 @@ def test_native_fk_equals_eager_fk(robot_file, dtype, tol):
     assert (ga - gb).abs().max() <= 1e3 * tol * float(ga.abs().max())
 
 
+def test_default_robot_uses_native_kernels():
+    """compile="auto" (the default) takes the C kernels on the CPU; compile=False is eager."""
+    path = ROOT / "configs/robots/paper_plane.yaml"
+    auto, eager = TendonRobot(path), TendonRobot(path, compile=False)
+    assert auto.compile_mode == "auto" and auto.fused and auto.uses_native
+    assert not eager.fused and not eager.uses_native
+    q = random_q(eager, 16, seed=11)
+    with torch.no_grad():
+        assert (auto.fk(q).positions - eager.fk(q).positions).abs().max() < 1e-15
+
+
 def test_native_build_is_cached_and_atomic(tmp_path, monkeypatch):
     """A build goes to $TDCR_CACHE_DIR/native under a content key; a second build reuses it; no
     temporary files are left behind."""
@@ -167,7 +198,7 @@ def test_native_build_is_cached_and_atomic(tmp_path, monkeypatch):
 
 def test_native_bad_input_named():
     x = torch.zeros(6, 2, 3, dtype=torch.float64)
-    with pytest.raises(ValueError, match="native newton_step: routing shapes"):
+    with pytest.raises(ValueError, match="native newton_solve: routing shapes"):
         native.newton_step(x, torch.zeros(2, 2, 1, dtype=torch.float64), *[torch.zeros(2, 1, 4, dtype=torch.float64)] * 4,
                            torch.ones(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64))
     with pytest.raises(ValueError, match="float32/float64 CPU"):

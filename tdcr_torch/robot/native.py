@@ -1,18 +1,29 @@
-"""Native (C) kernel of the pose chain, built at first use and called through ``ctypes``.
+"""Native (C) kernels of the FK hot path, built at first use and called through ``ctypes``.
 
-The pose chain ``g_{j+1} = g_j T_j`` is a short sequential loop along the rod and a wide
-parallel one across the batch. In torch it is ``2K`` batched 3×3 products (``bmm`` of tiny
-matrices: per-call overhead), and TorchInductor turns the unrolled loop into slow code after a
-long compilation. A 60-line C loop (``csrc/pose_chain.c``: segments outside, a block of the batch
-inside, threads across the batch) does it at memory speed and writes the FK output layout
-directly.
+``TendonRobot(compile=True)`` on the CPU runs, when no gradient is recorded:
 
-It is used by ``TendonRobot(compile=True)`` on the CPU (which already needs a C compiler for
-TorchInductor) when no gradient is recorded. The library is built with the system C compiler
-(``$CC``, ``cc``, ``gcc`` or ``clang``; ``-O3 -march=native``, retried without ``-march=native``)
-into ``$TDCR_CACHE_DIR/native`` (default ``~/.cache/tdcr_torch/native``), keyed by a hash of the
-source, the flags, the compiler and the CPU, and written atomically. If no compiler works,
-:func:`available` is ``False`` (with one warning) and the torch chain is used.
+* :func:`newton_solve` — the Newton iterations of the local equilibrium (the equations of
+  :mod:`tdcr_torch.robot.statics`): residual, 6×6 Jacobian and its ``LDLᵀ`` solve per point in
+  registers, vectorized along the points, each configuration iterating to its own tolerance;
+* :func:`strain_tangents` — ``∂x/∂τ`` at the solution (the IK's sensitivity Jacobian);
+* :func:`routing_soa` — tendon routing and its derivative (per-configuration with insertion);
+* :func:`tendon_speeds` — the integrands of the tendon and backbone lengths;
+* :func:`pose_chain` — fourth-order Magnus step, exact SE(3) exponential and composition along
+  the rod in one pass (segments outside, a block of configurations inside), writing the FK's
+  output layout.
+
+They compute what :mod:`tdcr_torch.robot.kernels` (TorchInductor) computes; tests check both
+against the eager FK. Why C: a Newton step that keeps its 21 Jacobian entries in registers is one
+pass over memory (TorchInductor's kernel stored ~45 intermediates per point), and the pose chain
+is ``2K`` tiny batched products in torch.
+
+Build: the sources in ``csrc/`` are compiled with the system C compiler (``$CC``, ``cc``, ``gcc``
+or ``clang``; ``-O3 -march=native -fopenmp``, retried with fewer flags) into
+``$TDCR_CACHE_DIR/native`` (default ``~/.cache/tdcr_torch/native``), keyed by a hash of the
+source, the flags, the compiler and the CPU, written atomically (about 1.3 s per dtype the first
+time). Built with ``-fopenmp`` in a process that already holds torch's ``libgomp.so.1``, the
+kernels run on torch's OpenMP threads. If no compiler works, :func:`available` is ``False`` (with
+one warning) and ``compile=True`` falls back to TorchInductor.
 """
 
 from __future__ import annotations
@@ -31,7 +42,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["available", "newton_step", "strain_tangents", "tendon_speeds", "routing_soa", "pose_chain"]
+__all__ = ["available", "newton_solve", "newton_step", "strain_tangents", "tendon_speeds", "routing_soa", "pose_chain"]
 
 _CSRC = Path(__file__).with_name("csrc")
 _FLAGS = ["-O3", "-shared", "-fPIC", "-std=c11", "-fno-math-errno"]
@@ -39,12 +50,12 @@ _TYPES = {torch.float64: "double", torch.float32: "float"}
 _P, _I64 = ctypes.c_void_p, ctypes.c_int64
 _SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
     "pose_chain": [_I64, _I64, _P, _I64, _I64, _P, _I64, _I64, _P, _I64, _P, _I64, _P, _P, ctypes.c_int],
-    "newton_step": [_I64, _I64, _P, _P, _P, _P, _P, _P, _I64, _P, _P, _P, ctypes.c_int],
+    "newton_solve": [_I64, _I64, _P, _P, _P, _P, _P, _P, _I64, _P, _P, ctypes.c_double, _I64, _P, _P, ctypes.c_int],
     "strain_tangents": [_I64, _I64, _P, _P, _P, _P, _P, _P, _I64, _P, _P, _P, ctypes.c_int],
     "tendon_speeds": [_I64, _I64, _I64, _P, _P, _P, _P, _P, _I64, _P, _P, ctypes.c_int],
     "routing": [_I64, _I64, _I64, _I64, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
 }
-_SOURCES = {"pose_chain": "pose_chain.c", "newton_step": "strain_local.c", "strain_tangents": "strain_local.c",
+_SOURCES = {"pose_chain": "pose_chain.c", "newton_solve": "strain_local.c", "strain_tangents": "strain_local.c",
             "tendon_speeds": "strain_local.c", "routing": "routing.c"}
 
 
@@ -79,7 +90,10 @@ def _build(cc: str, source: str, defines: dict) -> Path:
     dflags = [f"-D{k}={v}" for k, v in sorted(defines.items())]
     tag = "_".join([src_path.stem] + [str(v) for _, v in sorted(defines.items())])
     err = ""
-    for extra in (["-march=native", "-fopenmp"], ["-fopenmp"], []):  # the last: one thread
+    # the first that builds: 512-bit vectors where the CPU has them (−19 % for the Newton step
+    # alone on AVX-512, within noise in the whole FK), native ISA, portable ISA, no OpenMP (one thread)
+    for extra in (["-march=native", "-mprefer-vector-width=512", "-fopenmp"], ["-march=native", "-fopenmp"],
+                  ["-fopenmp"], []):
         flags = _FLAGS + extra + dflags
         key = hashlib.sha256(b"\0".join([src, " ".join(flags).encode(), cc.encode(), _cpu_id().encode(),
                                          platform.machine().encode()])).hexdigest()[:20]
@@ -129,7 +143,7 @@ def available(dtype: torch.dtype = torch.float64, n_tendons: int | None = None) 
         _lib("pose_chain", _TYPES[dtype])
         _lib("routing", _TYPES[dtype])
         if n_tendons is not None:
-            _lib("newton_step", _TYPES[dtype], int(n_tendons))
+            _lib("newton_solve", _TYPES[dtype], int(n_tendons))
         return True
     except (OSError, RuntimeError, subprocess.SubprocessError) as e:
         warnings.warn(f"tdcr_torch: native kernels unavailable ({e}); using the torch ones", RuntimeWarning)
@@ -151,9 +165,11 @@ def _routing_args(name: str, N: int, B: int, P: int, parts) -> tuple[list, int]:
     return parts, (P if parts[0].shape[1] == B and B > 1 else 0)
 
 
-def newton_step(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
-                kse: Tensor, kbt: Tensor) -> tuple[Tensor, Tensor]:
-    """:func:`tdcr_torch.robot.kernels.newton_step` in C, updating ``x`` **in place**.
+def newton_solve(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
+                 kse: Tensor, kbt: Tensor, *, tol: float, max_iter: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Newton iterations of the local equilibrium in C, updating ``x`` **in place**: each
+    configuration iterates (its points and routing staying in cache) until its correction's
+    max-norm relative to ``max(1, |x|_∞)`` is below ``tol``, at most ``max_iter`` times.
 
     Args:
         x: strains ``(6, B, P)``, contiguous (overwritten with the new strains).
@@ -162,19 +178,31 @@ def newton_step(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy
         kse, kbt: stiffness diagonals ``(3,)``.
 
     Returns:
-        ``x`` and the correction's max-norm relative to ``max(1, |x|_∞)`` per batch element
-        ``(B,)`` (NaN where a strain is not finite).
+        ``x``, the last step per configuration ``(B,)`` (NaN where a strain is not finite) and the
+        iterations done per configuration ``(B,)`` (int64).
     """
-    _check_cpu("newton_step", x, tau, rx, ry, rdx, rdy, kse, kbt)
+    _check_cpu("newton_solve", x, tau, rx, ry, rdx, rdy, kse, kbt)
     _, B, P = x.shape
     N = tau.shape[0]
     if not x.is_contiguous():
-        raise ValueError("native newton_step: x must be contiguous (it is updated in place)")
-    parts, rb = _routing_args("newton_step", N, B, P, (rx, ry, rdx, rdy))
+        raise ValueError("native newton_solve: x must be contiguous (it is updated in place)")
+    if max_iter < 1:
+        raise ValueError(f"native newton_solve: max_iter must be >= 1, got {max_iter}")
+    parts, rb = _routing_args("newton_solve", N, B, P, (rx, ry, rdx, rdy))
     tau, kse, kbt = tau.reshape(N, B).contiguous(), kse.contiguous(), kbt.contiguous()
     step = torch.empty(B, dtype=x.dtype)
-    _lib("newton_step", _TYPES[x.dtype], N)(B, P, x.data_ptr(), tau.data_ptr(), *(c.data_ptr() for c in parts), rb,
-                                             kse.data_ptr(), kbt.data_ptr(), step.data_ptr(), torch.get_num_threads())
+    iters = torch.empty(B, dtype=torch.int64)
+    _lib("newton_solve", _TYPES[x.dtype], N)(B, P, x.data_ptr(), tau.data_ptr(), *(c.data_ptr() for c in parts), rb,
+                                              kse.data_ptr(), kbt.data_ptr(), float(tol), int(max_iter),
+                                              step.data_ptr(), iters.data_ptr(), torch.get_num_threads())
+    return x, step, iters
+
+
+def newton_step(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
+                kse: Tensor, kbt: Tensor) -> tuple[Tensor, Tensor]:
+    """One Newton step, :func:`tdcr_torch.robot.kernels.newton_step` in C (:func:`newton_solve`
+    with ``max_iter = 1``), updating ``x`` in place. Returns ``x`` and the step ``(B,)``."""
+    x, step, _ = newton_solve(x, tau, rx, ry, rdx, rdy, kse, kbt, tol=0.0, max_iter=1)
     return x, step
 
 

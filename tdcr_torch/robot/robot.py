@@ -89,36 +89,38 @@ class TendonRobot(nn.Module):
 
     def __init__(
         self, spec: RobotSpec | str, dtype: torch.dtype = torch.float64, device=None, n_colloc: int | None = None,
-        compile: bool | str = False,
+        compile: bool | str = "auto",
     ):
         """``n_colloc`` overrides the spec's ``backbone.n_colloc`` (strain-solve points).
 
-        ``compile`` runs the gradient-free parts of FK (the Newton iterations, the routing, the
-        pose integration and the length integrands when no gradient is needed) and the IK's
-        strain sensitivities as fused kernels; gradients always come from the eager path.
+        ``compile`` chooses fused kernels for the gradient-free parts of FK (the Newton
+        iterations, the routing, the pose integration and the length integrands when no gradient
+        is recorded) and for the IK's strain sensitivities; gradients always come from the eager
+        path, and results agree with it to 1e-13 (float64).
 
-        * ``True``: on the CPU the C kernels of :mod:`tdcr_torch.robot.native` (built with the
-          system C compiler on first use, about a second, cached on disk; if they cannot be
-          built, a warning and TorchInductor's); on other devices TorchInductor's.
+        * ``"auto"`` (default): the C kernels of :mod:`tdcr_torch.robot.native` on the CPU when
+          they build (system C compiler, about 1.3 s per dtype on first use, then cached on
+          disk), eager torch otherwise (no C compiler, or the robot on another device).
+        * ``True``: the C kernels on the CPU (if they cannot be built: a warning and
+          TorchInductor's), TorchInductor's on other devices.
         * ``"inductor"``: always the ``torch.compile``'d kernels of :mod:`tdcr_torch.robot.kernels`
           (first calls compile: about 40–60 s per dtype with an empty TorchInductor cache, 4–8 s
           with a warm one, on a 2-core CPU).
-        * ``False`` (default): eager torch only."""
+        * ``False``: eager torch only (the reference path)."""
         super().__init__()
-        if compile not in (False, True, "inductor"):
-            raise ValueError(f"compile: expected False, True or 'inductor', got {compile!r}")
+        if compile not in (False, True, "auto", "inductor"):
+            raise ValueError(f"compile: expected False, True, 'auto' or 'inductor', got {compile!r}")
         if not isinstance(spec, RobotSpec):
             spec = load_robot(spec)
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         dev_type = torch.device(device or "cpu").type
-        if compile:
+        if compile is True or compile == "inductor":
             native_ok = compile is True and dev_type == "cpu" and native.available(dtype, spec.n_tendons)
             if not native_ok and not kernels.compile_available(dev_type):
                 raise ValueError("compile: needs a C compiler (cc/gcc/clang) for the native CPU kernels, or "
                                  "g++/clang++ (CPU) / triton (CUDA) for TorchInductor's; use compile=False")
-        self.compile = bool(compile)
-        self._inductor_only = compile == "inductor"
+        self.compile_mode = compile
         self.spec = spec
         bb = spec.backbone
         kw = dict(dtype=dtype, device=device)
@@ -267,7 +269,7 @@ class TendonRobot(nn.Module):
         batch = q.shape[:-1]
         qf = q.reshape(-1, self.n_q)
         if chunk_size is None:  # fused kernels keep no large intermediates: bigger chunks
-            chunk_size = max(1, (2**20 if self.compile else 16384) // (2 * S - 1))
+            chunk_size = max(1, (2**20 if self.fused else 16384) // (2 * S - 1))
         parts = [self._fk_flat(c, S, nc, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
         out = {}
         for k in parts[0]:
@@ -283,7 +285,7 @@ class TendonRobot(nn.Module):
     def _fk_flat(self, q: Tensor, S: int, n_colloc: int, grad_mode: str, tol, max_iter) -> dict:
         B = q.shape[0]
         tau, ell, beta = self.split_q(q)
-        fused = self.compile
+        fused = self.fused
         # native, no graph, per-configuration routing: built by the C kernel in its layout
         native_routing = (ell is not None and self.uses_native
                           and not (torch.is_grad_enabled() and q.requires_grad))
@@ -293,7 +295,8 @@ class TendonRobot(nn.Module):
         else:
             parts = kernels.routing_soa(r, rd)  # kernel layout, shared by the solve and the lengths
         sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode,
-                            step_fn=self._step_fn() if fused else None, routing_parts=parts)
+                            step_fn=self._step_fn() if fused else None, routing_parts=parts,
+                            solve_fn=native.newton_solve if fused and self.uses_native else None)
         Xc = sol.x  # (B, P, 6) at the solve points
         hb = h.expand(B)[:, None]
         if fused and not (torch.is_grad_enabled() and (Xc.requires_grad or q.requires_grad)):
@@ -324,10 +327,18 @@ class TendonRobot(nn.Module):
 
     @property
     def uses_native(self) -> bool:
-        """Whether ``compile=True`` runs the C kernels (:mod:`tdcr_torch.robot.native`: on the CPU,
-        when they build); otherwise its kernels are TorchInductor's."""
-        return (self.compile and not self._inductor_only and self.device.type == "cpu"
+        """Whether the fused kernels are the C ones (:mod:`tdcr_torch.robot.native`: ``compile``
+        ``True`` or ``"auto"``, the robot on the CPU, and they build here)."""
+        return (self.compile_mode in (True, "auto") and self.device.type == "cpu"
                 and native.available(self.dtype, self.n_tendons))
+
+    @property
+    def fused(self) -> bool:
+        """Whether FK uses fused kernels (C or TorchInductor, see ``compile``) for its
+        gradient-free parts, on the robot's current device."""
+        if self.compile_mode == "auto":
+            return self.uses_native
+        return bool(self.compile_mode)
 
     def _step_fn(self):
         """The fused Newton step: the C kernel on the CPU, the TorchInductor one elsewhere."""

@@ -72,7 +72,7 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
         B, S = res.positions.shape[:2]
         r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
         x = torch.cat((res.v, res.u), -1)  # (B, S, 6) at the nodes
-        if robot.compile:
+        if robot.fused:
             fn = native.strain_tangents if robot.uses_native else kernels.compiled("strain_tangents")
             dx = fn(x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd),
                     robot.kse, robot.kbt)  # (N, 6, B, S)

@@ -217,6 +217,7 @@ def solve_strains(
     dense_below: int = 512,
     step_fn=None,
     routing_parts: list[Tensor] | None = None,
+    solve_fn=None,
 ) -> StrainSolution:
     """Solve the local equilibrium for the strains at every point.
 
@@ -238,6 +239,9 @@ def solve_strains(
             :func:`tdcr_torch.robot.kernels.newton_step` (its compiled form, or
             :func:`tdcr_torch.robot.native.newton_step`, which updates the strains in place),
             used for the iterations that record no graph.
+        solve_fn: optional fused solve with the signature of
+            :func:`tdcr_torch.robot.native.newton_solve` (all iterations in one call, each
+            configuration stopping at its own tolerance), used instead of ``step_fn``'s loop.
         routing_parts: ``r, rd`` in the kernel layout (:func:`tdcr_torch.robot.kernels.routing_soa`),
             if the caller already has them.
     """
@@ -279,7 +283,10 @@ def solve_strains(
                 xs = linear_strain_guess_soa(tau, parts[0], parts[1], kse, kbt)
             else:  # a fresh copy: step_fn may update its input in place
                 xs = x.expand(*tau.shape[:-1], *x.shape[-2:]).permute(2, 0, 1).clone(memory_format=torch.contiguous_format)
-            while it < max_iter:
+            if solve_fn is not None:  # all iterations in one call, each configuration to its tolerance
+                xs, step, its = solve_fn(xs, ts, *parts, kse, kbt, tol=tol, max_iter=max_iter)
+                it = int(its.max())
+            while solve_fn is None and it < max_iter:
                 xs, step = step_fn(xs, ts, *parts, kse, kbt)
                 it += 1
                 if float(step.max()) < tol:

@@ -1,5 +1,5 @@
-/* Local equilibrium of a tendon-loaded Cosserat rod at every point: one Newton step
- * (tdcr_newton_step), the strain sensitivities at a solution (tdcr_strain_tangents) and the
+/* Local equilibrium of a tendon-loaded Cosserat rod at every point: Newton iterations
+ * (tdcr_newton_solve), the strain sensitivities at a solution (tdcr_strain_tangents) and the
  * integrands of the tendon lengths (tdcr_tendon_speeds).
  *
  * Same equations and layout as tdcr_torch.robot.kernels (structure of arrays, contiguous along
@@ -114,35 +114,48 @@
     const REAL *xb = x + b * P;                                                                    \
     const int64_t ob = b * rb;
 
-/* x <- x - J^-1 F in place; step (B): max |dx| / max(1, max |x_new|) per configuration (NaN if
- * any new strain or correction is not finite). */
-void tdcr_newton_step(int64_t B, int64_t P, REAL *restrict x, const REAL *restrict tau,
-                      const REAL *restrict rx, const REAL *restrict ry, const REAL *restrict rdx,
-                      const REAL *restrict rdy, int64_t rb, const REAL *restrict kse,
-                      const REAL *restrict kbt, REAL *restrict step, int nthreads)
+/* Newton iterations x <- x - J^-1 F in place, per configuration until its step
+ *     max |dx| / max(1, max |x_new|)   (over its points and components)
+ * falls below tol, at most max_iter times. The configuration's strains and routing stay in
+ * cache between its iterations: memory is read and written once. step (B): the last step (NaN if
+ * any new strain or correction is not finite: then the configuration stops); iters (B): the
+ * iterations done. With max_iter = 1 this is one Newton step (tdcr_torch.robot.kernels.newton_step). */
+void tdcr_newton_solve(int64_t B, int64_t P, REAL *restrict x, const REAL *restrict tau,
+                       const REAL *restrict rx, const REAL *restrict ry, const REAL *restrict rdx,
+                       const REAL *restrict rdy, int64_t rb, const REAL *restrict kse,
+                       const REAL *restrict kbt, double tol, int64_t max_iter, REAL *restrict step,
+                       int64_t *restrict iters, int nthreads)
 {
     const int64_t BP = B * P, ns = rb ? BP : P;
 #pragma omp parallel for num_threads(nthreads) schedule(static)
     for (int64_t b = 0; b < B; ++b) {
         BATCH_SETUP
         REAL *xo = x + b * P;
-        REAL mdx = 0, mx = 0, chk = 0; /* chk: a NaN or inf anywhere makes the step NaN */
+        REAL st = INFINITY;
+        int64_t it = 0;
+        while (it < max_iter) {
+            REAL mdx = 0, mx = 0, chk = 0; /* chk: a NaN or inf anywhere makes the step NaN */
 #pragma omp simd reduction(max : mdx, mx) reduction(+ : chk)
-        for (int64_t p = 0; p < P; ++p) {
-            LOCAL_EQUILIBRIUM
-            REAL dx[6];
-            LDL_SOLVE(F, dx)
-            #pragma GCC unroll 16
-            for (int i = 0; i < 6; ++i) {
-                const REAL xn = xv[i] - dx[i];
-                xo[i * BP + p] = xn;
-                const REAL adx = fabs(dx[i]), axn = fabs(xn);
-                mdx = adx > mdx ? adx : mdx;
-                mx = axn > mx ? axn : mx;
-                chk += adx + axn;
+            for (int64_t p = 0; p < P; ++p) {
+                LOCAL_EQUILIBRIUM
+                REAL dx[6];
+                LDL_SOLVE(F, dx)
+#pragma GCC unroll 16
+                for (int i = 0; i < 6; ++i) {
+                    const REAL xn = xv[i] - dx[i];
+                    xo[i * BP + p] = xn;
+                    const REAL adx = fabs(dx[i]), axn = fabs(xn);
+                    mdx = adx > mdx ? adx : mdx;
+                    mx = axn > mx ? axn : mx;
+                    chk += adx + axn;
+                }
             }
+            ++it;
+            st = isfinite(chk) ? mdx / (mx > 1 ? mx : 1) : NAN;
+            if (!(st >= tol)) break; /* converged, or NaN */
         }
-        step[b] = isfinite(chk) ? mdx / (mx > 1 ? mx : 1) : NAN;
+        step[b] = st;
+        iters[b] = it;
     }
 }
 
