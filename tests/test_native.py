@@ -2,6 +2,7 @@
 torch references: each kernel alone, then the whole FK and the IK's sensitivity Jacobian."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -10,6 +11,7 @@ from tdcr_torch.robot import TendonRobot, kernels, native, statics
 from tdcr_torch.robot.lie import compose_chain, magnus4_simpson, se3_exp, so3_exp
 from tdcr_torch.robot.routing import poly_coeffs, routing
 from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+from tdcr_torch.utils import cbuild
 
 from conftest import ROOT, random_q
 
@@ -188,10 +190,10 @@ def test_native_build_is_cached_and_atomic(tmp_path, monkeypatch):
     """A build goes to $TDCR_CACHE_DIR/native under a content key; a second build reuses it; no
     temporary files are left behind."""
     monkeypatch.setenv("TDCR_CACHE_DIR", str(tmp_path))
-    cc = native._compiler()
-    a = native._build(cc, "pose_chain.c", {"REAL": "double"})
+    src = Path(native.__file__).with_name("csrc") / "pose_chain.c"
+    a = cbuild.build(src, {"REAL": "double"})
     mtime = a.stat().st_mtime_ns
-    b = native._build(cc, "pose_chain.c", {"REAL": "double"})
+    b = cbuild.build(src, {"REAL": "double"})
     assert a == b and b.stat().st_mtime_ns == mtime and a.parent == tmp_path / "native"
     assert [p.name for p in a.parent.iterdir()] == [a.name]
 

@@ -155,6 +155,30 @@ def test_mesh_queries_against_a_sphere():
     assert ((n * q).sum(-1) < 0).all()
 
 
+def test_native_closest_point_equals_torch_reference():
+    """The fused C kernel against the chunked torch form on the pleural mesh (4,708 triangles),
+    for points inside, outside and on the mesh: the same distances to 1e-15 m and the same points
+    to 1e-15 m; the same face (normal) except where two faces are equally close (a shared edge or
+    vertex: then the distances tie to 1e-15 m)."""
+    from tdcr_torch.tasks.geometry import _native_closest
+
+    if _native_closest() is None:
+        pytest.skip("no C compiler for the native closest-point kernel")
+    mesh = default_pleural_mesh()
+    lo, hi = mesh.bounds
+    g = torch.Generator().manual_seed(3)
+    p = lo - 0.1 * (hi - lo) + 1.2 * (hi - lo) * torch.rand(600, 3, generator=g, dtype=torch.float64)
+    p = torch.cat([p, mesh.vertices[:50], mesh.triangles[:50].mean(1)])  # on vertices and faces too
+    qa, na = mesh.closest_point(p)
+    qb, nb = mesh.closest_point(p, native=False)
+    da, db = (qa - p).norm(dim=-1), (qb - p).norm(dim=-1)
+    assert (da - db).abs().max() < 1e-15
+    assert (qa - qb).abs().max() < 1e-15
+    same = (na - nb).abs().amax(-1) < 1e-15  # elsewhere: ties (the distances above agree everywhere)
+    assert float(same.float().mean()) > 0.9
+    assert qa.shape == p.shape and na.shape == p.shape
+
+
 def test_open_mesh_inside_outside():
     mesh = default_pleural_mesh()
     assert mesh.contains(torch.tensor([[0.0, 0.0, 0.09], [0.03, 0.0, 0.12]], dtype=torch.float64)).all()

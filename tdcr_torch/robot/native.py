@@ -17,35 +17,28 @@ against the eager FK. Why C: a Newton step that keeps its 21 Jacobian entries in
 pass over memory (TorchInductor's kernel stored ~45 intermediates per point), and the pose chain
 is ``2K`` tiny batched products in torch.
 
-Build: the sources in ``csrc/`` are compiled with the system C compiler (``$CC``, ``cc``, ``gcc``
-or ``clang``; ``-O3 -march=native -fopenmp``, retried with fewer flags) into
-``$TDCR_CACHE_DIR/native`` (default ``~/.cache/tdcr_torch/native``), keyed by a hash of the
-source, the flags, the compiler and the CPU, written atomically (about 1.3 s per dtype the first
-time). Built with ``-fopenmp`` in a process that already holds torch's ``libgomp.so.1``, the
-kernels run on torch's OpenMP threads. If no compiler works, :func:`available` is ``False`` (with
-one warning) and ``compile=True`` falls back to TorchInductor.
+Build: the sources in ``csrc/`` are compiled at first use by :mod:`tdcr_torch.utils.cbuild`
+(system C compiler, cached on disk, about 1.3 s per dtype the first time) and run on torch's
+OpenMP threads. If no compiler works, :func:`available` is ``False`` (with one warning) and the
+robot falls back (see ``TendonRobot``'s ``compile``).
 """
 
 from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
-import os
-import platform
-import shutil
 import subprocess
-import tempfile
 import warnings
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from ..utils import cbuild
+
 __all__ = ["available", "newton_solve", "newton_step", "strain_tangents", "tendon_speeds", "routing_soa", "pose_chain"]
 
 _CSRC = Path(__file__).with_name("csrc")
-_FLAGS = ["-O3", "-shared", "-fPIC", "-std=c11", "-fno-math-errno"]
 _TYPES = {torch.float64: "double", torch.float32: "float"}
 _P, _I64 = ctypes.c_void_p, ctypes.c_int64
 _SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
@@ -59,74 +52,10 @@ _SOURCES = {"pose_chain": "pose_chain.c", "newton_solve": "strain_local.c", "str
             "tendon_speeds": "strain_local.c", "routing": "routing.c"}
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("TDCR_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "tdcr_torch")
-    return Path(root) / "native"
-
-
-def _compiler() -> str | None:
-    for c in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if c and shutil.which(c):
-            return shutil.which(c)
-    return None
-
-
-def _cpu_id() -> str:
-    """What ``-march=native`` depends on: the CPU's model and feature flags."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features", "CPU part"))]
-        return "\n".join(sorted(set(keep)))
-    except OSError:
-        return platform.processor() or platform.machine()
-
-
-def _build(cc: str, source: str, defines: dict) -> Path:
-    """Compile ``csrc/<source>`` with ``defines`` unless a cached build exists; returns the
-    library's path."""
-    src_path = _CSRC / source
-    src = src_path.read_bytes()
-    dflags = [f"-D{k}={v}" for k, v in sorted(defines.items())]
-    tag = "_".join([src_path.stem] + [str(v) for _, v in sorted(defines.items())])
-    err = ""
-    # the first that builds: 512-bit vectors where the CPU has them (−19 % for the Newton step
-    # alone on AVX-512, within noise in the whole FK), native ISA, portable ISA, no OpenMP (one thread)
-    for extra in (["-march=native", "-mprefer-vector-width=512", "-fopenmp"], ["-march=native", "-fopenmp"],
-                  ["-fopenmp"], []):
-        flags = _FLAGS + extra + dflags
-        key = hashlib.sha256(b"\0".join([src, " ".join(flags).encode(), cc.encode(), _cpu_id().encode(),
-                                         platform.machine().encode()])).hexdigest()[:20]
-        out = _cache_dir() / f"tdcr_{tag}_{key}.so"
-        if out.exists():
-            return out
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-        os.close(fd)
-        try:
-            res = subprocess.run([cc, *flags, str(src_path), "-o", tmp], capture_output=True, text=True, timeout=120)
-            if res.returncode == 0:
-                os.replace(tmp, out)  # atomic: a concurrent build or a killed one never leaves a partial file
-                return out
-            err = res.stderr.strip()
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    raise RuntimeError(f"compiling {src_path.name} with {cc} failed: {err[-500:]}")
-
-
-@functools.lru_cache(maxsize=None)
-def _library(source: str, real: str, n_tendons: int):
-    cc = _compiler()
-    if cc is None:
-        raise RuntimeError("no C compiler found ($CC, cc, gcc, clang)")
-    defines = {"REAL": real} if n_tendons == 0 else {"REAL": real, "NT": n_tendons}
-    return ctypes.CDLL(str(_build(cc, source, defines)))
-
-
 @functools.lru_cache(maxsize=None)
 def _lib(kernel: str, real: str, n_tendons: int = 0):
-    fn = getattr(_library(_SOURCES[kernel], real, n_tendons), f"tdcr_{kernel}")
+    defines = {"REAL": real} if n_tendons == 0 else {"REAL": real, "NT": n_tendons}
+    fn = getattr(cbuild.load(_CSRC / _SOURCES[kernel], defines), f"tdcr_{kernel}")
     fn.argtypes = _SIGNATURES[kernel]
     fn.restype = None
     return fn

@@ -9,14 +9,20 @@ Every surface answers, for points ``p (..., 3)`` (m):
 * :meth:`Surface.contains` -> ``(...)`` bool: inside the solid (sphere, behind the plane) or, for
   an anatomy mesh, inside the cavity.
 
-Meshes use a brute-force point–triangle closest point (exact, chunked) and the generalized winding
-number for inside/outside, so an open mesh (a segmented anatomy, open where the robot enters)
-works; no spatial-index dependency is needed at these mesh sizes (≤ ~10^4 triangles).
+Meshes use a brute-force point–triangle closest point (exact; a fused C kernel,
+``csrc/closest_point.c``, built at first use by :mod:`tdcr_torch.utils.cbuild`, with the chunked
+torch form as reference and fallback) and the generalized winding number for inside/outside, so
+an open mesh (a segmented anatomy, open where the robot enters) works; no spatial-index
+dependency is needed at these mesh sizes (≤ ~10^4 triangles).
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
+import subprocess
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -218,6 +224,7 @@ class TriangleMesh(Surface):
 
     def _tri(self):
         self.triangles = self.vertices[self.faces]  # (F, 3, 3)
+        self._corners_soa = [self.triangles[:, k].T.contiguous() for k in range(3)]  # a, b, c: (3, F)
         n = torch.linalg.cross(self.triangles[:, 1] - self.triangles[:, 0], self.triangles[:, 2] - self.triangles[:, 0])
         self._area2 = torch.linalg.vector_norm(n, dim=-1)
         self._fn = n / self._area2.clamp_min(1e-300)[:, None]  # outward for a positively wound mesh
@@ -272,19 +279,25 @@ class TriangleMesh(Surface):
                 os.unlink(tmp)
 
     # ------------------------------------------------------------------ queries
-    def closest_point(self, p):
+    def closest_point(self, p, native: bool = True):
+        """Closest mesh points and the face normals there (into the cavity). ``native=False``
+        uses the chunked torch form (the reference) instead of the C kernel."""
         shape = p.shape[:-1]
         P = p.reshape(-1, 3).to(torch.float64)
-        F = len(self.faces)
-        step = max(1, self._chunk // F)
-        qs, ns = [], []
-        for c in P.split(step):
-            q, fi = _closest_on_triangles(c, self.triangles)
-            qs.append(q)
-            ns.append(-self._fn[fi])  # into the cavity
-        q = torch.cat(qs).reshape(*shape, 3).to(p)
-        n = torch.cat(ns).reshape(*shape, 3).to(p)
-        return q, n
+        fn = _native_closest() if native and P.device.type == "cpu" else None
+        if fn is not None:
+            P = P.contiguous()
+            q = torch.empty_like(P)
+            fi = torch.empty(len(P), dtype=torch.int64)
+            a, b, c = self._corners_soa
+            fn(len(P), len(self.faces), P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), q.data_ptr(),
+               fi.data_ptr(), torch.get_num_threads())
+        else:
+            step = max(1, self._chunk // len(self.faces))
+            parts = [_closest_on_triangles(c, self.triangles) for c in P.split(step)]
+            q, fi = torch.cat([x[0] for x in parts]), torch.cat([x[1] for x in parts])
+        n = -self._fn[fi]  # into the cavity
+        return q.reshape(*shape, 3).to(p), n.reshape(*shape, 3).to(p)
 
     def winding_number(self, p: Tensor) -> Tensor:
         """Generalized winding number ``(...)`` (1 inside a closed positively-wound mesh, 0 outside)."""
@@ -309,6 +322,22 @@ class TriangleMesh(Surface):
     def bounds(self) -> Tensor:
         """``(2, 3)``: min and max corner (m)."""
         return torch.stack((self.vertices.min(0).values, self.vertices.max(0).values))
+
+
+@functools.lru_cache(maxsize=None)
+def _native_closest():
+    """The C closest-point kernel, or ``None`` (one warning) where it cannot be built."""
+    from ..utils import cbuild
+
+    try:
+        fn = cbuild.load(Path(__file__).with_name("csrc") / "closest_point.c").tdcr_closest_point
+    except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+        warnings.warn(f"tdcr_torch: native closest-point kernel unavailable ({e}); using torch", RuntimeWarning)
+        return None
+    p, i64 = ctypes.c_void_p, ctypes.c_int64
+    fn.argtypes = [i64, i64, p, p, p, p, p, p, ctypes.c_int]
+    fn.restype = None
+    return fn
 
 
 def _closest_on_triangles(p: Tensor, tri: Tensor) -> tuple[Tensor, Tensor]:

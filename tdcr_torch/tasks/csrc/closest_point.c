@@ -1,0 +1,97 @@
+/* Closest point on a triangle mesh, brute force over the triangles (Ericson, Real-Time Collision
+ * Detection 5.1.5), the same arithmetic and region priority as
+ * tdcr_torch.tasks.geometry._closest_on_triangles, fused: per query point one pass over the
+ * triangles (vectorized: every region's candidate is computed and selected without branches),
+ * then the first triangle at the smallest distance. OpenMP threads split the query points.
+ *
+ * Compiled at run time by tdcr_torch/utils/cbuild.py; called through ctypes. Float64.
+ *
+ *   p (P, 3) query points; a, b, c (3, F) triangle corners (component-major);
+ *   out q (P, 3) closest points, idx (P) triangle index.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#define EPS 1e-300
+
+/* candidate closest point on triangle f for x, written to (q0, q1, q2) */
+#define CANDIDATE(f)                                                                               \
+    const double ax_ = a[f], ay_ = a[F + f], az_ = a[2 * F + f];                                   \
+    const double bx_ = b[f], by_ = b[F + f], bz_ = b[2 * F + f];                                   \
+    const double cx_ = c[f], cy_ = c[F + f], cz_ = c[2 * F + f];                                   \
+    const double abx = bx_ - ax_, aby = by_ - ay_, abz = bz_ - az_;                                \
+    const double acx = cx_ - ax_, acy = cy_ - ay_, acz = cz_ - az_;                                \
+    const double d1 = abx * (x0 - ax_) + aby * (x1 - ay_) + abz * (x2 - az_);                     \
+    const double d2 = acx * (x0 - ax_) + acy * (x1 - ay_) + acz * (x2 - az_);                     \
+    const double d3 = abx * (x0 - bx_) + aby * (x1 - by_) + abz * (x2 - bz_);                     \
+    const double d4 = acx * (x0 - bx_) + acy * (x1 - by_) + acz * (x2 - bz_);                     \
+    const double d5 = abx * (x0 - cx_) + aby * (x1 - cy_) + abz * (x2 - cz_);                     \
+    const double d6 = acx * (x0 - cx_) + acy * (x1 - cy_) + acz * (x2 - cz_);                     \
+    const double va = d3 * d6 - d5 * d4, vb = d5 * d2 - d1 * d6, vc = d1 * d4 - d3 * d2;           \
+    double den = va + vb + vc;                                                                     \
+    den = fabs(den) < EPS ? EPS : den;                                                             \
+    const double v = vb / den, w = vc / den;                                                       \
+    double q0 = ax_ + abx * v + acx * w, q1 = ay_ + aby * v + acy * w, q2 = az_ + abz * v + acz * w; \
+    {                                                                                              \
+        const double e43 = d4 - d3, e56 = d5 - d6, s = e43 + e56;                                  \
+        const double t = e43 / (s > EPS ? s : EPS);                                                \
+        const int m = (va <= 0) & (e43 >= 0) & (e56 >= 0);                                         \
+        q0 = m ? bx_ + (cx_ - bx_) * t : q0; q1 = m ? by_ + (cy_ - by_) * t : q1;                  \
+        q2 = m ? bz_ + (cz_ - bz_) * t : q2;                                                       \
+    }                                                                                              \
+    {                                                                                              \
+        const double s = d2 - d6, t = d2 / (s > EPS ? s : EPS);                                    \
+        const int m = (vb <= 0) & (d2 >= 0) & (d6 <= 0);                                           \
+        q0 = m ? ax_ + acx * t : q0; q1 = m ? ay_ + acy * t : q1; q2 = m ? az_ + acz * t : q2;     \
+    }                                                                                              \
+    {                                                                                              \
+        const double s = d1 - d3, t = d1 / (s > EPS ? s : EPS);                                    \
+        const int m = (vc <= 0) & (d1 >= 0) & (d3 <= 0);                                           \
+        q0 = m ? ax_ + abx * t : q0; q1 = m ? ay_ + aby * t : q1; q2 = m ? az_ + abz * t : q2;     \
+    }                                                                                              \
+    {                                                                                              \
+        const int mc = (d6 >= 0) & (d5 <= d6), mb = (d3 >= 0) & (d4 <= d3), ma = (d1 <= 0) & (d2 <= 0); \
+        q0 = mc ? cx_ : q0; q1 = mc ? cy_ : q1; q2 = mc ? cz_ : q2;                                \
+        q0 = mb ? bx_ : q0; q1 = mb ? by_ : q1; q2 = mb ? bz_ : q2;                                \
+        q0 = ma ? ax_ : q0; q1 = ma ? ay_ : q1; q2 = ma ? az_ : q2;                                \
+    }
+
+void tdcr_closest_point(int64_t P, int64_t F, const double *restrict p, const double *restrict a,
+                        const double *restrict b, const double *restrict c, double *restrict q,
+                        int64_t *restrict idx, int nthreads)
+{
+#pragma omp parallel num_threads(nthreads)
+    {
+        double *dist = malloc((size_t)F * sizeof(double));
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < P; ++i) {
+            const double x0 = p[3 * i], x1 = p[3 * i + 1], x2 = p[3 * i + 2];
+            int64_t best = 0;
+            if (dist) {
+#pragma omp simd
+                for (int64_t f = 0; f < F; ++f) {
+                    CANDIDATE(f)
+                    const double e0 = q0 - x0, e1 = q1 - x1, e2 = q2 - x2;
+                    dist[f] = sqrt(e0 * e0 + e1 * e1 + e2 * e2);
+                }
+                for (int64_t f = 1; f < F; ++f) /* first minimum, as torch.argmin */
+                    if (dist[f] < dist[best]) best = f;
+            } else { /* no scratch memory: one pass, scalar */
+                double bd = INFINITY;
+                for (int64_t f = 0; f < F; ++f) {
+                    CANDIDATE(f)
+                    const double e0 = q0 - x0, e1 = q1 - x1, e2 = q2 - x2;
+                    const double d = sqrt(e0 * e0 + e1 * e1 + e2 * e2);
+                    if (d < bd) { bd = d; best = f; }
+                }
+            }
+            {
+                CANDIDATE(best)
+                q[3 * i] = q0; q[3 * i + 1] = q1; q[3 * i + 2] = q2;
+            }
+            idx[i] = best;
+        }
+        free(dist);
+    }
+}
