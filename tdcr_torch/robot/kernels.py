@@ -4,7 +4,9 @@ The eager FK (:mod:`tdcr_torch.robot.statics`, :mod:`tdcr_torch.robot.lie`) is w
 large tensor ops; on a CPU its cost is per-op overhead and memory traffic, not arithmetic. The
 functions here compute the same quantities as plain scalar arithmetic on ``(B, P)`` tensors (the
 tendon sum and the 6×6 LDLᵀ solve unrolled in Python), which is slow in eager mode but which
-TorchInductor fuses into one vectorized loop over the points: ``TendonRobot(..., compile=True)``.
+TorchInductor fuses into vectorized loops over the points: ``TendonRobot(..., compile="inductor")``
+(and ``compile=True`` where the C kernels of :mod:`tdcr_torch.robot.native`, the CPU default,
+are unavailable, e.g. on CUDA).
 
 They run without an autograd graph (the Newton iterations of the ``"implicit"`` gradient mode and
 gradient-free FK); gradients always come from the eager path, so compiled and eager FK have the

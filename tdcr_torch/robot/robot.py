@@ -9,6 +9,11 @@ node grid (:func:`tdcr_torch.robot.lie.magnus4_simpson`). Constant strains (a st
 integrated exactly. The full Rucker ODE reference path, which also takes tip loads, is
 :func:`tdcr_torch.robot.cosserat_ode.fk_ode`.
 
+Without an autograd graph the solve and the pose integration run as fused kernels by default
+(C on the CPU, :mod:`tdcr_torch.robot.native`; see ``TendonRobot``'s ``compile``); with one, or
+with ``compile=False``, as the eager torch ops above (the reference, and the source of all
+gradients).
+
 Frames and units: base frame at the origin with the backbone along +z (rotated about z by ``β``
 when rotation is enabled); metres, newtons, radians.
 """
