@@ -70,14 +70,18 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
         res = robot.fk(q, n_nodes=n_nodes) if fk is None else fk
         tau, ell, beta = robot.split_q(q)
         B, S = res.positions.shape[:2]
-        r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
         x = torch.cat((res.v, res.u), -1)  # (B, S, 6) at the nodes
-        if robot.fused:
-            fn = native.strain_tangents if robot.uses_native else kernels.compiled("strain_tangents")
-            dx = fn(x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd),
-                    robot.kse, robot.kbt)  # (N, 6, B, S)
-            dx = dx.permute(2, 3, 0, 1)  # (B, S, N, 6)
+        if robot.uses_native:  # routing and tangents in C, in the kernel layout
+            parts = native.routing_soa(robot.theta_c, robot.dist_c, res.sigma.contiguous())
+            dx = native.strain_tangents(x.permute(2, 0, 1).contiguous(), tau.T.contiguous(), *parts,
+                                        robot.kse, robot.kbt).permute(2, 3, 0, 1)  # (B, S, N, 6)
+        elif robot.fused:
+            r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
+            dx = kernels.compiled("strain_tangents")(
+                x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd),
+                robot.kse, robot.kbt).permute(2, 3, 0, 1)  # (N, 6, B, S) -> (B, S, N, 6)
         else:
+            r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
             dx = strain_tangents(x, tau, r, rd, robot.kse, robot.kbt).transpose(-1, -2)  # (B, S, N, 6)
         R = res.rotations  # (B, S, 3, 3)
         a = torch.einsum("bsij,bsnj->bsni", R, dx[..., :3])
