@@ -52,3 +52,32 @@ def random_q(robot, n, seed=0, frac=1.0):
     q = robot.q_lower + (robot.q_upper - robot.q_lower) * u
     q[:, : robot.n_tendons] *= frac
     return q
+
+
+def assert_fused_fk_matches_eager(robot_file: str, dtype, tol: float, compile) -> TendonRobot:
+    """A robot with fused kernels (``compile``) gives the eager FK's results: every output field
+    to ``tol`` relative to max(1, |x|) at B = 1 and 37, all converged; the IK's sensitivity
+    Jacobian and the FK gradient (from the eager path) to ``1e3 tol``. Returns the fused robot."""
+    from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+
+    path = ROOT / "configs/robots" / f"{robot_file}.yaml"
+    eager = TendonRobot(path, dtype=dtype, compile=False)
+    fast = TendonRobot(path, dtype=dtype, compile=compile)
+    for B in (1, 37):
+        q = random_q(eager, B, seed=B)
+        with torch.no_grad():
+            a, b = eager.fk(q), fast.fk(q)
+        for f in ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length"):
+            x, y = getattr(a, f), getattr(b, f)
+            assert x.shape == y.shape, f
+            assert (x - y).abs().max() <= tol * max(1.0, float(x.abs().max())), f
+        assert bool(b.converged.all())
+    q = random_q(eager, 4, seed=9)
+    _, Ja = tip_jacobian_sensitivity(eager, q)
+    _, Jb = tip_jacobian_sensitivity(fast, q)
+    assert (Ja - Jb).abs().max() <= 1e3 * tol * float(Ja.abs().max())
+    q.requires_grad_(True)
+    (ga,) = torch.autograd.grad(eager.fk(q).tip.sum(), q)
+    (gb,) = torch.autograd.grad(fast.fk(q).tip.sum(), q)
+    assert (ga - gb).abs().max() <= 1e3 * tol * float(ga.abs().max())
+    return fast

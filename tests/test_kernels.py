@@ -5,11 +5,10 @@ TorchInductor-compiled FK (TendonRobot(compile="inductor")) against the eager FK
 import pytest
 import torch
 
-from tdcr_torch.robot import TendonRobot, kernels, statics
+from tdcr_torch.robot import kernels, statics
 from tdcr_torch.robot.lie import compose_chain, magnus4_simpson, se3_exp
-from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
 
-from conftest import ROOT, random_q
+from conftest import assert_fused_fk_matches_eager, random_q
 
 
 def _strain_problem(robot, B, seed):
@@ -70,25 +69,6 @@ def test_compiled_fk_equals_eager_fk(robot_file, dtype, tol):
     """compile="inductor" (TorchInductor kernels for the gradient-free parts) gives the eager FK's
     results: every output field, float64 to 1e-13 (m, 1/m), float32 to 2e-6; gradients (which
     always come from the eager path) agree too."""
-    path = ROOT / "configs/robots" / f"{robot_file}.yaml"
-    eager = TendonRobot(path, dtype=dtype, compile=False)
-    fast = TendonRobot(path, dtype=dtype, compile="inductor")
+    fast = assert_fused_fk_matches_eager(robot_file, dtype, tol, compile="inductor")
     assert not fast.uses_native
-    for B in (1, 37):
-        q = random_q(eager, B, seed=B)
-        with torch.no_grad():
-            a, b = eager.fk(q), fast.fk(q)
-        for f in ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length"):
-            x, y = getattr(a, f), getattr(b, f)
-            assert x.shape == y.shape, f
-            assert (x - y).abs().max() <= tol * max(1.0, float(x.abs().max())), f
-        assert bool(b.converged.all())
-    q = random_q(eager, 4, seed=9).requires_grad_(True)
-    (ga,) = torch.autograd.grad(eager.fk(q).tip.sum(), q)
-    (gb,) = torch.autograd.grad(fast.fk(q).tip.sum(), q)
-    assert (ga - gb).abs().max() <= 1e3 * tol * float(ga.abs().max())
-    # the sensitivity Jacobian of the IK: fused kernel equals the eager solve
-    _, Ja = tip_jacobian_sensitivity(eager, q.detach())
-    _, Jb = tip_jacobian_sensitivity(fast, q.detach())
-    assert (Ja - Jb).abs().max() <= 1e3 * tol * float(Ja.abs().max())
 

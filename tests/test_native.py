@@ -10,10 +10,9 @@ import torch
 from tdcr_torch.robot import TendonRobot, kernels, native, statics
 from tdcr_torch.robot.lie import compose_chain, magnus4_simpson, se3_exp, so3_exp
 from tdcr_torch.robot.routing import poly_coeffs, routing
-from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
 from tdcr_torch.utils import cbuild
 
-from conftest import ROOT, random_q
+from conftest import ROOT, assert_fused_fk_matches_eager, random_q
 
 pytestmark = pytest.mark.skipif(not native.available(torch.float64), reason="no C compiler for the native kernels")
 
@@ -152,27 +151,8 @@ def test_native_fk_equals_eager_fk(robot_file, dtype, tol):
     """compile=True on the CPU (the C kernels) gives the eager FK's results: every output field,
     float64 to 1e-13 (m, 1/m, relative to max(1, |x|)), float32 to 2e-6; the IK's sensitivity
     Jacobian agrees too; gradients come from the eager path."""
-    path = ROOT / "configs/robots" / f"{robot_file}.yaml"
-    eager = TendonRobot(path, dtype=dtype, compile=False)
-    fast = TendonRobot(path, dtype=dtype, compile=True)
+    fast = assert_fused_fk_matches_eager(robot_file, dtype, tol, compile=True)
     assert fast.uses_native
-    for B in (1, 37):
-        q = random_q(eager, B, seed=B)
-        with torch.no_grad():
-            a, b = eager.fk(q), fast.fk(q)
-        for f in ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length"):
-            x, y = getattr(a, f), getattr(b, f)
-            assert x.shape == y.shape, f
-            assert (x - y).abs().max() <= tol * max(1.0, float(x.abs().max())), f
-        assert bool(b.converged.all())
-    q = random_q(eager, 4, seed=9)
-    _, Ja = tip_jacobian_sensitivity(eager, q)
-    _, Jb = tip_jacobian_sensitivity(fast, q)
-    assert (Ja - Jb).abs().max() <= 1e3 * tol * float(Ja.abs().max())
-    q.requires_grad_(True)
-    (ga,) = torch.autograd.grad(eager.fk(q).tip.sum(), q)
-    (gb,) = torch.autograd.grad(fast.fk(q).tip.sum(), q)
-    assert (ga - gb).abs().max() <= 1e3 * tol * float(ga.abs().max())
 
 
 def test_default_robot_uses_native_kernels():

@@ -45,7 +45,7 @@ _SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
     "pose_chain": [_I64, _I64, _P, _I64, _I64, _P, _I64, _I64, _P, _I64, _P, _I64, _P, _P, ctypes.c_int],
     "newton_solve": [_I64, _I64, _P, _P, _P, _P, _P, _P, _I64, _P, _P, ctypes.c_double, _I64, _P, _P, ctypes.c_int],
     "strain_tangents": [_I64, _I64, _P, _P, _P, _P, _P, _P, _I64, _P, _P, _P, ctypes.c_int],
-    "tendon_speeds": [_I64, _I64, _I64, _P, _P, _P, _P, _P, _I64, _P, _P, ctypes.c_int],
+    "tendon_speeds": [_I64, _I64, _P, _P, _P, _P, _P, _I64, _P, _P, ctypes.c_int],
     "routing": [_I64, _I64, _I64, _I64, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
 }
 _SOURCES = {"pose_chain": "pose_chain.c", "newton_solve": "strain_local.c", "strain_tangents": "strain_local.c",
@@ -161,7 +161,7 @@ def tendon_speeds(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor) -
     x = x.contiguous()
     na = torch.empty(N, B, P, dtype=x.dtype)
     nv = torch.empty(B, P, dtype=x.dtype)
-    _lib("tendon_speeds", _TYPES[x.dtype], N)(B, P, 0, x.data_ptr(), *(c.data_ptr() for c in parts), rb,
+    _lib("tendon_speeds", _TYPES[x.dtype], N)(B, P, x.data_ptr(), *(c.data_ptr() for c in parts), rb,
                                                na.data_ptr(), nv.data_ptr(), torch.get_num_threads())
     return na, nv
 

@@ -291,21 +291,21 @@ class TendonRobot(nn.Module):
         B = q.shape[0]
         tau, ell, beta = self.split_q(q)
         fused = self.fused
-        # native, no graph, per-configuration routing: built by the C kernel in its layout
-        native_routing = (ell is not None and self.uses_native
-                          and not (torch.is_grad_enabled() and q.requires_grad))
+        use_c = fused and self.uses_native  # the C kernels (else TorchInductor's, or eager)
+        # C kernels, no graph, per-configuration routing: built by the C kernel in its layout
+        native_routing = ell is not None and use_c and not (torch.is_grad_enabled() and q.requires_grad)
         h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc, with_routing=not native_routing)
         if native_routing:
             parts = native.routing_soa(self.theta_c, self.dist_c, sigma)
         else:
             parts = kernels.routing_soa(r, rd)  # kernel layout, shared by the solve and the lengths
         sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode,
-                            step_fn=self._step_fn() if fused else None, routing_parts=parts,
-                            solve_fn=native.newton_solve if fused and self.uses_native else None)
+                            step_fn=kernels.compiled("newton_step") if fused and not use_c else None,
+                            solve_fn=native.newton_solve if use_c else None, routing_parts=parts)
         Xc = sol.x  # (B, P, 6) at the solve points
         hb = h.expand(B)[:, None]
         if fused and not (torch.is_grad_enabled() and (Xc.requires_grad or q.requires_grad)):
-            return self._fk_fused_tail(sol, s_pts, sigma, parts, M, w, hb, beta, S)
+            return self._fk_fused_tail(sol, s_pts, sigma, parts, M, w, hb, beta, S, use_c)
         X = Xc if M is None else M @ Xc  # (B, 2S-1, 6) on the integration grid
         Rj, tj = se3_exp(*magnus4_simpson(X[:, 0:-1:2], X[:, 1::2], X[:, 2::2], hb))  # (B, S-1, 3, 3), (B, S-1, 3)
         if beta is None:
@@ -345,11 +345,7 @@ class TendonRobot(nn.Module):
             return self.uses_native
         return bool(self.compile_mode)
 
-    def _step_fn(self):
-        """The fused Newton step: the C kernel on the CPU, the TorchInductor one elsewhere."""
-        return native.newton_step if self.uses_native else kernels.compiled("newton_step")
-
-    def _fk_fused_tail(self, sol, s_pts, sigma, parts, M, w, hb, beta, S: int) -> dict:
+    def _fk_fused_tail(self, sol, s_pts, sigma, parts, M, w, hb, beta, S: int, use_c: bool) -> dict:
         """Gradient-free remainder of :meth:`_fk_flat` with compiled kernels (same outputs)."""
         Xc = sol.x
         B = Xc.shape[0]
@@ -364,7 +360,7 @@ class TendonRobot(nn.Module):
             nodes = (Mn @ xt).reshape(S, 6, B).transpose(0, 1)
             mids = (Mm @ xt).reshape(S - 1, 6, B).transpose(0, 1)  # strided views: read in place by the kernel
         R0 = torch.eye(3, dtype=Xc.dtype, device=Xc.device).expand(B, 3, 3) if beta is None else rot_z(beta)
-        if self.uses_native:
+        if use_c:
             Rs, ps = native.pose_chain(nodes, mids, hb[:, 0], R0)
             na, nv = native.tendon_speeds(xs, *parts)
         else:

@@ -225,7 +225,7 @@ def solve_strains(
         tau: tensions ``(..., N)`` (N).
         r, rd: tendon routing and its arc-length derivative, ``(..., P, N, 3)`` (broadcastable
             against the batch of ``tau``); may be ``None`` on the fused path without gradients
-            (``step_fn`` and ``routing_parts`` given).
+            (``step_fn`` or ``solve_fn``, and ``routing_parts`` given).
         kse, kbt: stiffness diagonals ``(3,)``.
         tol: stop when the Newton correction's max-norm is below ``tol · max(1, |x|_∞)``
             (relative for strongly bent robots; default 1e-12 in
@@ -241,7 +241,7 @@ def solve_strains(
             used for the iterations that record no graph.
         solve_fn: optional fused solve with the signature of
             :func:`tdcr_torch.robot.native.newton_solve` (all iterations in one call, each
-            configuration stopping at its own tolerance), used instead of ``step_fn``'s loop.
+            configuration stopping at its own tolerance), used instead of a ``step_fn`` loop.
         routing_parts: ``r, rd`` in the kernel layout (:func:`tdcr_torch.robot.kernels.routing_soa`),
             if the caller already has them.
     """
@@ -249,8 +249,10 @@ def solve_strains(
         raise ValueError(f"grad_mode must be 'implicit' or 'unroll', got {grad_mode!r}")
     if tol is None:
         tol = 1e-12 if tau.dtype == torch.float64 else 1e-5
-    if r is None and (step_fn is None or routing_parts is None or tau.ndim != 2):
-        raise ValueError("solve_strains: r, rd may be None only with step_fn, routing_parts and tau of shape (B, N)")
+    has_fused = step_fn is not None or solve_fn is not None
+    if r is None and (not has_fused or routing_parts is None or tau.ndim != 2):
+        raise ValueError("solve_strains: r, rd may be None only with step_fn or solve_fn, routing_parts and "
+                         "tau of shape (B, N)")
     needs_graph = torch.is_grad_enabled() and (tau.requires_grad or (r is not None and (r.requires_grad or rd.requires_grad)))
     if r is None and needs_graph:
         raise ValueError("solve_strains: gradients need the routing r, rd")
@@ -267,7 +269,7 @@ def solve_strains(
         fj = _residual_and_jacobian
     record = needs_graph and grad_mode == "unroll"
     with torch.set_grad_enabled(record):
-        fused = step_fn is not None and not record and tau.ndim == 2
+        fused = has_fused and not record and tau.ndim == 2
         x = x0 if x0 is not None or fused else linear_strain_guess(tau, r, kse, kbt)
         it = 0
         step = torch.full(tau.shape[:-1], float("inf"), dtype=tau.dtype, device=tau.device)
@@ -281,7 +283,7 @@ def solve_strains(
             ts = tau.T[..., None].contiguous()
             if x0 is None:  # the same linear guess, built in the kernel layout
                 xs = linear_strain_guess_soa(tau, parts[0], parts[1], kse, kbt)
-            else:  # a fresh copy: step_fn may update its input in place
+            else:  # a fresh copy: the fused step/solve may update its input in place
                 xs = x.expand(*tau.shape[:-1], *x.shape[-2:]).permute(2, 0, 1).clone(memory_format=torch.contiguous_format)
             if solve_fn is not None:  # all iterations in one call, each configuration to its tolerance
                 xs, step, its = solve_fn(xs, ts, *parts, kse, kbt, tol=tol, max_iter=max_iter)

@@ -7,7 +7,6 @@
  *
  *   s (B, P) (m); theta_c, dist_c (N, KC); out rx, ry, rdx, rdy (N, B, P).
  */
-#define _GNU_SOURCE
 #include <math.h>
 #include <stdint.h>
 

@@ -187,13 +187,11 @@ void tdcr_strain_tangents(int64_t B, int64_t P, const REAL *restrict x, const RE
     }
 }
 
-/* Integrands of the tendon and backbone lengths: na (NT, B, P) = |a_n|, nv (B, P) = |v|.
- * (Needs no tensions: the tau argument of the layout above is absent.) */
-void tdcr_tendon_speeds(int64_t B, int64_t P, int64_t unused, const REAL *restrict x, const REAL *restrict rx,
+/* Integrands of the tendon and backbone lengths: na (NT, B, P) = |a_n|, nv (B, P) = |v|. */
+void tdcr_tendon_speeds(int64_t B, int64_t P, const REAL *restrict x, const REAL *restrict rx,
                         const REAL *restrict ry, const REAL *restrict rdx, const REAL *restrict rdy, int64_t rb,
                         REAL *restrict na, REAL *restrict nv, int nthreads)
 {
-    (void)unused;
     const int64_t BP = B * P, ns = rb ? BP : P;
 #pragma omp parallel for num_threads(nthreads) schedule(static)
     for (int64_t b = 0; b < B; ++b) {
