@@ -1,6 +1,7 @@
 #!/usr/bin/env python
 """Make the shipped checkpoints: for each task, the paper protocol of scripted demonstrations
-(seed 0), the three models fitted in the one Lightning loop, tested on the fresh test contexts.
+(seed 0), the three models fitted from their shipped configs (``configs/<task>/<model>.yaml``) in the
+one Lightning loop, tested on the fresh test contexts.
 Writes ``checkpoints/<task>_<model>.ckpt``, ``checkpoints/metrics.json`` and
 ``checkpoints/README.md`` (measured table).
 
@@ -18,8 +19,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from tdcr_torch.apps.pipeline import EPOCHS, MODEL_ARGS, fit_and_test  # noqa: E402
+from tdcr_torch.apps.pipeline import MODELS, model_config  # noqa: E402
 from tdcr_torch.demos import generate, load_dataset  # noqa: E402
+from tdcr_torch.training.cli import fit_and_test  # noqa: E402
 from tdcr_torch.utils.io import write_bytes_atomic, write_json_atomic, write_text_atomic  # noqa: E402
 
 
@@ -40,9 +42,9 @@ def main() -> None:
             if not (data / "dataset.json").exists() or len(load_dataset(data)) == 0:
                 generate(task, seed=0, out=data, protocol=True)
             gen_s = time.perf_counter() - t
-            for name, margs in MODEL_ARGS.items():
+            for name in MODELS:
                 t = time.perf_counter()
-                ck, m = fit_and_test(data, Path(runs), f"{task}_{name}", EPOCHS[name], 0, **margs)
+                ck, m = fit_and_test(model_config(task, name), data, runs, f"{task}_{name}", seed=0)
                 dst = out / f"{task}_{name}.ckpt"
                 write_bytes_atomic(dst, ck.read_bytes())
                 metrics[f"{task}_{name}"] = {**m, "fit_and_test_s": time.perf_counter() - t,

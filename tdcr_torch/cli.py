@@ -158,7 +158,7 @@ def _cmd_plan(args) -> dict:
         t = time.perf_counter()
         plan = planner.plan(ctx)
         dt = time.perf_counter() - t
-    out = {"ckpt": str(args.ckpt), "model": planner.kind, "task": planner.info.get("task"),
+    out = {"ckpt": str(args.ckpt), "model": planner.kind, "task": planner.task,
            "context_names": planner.context_names, **plan.to_dict(), "seconds": dt}
     if args.out:
         out["out"] = str(plan.save(args.out))

@@ -27,8 +27,12 @@ def tiny_eight(tmp_path_factory):
     return root
 
 
+CLASSES = {"ridge": "LinearRidge", "kernel_ridge": "RBFKernelRidge", "mlp": "TrajectoryNetwork"}
+
+
 def _fit(tmp_path, data, kind, extra=()):
-    args = ["fit", "--model.kind", kind, "--data.data_dir", str(data), "--trainer.default_root_dir", str(tmp_path),
+    args = ["fit", "--model.model", CLASSES[kind], "--data.data_dir", str(data),
+            "--trainer.default_root_dir", str(tmp_path),
             "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"), "--trainer.enable_progress_bar", "false",
             *extra]
     assert main(args) == 0
@@ -38,17 +42,17 @@ def _fit(tmp_path, data, kind, extra=()):
 
 
 @pytest.mark.parametrize("kind, extra", [
-    ("ridge", ["--trainer.max_epochs", "1", "--model.alpha", "0.01"]),
-    ("kernel_ridge", ["--trainer.max_epochs", "1", "--model.alpha", "0.01", "--model.gamma", "10"]),
-    ("mlp", ["--trainer.max_epochs", "60", "--model.width", "32", "--model.standardize", "true",
+    ("ridge", ["--trainer.max_epochs", "1", "--model.model.alpha", "0.01"]),
+    ("kernel_ridge", ["--trainer.max_epochs", "1", "--model.model.alpha", "0.01", "--model.model.gamma", "10"]),
+    ("mlp", ["--trainer.max_epochs", "60", "--model.model.width", "32", "--model.model.standardize", "true",
              "--model.lr", "0.01"]),
 ])
 def test_fit_checkpoint_load_plan(tmp_path, tiny_eight, kind, extra):
     ck = _fit(tmp_path, tiny_eight, kind, extra)
     raw = torch.load(ck, map_location="cpu", weights_only=True)  # plain types only
-    assert raw["tdcr"]["kind"] == kind and raw["hyper_parameters"]["kind"] == kind
+    assert raw["tdcr"]["kind"] == kind and raw["tdcr"]["task_info"]["task"] == "eight"
     cfg = (ck.parent.parent / "config.yaml").read_text()  # the resolved config, with the seed
-    assert "seed_everything: 0" in cfg and f"kind: {kind}" in cfg
+    assert "seed_everything: 0" in cfg and f"class_path: tdcr_torch.models.{CLASSES[kind]}" in cfg
     planner = load_planner(ck)  # no class given
     task = load_task("eight")
     k = task.sample_contexts(1, torch.Generator().manual_seed(5))[0]
@@ -61,9 +65,22 @@ def test_fit_checkpoint_load_plan(tmp_path, tiny_eight, kind, extra):
 
     err = frechet(plan.waypoints, resample_polyline(ideal, 9)).item()
     assert err < {"ridge": 0.04, "kernel_ridge": 0.02, "mlp": 0.03}[kind], err
-    # validation metrics were logged for every model type
-    metrics = [p for p in (tmp_path / "runs").rglob("events.out.tfevents*")]
-    assert metrics
+    # validation metrics were logged for every model type, under the documented tags, with the
+    # values of the fitted model (checked against the checkpoint's own prediction)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from tdcr_torch.training import DemoDataModule
+
+    ev = EventAccumulator(str(ck.parent.parent))
+    ev.Reload()
+    tags = set(ev.Tags()["scalars"])
+    assert {"train/loss", "val/loss", "val/frechet", "val/executed_frechet", "val/ik_error"} <= tags, tags
+    dm = DemoDataModule(str(tiny_eight))
+    Xv, Tv = dm.val_data
+    best_val = min(e.value for e in ev.Scalars("val/frechet"))
+    pred = load_planner(ck.parent / "best.ckpt").predict(Xv)
+    assert best_val == pytest.approx(frechet(pred, Tv).mean().item(), rel=1e-4)
+    assert 0 < ev.Scalars("val/ik_error")[-1].value < 1e-4
 
 
 def test_closed_form_validation_sees_the_solved_model(tmp_path, tiny_eight):
@@ -72,7 +89,7 @@ def test_closed_form_validation_sees_the_solved_model(tmp_path, tiny_eight):
     from tdcr_torch.models import LinearRidge
     from tdcr_torch.training import DemoDataModule
 
-    ck = _fit(tmp_path, tiny_eight, "ridge", ["--trainer.max_epochs", "1", "--model.alpha", "0.01",
+    ck = _fit(tmp_path, tiny_eight, "ridge", ["--trainer.max_epochs", "1", "--model.model.alpha", "0.01",
                                               "--optimizer", "Adam"])
     dm = DemoDataModule(str(tiny_eight))
     ref = LinearRidge(6, 9, alpha=0.01).fit(*dm.train_data)
@@ -133,7 +150,7 @@ def test_shipped_checkpoints_plan(task_name):
     k = context_stream(task, 1, 777, "test")[0]
     for kind in ("ridge", "kernel_ridge", "mlp"):
         planner = load_planner(ROOT / "checkpoints" / f"{task_name}_{kind}.ckpt")
-        assert planner.kind == kind and planner.info["task"] == task_name
+        assert planner.kind == kind and planner.task == task_name
         plan = planner.plan(k)
         M = task.protocol.keyframes
         assert plan.waypoints.shape == (M, 3) and plan.ik_error.max() < 1e-4

@@ -16,46 +16,26 @@ from typing import Any
 
 import torch
 
-from ..utils.io import write_json_atomic, write_text_atomic
+from ..utils.io import check_output_dir, write_json_atomic, write_text_atomic
 
 __all__ = ["run_pipeline"]
 
-MODEL_ARGS = {
-    "ridge": dict(kind="ridge", alpha=0.1),
-    "kernel_ridge": dict(kind="kernel_ridge", alpha=0.01, gamma=10.0),
-    "mlp": dict(kind="mlp", depth=2, width=128, standardize=True, lr=0.003, executed_every_n_epochs=100),
-}
-EPOCHS = {"ridge": 1, "kernel_ridge": 1, "mlp": 400}
+MODELS = ("ridge", "kernel_ridge", "mlp")
 
 
 def _log(msg: str) -> None:
     print(f"[pipeline] {msg}", file=sys.stderr, flush=True)
 
 
-def fit_and_test(data_dir: Path, runs: Path, name: str, epochs: int, seed: int = 0, test: bool = True,
-                 **model_args):
-    """Fit one model with the shared Lightning loop and (unless ``test=False``) test it.
-    Returns (best checkpoint, metrics): ``val/best_frechet`` always, ``test/...`` when tested."""
-    import lightning.pytorch as pl
-    from lightning.pytorch.callbacks import ModelCheckpoint
-    from lightning.pytorch.loggers import TensorBoardLogger
+def model_config(task: str, model: str) -> Path:
+    """The shipped config of ``model`` on ``task`` (``configs/<task>/<model>.yaml``): the one place
+    where its hyperparameters and trainer settings live."""
+    from ..utils.resources import shipped
 
-    from ..training import DemoDataModule, TrajectoryLearner
-
-    pl.seed_everything(seed, verbose=False)
-    dm = DemoDataModule(str(data_dir))
-    module = TrajectoryLearner(context_dim=dm.context_dim, n_waypoints=dm.M, task_info=dm.task_info, **model_args)
-    ck = ModelCheckpoint(monitor="val/frechet", mode="min", save_last=True, filename="best-{epoch}")
-    trainer = pl.Trainer(max_epochs=epochs, logger=TensorBoardLogger(str(runs), name=name, default_hp_metric=False),
-                         callbacks=[ck], enable_progress_bar=False, enable_model_summary=False, log_every_n_steps=1,
-                         accelerator="cpu", deterministic=True, inference_mode=False)
-    trainer.fit(module, datamodule=dm)
-    best = ck.best_model_path or ck.last_model_path
-    out = {"val/best_frechet": float(ck.best_model_score) if ck.best_model_score is not None else float("nan")}
-    if test:
-        res = trainer.test(module, datamodule=dm, ckpt_path=best, verbose=False)[0]
-        out.update({k: float(v) for k, v in res.items()})
-    return Path(best), out
+    p = shipped(task, f"{model}.yaml")
+    if p is None:
+        raise ValueError(f"--model: no shipped config {task}/{model}.yaml (models: {', '.join(MODELS)})")
+    return p
 
 
 def run_pipeline(task_name: str = "eight", out: str | Path = "runs/pipeline", seed: int = 0) -> dict[str, Any]:
@@ -64,11 +44,11 @@ def run_pipeline(task_name: str = "eight", out: str | Path = "runs/pipeline", se
     from ..evaluation import frechet
     from ..planning import load_planner
     from ..tasks import load_task, resample_polyline
-    from .plots import plot_plans
+    from ..evaluation.plots import plot_plans
+    from ..training.cli import fit_and_test
 
     t0 = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(out, "--out")
     task = load_task(task_name)
     data = out / "data" / task_name
     timings: dict[str, float] = {}
@@ -84,10 +64,10 @@ def run_pipeline(task_name: str = "eight", out: str | Path = "runs/pipeline", se
     human = reference_curve(task, torch.stack([d.context for d in test]), [d.tip for d in test]) if task_name == "eight" else None
 
     results: dict[str, Any] = {}
-    for i, (name, args) in enumerate(MODEL_ARGS.items()):
-        _log(f"2-3/5 fitting and testing {name} ({i + 1}/3)")
+    for i, name in enumerate(MODELS):
+        _log(f"2-3/5 fitting and testing {name} ({i + 1}/3, configs/{task_name}/{name}.yaml)")
         t = time.perf_counter()
-        ck, metrics = fit_and_test(data, out / "runs", f"{task_name}_{name}", EPOCHS[name], seed, **args)
+        ck, metrics = fit_and_test(model_config(task_name, name), data, out / "runs", f"{task_name}_{name}", seed=seed)
         results[name] = {"checkpoint": str(ck), **metrics, "fit_and_test_s": time.perf_counter() - t}
 
     _log("4/5 planning for a new context")
@@ -110,7 +90,7 @@ def run_pipeline(task_name: str = "eight", out: str | Path = "runs/pipeline", se
 
     from ..training import DemoDataModule
 
-    n_val = DemoDataModule(str(data)).task_info["n_val"]
+    n_val = DemoDataModule(str(data)).task_info.n_val
     lines = [f"# tdcr pipeline: {task_name}", "",
              f"Demonstrations: {len(ds.split('train'))} train (of which {n_val} held out for validation, "
              f"used for checkpoint selection), {len(test)} fresh test contexts, from `{data}`.", "",

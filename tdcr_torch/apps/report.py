@@ -12,7 +12,7 @@ from ..demos.dataset import load_dataset
 from ..demos.reference import reference_curve, spread_to_ideal
 from ..robot import TendonRobot
 from ..tasks import load_task, task_from_dict
-from .plots import plot_demos
+from ..evaluation.plots import plot_demos
 
 __all__ = ["dataset_summary", "task_of"]
 

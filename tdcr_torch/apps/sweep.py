@@ -2,7 +2,8 @@
 
 Grids (the issue's, after the paper): ridge ``α ∈ {0.01, 0.1, 1, 10}``; kernel ridge
 ``α × γ ∈ {0.01, 0.1, 1, 10}²`` (the paper found γ = 10, α = 0.01); trajectory network
-``2×16, 2×32, 2×64, 2×128, 3×32, 3×64, 3×128``. Each point is fitted in the shared Lightning loop;
+``2×16, 2×32, 2×64, 2×128, 3×32, 3×64, 3×128``. Each point is the task's shipped config
+(``configs/<task>/<model>.yaml``) with the grid values overridden, fitted in the shared Lightning loop;
 the score is the best ``val/frechet`` (m). Test demonstrations are never touched. Results go to a
 CSV (rewritten atomically after every point, so an interrupted sweep keeps what it measured).
 """
@@ -18,8 +19,8 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from ..utils.io import write_text_atomic
-from .pipeline import EPOCHS, MODEL_ARGS, fit_and_test
+from ..utils.io import check_output_file, write_text_atomic
+from .pipeline import model_config
 
 __all__ = ["GRIDS", "run_sweep"]
 
@@ -36,13 +37,21 @@ def run_sweep(data_dir: str | Path, models: list[str], out_csv: str | Path, epoc
     unknown = [m for m in models if m not in GRIDS]
     if unknown:
         raise ValueError(f"--model: expected ridge, kernel_ridge, mlp or all, got {unknown}")
+    from ..demos import load_dataset
+    from ..training.cli import fit_and_test
+
+    check_output_file(out_csv, "--out")
+    task = load_dataset(data_dir).task_name
     points = [(m, hp) for m in models for hp in GRIDS[m]]
     rows: list[dict] = []
     bar = tqdm(points, desc="sweep", file=sys.stderr, disable=not progress)
     with tempfile.TemporaryDirectory() as runs:
         for i, (m, hp) in enumerate(bar):
-            args = {**MODEL_ARGS[m], **hp, "validate_executed": False}
-            _, res = fit_and_test(Path(data_dir), Path(runs), f"{m}_{i}", epochs or EPOCHS[m], 0, test=False, **args)
+            over = [a for k, v in hp.items() for a in (f"--model.model.init_args.{k}", str(v))]
+            over += ["--model.validate_executed", "false"]
+            if epochs is not None and m == "mlp":
+                over += ["--trainer.max_epochs", str(int(epochs))]
+            _, res = fit_and_test(model_config(task, m), data_dir, runs, f"{m}_{i}", test=False, overrides=over)
             rows.append({"model": m, **{k: hp.get(k, "") for k in ("alpha", "gamma", "depth", "width")},
                          "val_frechet_m": res["val/best_frechet"]})
             _write(out_csv, rows)

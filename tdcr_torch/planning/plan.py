@@ -23,26 +23,12 @@ import torch
 from torch import Tensor
 
 from ..models import TrajectoryModel, build_model
+from ..models.record import TaskInfo, checkpoint_meta
 from ..robot import TendonRobot, robot_from_dict
-from ..robot.ik import solve_ik, solve_ik_trajectory
+from ..robot.ik import execute_waypoints
 from ..utils.io import write_text_atomic
 
 __all__ = ["Plan", "Planner", "load_planner", "execute_waypoints"]
-
-
-def execute_waypoints(robot: TendonRobot, waypoints: Tensor, first_restarts: int = 8, restarts: int = 2):
-    """Execute planned waypoints ``(B, M, 3)`` as the paper does: the first by a cold-start IK
-    (with ``first_restarts`` random restarts), each following one warm-started from the previous
-    solution. Returns ``q (B, M, n_q)``, executed ``tip (B, M, 3)`` and ``error (B, M)`` (m)."""
-    # leave any inference mode / no_grad of the caller (solve_ik(jacobian="autograd") needs a graph)
-    with torch.inference_mode(False), torch.enable_grad():
-        W = waypoints.detach().clone().to(dtype=robot.dtype, device=robot.device)
-        first = solve_ik(robot, W[:, 0], restarts=first_restarts)
-        rest = solve_ik_trajectory(robot, W[:, 1:], first.q, restarts=restarts)
-        q = torch.cat((first.q[:, None], rest.q), 1)
-        tip = torch.cat((first.tip[:, None], rest.tip), 1)
-        err = torch.cat((first.error[:, None], rest.error), 1)
-    return q, tip, err
 
 
 @dataclass
@@ -84,17 +70,21 @@ class Plan:
 
 
 class Planner:
-    """A trained model with its task/robot description."""
+    """A trained model with its task/robot description (:class:`~tdcr_torch.training.data.TaskInfo`)."""
 
-    def __init__(self, model: TrajectoryModel, task_info: dict, kind: str):
+    def __init__(self, model: TrajectoryModel, task_info: TaskInfo | dict, kind: str):
         self.model = model.eval()
-        self.info = task_info or {}
+        self.info = TaskInfo.from_dict(task_info)
         self.kind = kind
-        self.robot = TendonRobot(robot_from_dict(self.info["robot"], "checkpoint")) if "robot" in self.info else None
+        self.robot = TendonRobot(robot_from_dict(self.info.robot, "checkpoint"))
+
+    @property
+    def task(self) -> str:
+        return self.info.task
 
     @property
     def context_names(self) -> list[str]:
-        return list(self.info.get("context_names", []))
+        return list(self.info.context_names)
 
     def check_context(self, context) -> Tensor:
         try:
@@ -112,8 +102,8 @@ class Planner:
         return k
 
     def range_warnings(self, k: Tensor) -> list[str]:
-        lo, hi = self.info.get("context_min"), self.info.get("context_max")
-        if lo is None:
+        lo, hi = self.info.context_min, self.info.context_max
+        if lo is None or hi is None:
             return []
         lo, hi = torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64)
         span = (hi - lo).clamp_min(1e-12)
@@ -135,8 +125,6 @@ class Planner:
     def plan(self, context, ik_restarts: int = 8) -> Plan | list[Plan]:
         """Predict, then execute by bounded IK (sequential, warm-started); one :class:`Plan` per
         context (a single one for a ``(k,)`` context)."""
-        if self.robot is None:
-            raise ValueError("checkpoint: no robot recorded; cannot execute a plan")
         single = torch.as_tensor(context).ndim == 1
         k = self.check_context(context)
         warns = self.range_warnings(k)
@@ -149,21 +137,21 @@ class Planner:
         return plans[0] if single else plans
 
 
-def load_planner(path: str | Path) -> Planner:
-    """Restore any of the three model types from a checkpoint (``weights_only=True``)."""
-    path = Path(path)
-    if not path.exists():
-        raise ValueError(f"--ckpt: file not found: {path}")
+def load_planner(path: str | Path, kind: str | None = None, task: str | None = None) -> Planner:
+    """Restore any of the three model types from a checkpoint (``weights_only=True``); ``kind``
+    and ``task``, when given, must match what the checkpoint holds (else ``ValueError``)."""
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # corrupt file, or one that needs unpickling
-        raise ValueError(f"{path}: not a readable tdcr checkpoint ({type(e).__name__}: {e})") from None
-    meta = ckpt.get("tdcr") if isinstance(ckpt, dict) else None
-    if not meta:
-        raise ValueError(f"{path}: not a tdcr checkpoint (no 'tdcr' metadata)")
-    model = build_model(meta["kind"], **meta["model_hparams"])
-    state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
-    model.load_state_dict(state)
+        ckpt = checkpoint_meta(path, kind=kind, task=task)
+    except ValueError as e:
+        raise ValueError(str(e).replace("ckpt_path:", "--ckpt:", 1)) from None
+    meta = ckpt["tdcr"]
+    try:
+        model = build_model(meta["kind"], **meta["model_hparams"])
+        state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+        model.load_state_dict(state)
+    except (TypeError, KeyError, RuntimeError) as e:
+        raise ValueError(f"{path}: checkpoint does not match its model ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0][:160]})") from None
     if model.closed_form and not bool(model.fitted):
         raise ValueError(f"{path}: the {meta['kind']} model in this checkpoint was never fitted")
-    return Planner(model.double() if meta["kind"] != "mlp" else model, meta.get("task_info") or {}, meta["kind"])
+    return Planner(model.double() if meta["kind"] != "mlp" else model, meta["task_info"], meta["kind"])

@@ -8,6 +8,8 @@
 * :func:`solve_ik_trajectory` — waypoints solved one after another, each warm-started from the
   previous solution (as the paper executes a plan); a leading batch of trajectories runs in
   parallel.
+* :func:`execute_waypoints` — how a plan is executed (the paper's way): the first waypoint by a
+  cold-start solve with restarts, each next one warm-started from the previous solution.
 * :func:`ik_unrolled` — a differentiable solve. ``backward_mode`` chooses how gradients reach the
   targets and ``q0`` (after theseus' ``BackwardMode``):
 
@@ -38,7 +40,8 @@ from torch import Tensor
 from .robot import TendonRobot
 from .sensitivity import tip_jacobian_sensitivity
 
-__all__ = ["IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory", "ik_unrolled"]
+__all__ = ["IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory", "execute_waypoints",
+           "ik_unrolled"]
 
 
 @dataclass
@@ -278,6 +281,21 @@ def solve_ik_trajectory(
         q = res.q
     return IKResult(**{f.name: torch.stack([getattr(o, f.name) for o in outs], -2 if f.name in ("q", "tip") else -1)
                        for f in fields(IKResult)})
+
+
+def execute_waypoints(robot: TendonRobot, waypoints: Tensor, first_restarts: int = 8, restarts: int = 2):
+    """Execute planned waypoints ``(B, M, 3)`` as the paper does: the first by a cold-start IK
+    (with ``first_restarts`` random restarts), each following one warm-started from the previous
+    solution. Returns ``q (B, M, n_q)``, executed ``tip (B, M, 3)`` and ``error (B, M)`` (m)."""
+    # leave any inference mode / no_grad of the caller (solve_ik(jacobian="autograd") needs a graph)
+    with torch.inference_mode(False), torch.enable_grad():
+        W = waypoints.detach().clone().to(dtype=robot.dtype, device=robot.device)
+        first = solve_ik(robot, W[:, 0], restarts=first_restarts)
+        rest = solve_ik_trajectory(robot, W[:, 1:], first.q, restarts=restarts)
+        q = torch.cat((first.q[:, None], rest.q), 1)
+        tip = torch.cat((first.tip[:, None], rest.tip), 1)
+        err = torch.cat((first.error[:, None], rest.error), 1)
+    return q, tip, err
 
 
 def ik_unrolled(

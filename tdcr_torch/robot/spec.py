@@ -482,13 +482,16 @@ def load_robot_toml(path: str | Path) -> RobotSpec:
 def load_robot(path: str | Path) -> RobotSpec:
     """Load a robot file by extension: ``.yaml``/``.yml`` (project format) or ``.toml`` (lab format).
 
-    A bare name such as ``paper_plane`` resolves to the shipped ``configs/robots/paper_plane.yaml``.
+    A bare name such as ``paper_plane`` resolves to the shipped ``tdcr_torch/configs/robots/paper_plane.yaml`` (a package
+    resource, so it loads from a wheel too).
     """
     p = Path(path)
     if not p.exists() and p.suffix == "" and not p.parent.parts:
-        shipped = Path(__file__).resolve().parents[2] / "configs" / "robots" / f"{p.name}.yaml"
-        if shipped.exists():
-            p = shipped
+        from ..utils.resources import shipped
+
+        found = shipped("robots", f"{p.name}.yaml")
+        if found is not None:
+            p = found
     if not p.exists():
         raise ValueError(f"{path}: robot file not found")
     if p.suffix.lower() in (".yaml", ".yml"):

@@ -25,7 +25,6 @@ __all__ = ["Task", "ContextField", "Protocol", "EightTask", "DoubleSphereTask", 
            "resample_polyline", "polyline_length", "parse_transform"]
 
 TASKS = {"eight": EightTask, "double_sphere": DoubleSphereTask, "pleural": PleuralTask}
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "tasks"
 
 
 def _fail(src, fld, msg):
@@ -141,7 +140,9 @@ def load_task(spec: str | Path, **overrides) -> Task:
     (e.g. ``mesh=..., mesh_scale=0.001``; ``start_point=None`` lets the pleural task choose)."""
     p = Path(spec)
     if not p.suffix and not p.exists():
-        p = CONFIG_DIR / f"{spec}.yaml"
+        from ..utils.resources import config_root
+
+        p = config_root() / "tasks" / f"{spec}.yaml"
         if not p.exists():
             raise ValueError(f"task: unknown task {str(spec)!r} (shipped: {sorted(TASKS)}) and no such file")
     if not p.exists():

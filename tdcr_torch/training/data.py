@@ -15,6 +15,7 @@ import torch
 from torch.utils.data import DataLoader, TensorDataset
 
 from ..demos.dataset import load_dataset
+from ..models.record import TaskInfo
 
 __all__ = ["DemoDataModule"]
 
@@ -75,10 +76,10 @@ class DemoDataModule(pl.LightningDataModule):
         self.test_data = pack(self.test_demos)
         self.context_dim = self.train_data[0].shape[1]
         X = self.train_data[0]
-        self.task_info = {"task": ds.task_name, "task_config": self.task_config, "robot": ds.header["robot"],
-                          "context_names": ds.context_names, "keyframes": M, "data_dir": str(self.data_dir),
-                          "context_min": X.min(0).values.tolist(), "context_max": X.max(0).values.tolist(),
-                          "n_train": len(self.train_demos), "n_val": len(self.val_demos)}
+        self.task_info = TaskInfo(task=ds.task_name, task_config=self.task_config, robot=ds.header["robot"],
+                                  context_names=list(ds.context_names), keyframes=M, data_dir=str(self.data_dir),
+                                  context_min=X.min(0).values.tolist(), context_max=X.max(0).values.tolist(),
+                                  n_train=len(self.train_demos), n_val=len(self.val_demos))
         self._loaded = True
 
     def setup(self, stage: str | None = None) -> None:
@@ -101,6 +102,10 @@ class DemoDataModule(pl.LightningDataModule):
             raise ValueError(f"{self.data_dir}: has no test demonstrations (generate with --split test or --protocol)")
         return self._loader(self.test_data)
 
+    @property
+    def predict_split(self) -> str:
+        """The split ``tdcr predict`` runs on: ``test`` when the dataset has one, else ``val``."""
+        return "test" if len(self.test_data[0]) else "val"
+
     def predict_dataloader(self):
-        data = self.test_data if len(self.test_data[0]) else self.val_data
-        return self._loader(data)
+        return self._loader(self.test_data if self.predict_split == "test" else self.val_data)

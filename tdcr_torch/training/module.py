@@ -1,70 +1,85 @@
-"""One LightningModule for all three models.
+"""One LightningModule for every trajectory model.
 
-* **Closed-form models** (ridge, kernel ridge) are solved in ``on_fit_start``, i.e. before the
-  sanity-check validation and before any training step, so every validation (including the one
-  Lightning runs before ``on_train_epoch_end``) sees the solved model. Each training step then
-  only logs the training loss and calls an optimizer step on an empty "anchor" parameter: that
-  keeps one code path for all models, gives a model with no parameters a valid optimizer (an
-  ``optimizer:`` block in YAML cannot break it) and counts as a step, so ``ModelCheckpoint`` —
-  which saves only after an optimizer step — writes a checkpoint. One epoch suffices.
+:class:`TrajectoryLearner` is the *system* (Lightning's style guide: the model is kept apart): it
+takes a :class:`~tdcr_torch.models.TrajectoryModel` (or a factory ``(context_dim, n_waypoints) ->
+model``, which is what the YAML configs give, so the data module can size it) and owns the
+training logic.
+
+* **Closed-form models** (ridge, kernel ridge; ``model.closed_form``) are solved in one place,
+  :meth:`TrajectoryLearner.on_fit_start`, on the full training split, before the sanity-check
+  validation and before any training step, so every validation sees the solved model. They have
+  no optimizer (``configure_optimizers`` returns ``None``); the training epoch only logs the
+  training loss. Under a distributed strategy every process solves the same system on the same
+  full training split (nothing to synchronize), and the model is not wrapped for gradient
+  all-reduce (it has no parameter that takes a gradient).
 * **The trajectory network** trains with Adam on the MSE of the paper's eq. 4 (manual
-  optimization, the same loop).
+  optimization, so the executed-curve evaluation may run IK inside the loop).
 
-Logged (TensorBoard, headless): ``train/loss``, ``val/loss``, ``val/frechet`` (predicted waypoints
-vs. demonstrated keyframes, discrete Fréchet, m), every ``executed_every_n_epochs`` (and at test)
-``val/executed_frechet``: the waypoints executed on the robot by warm-started trajectory IK;
-hyperparameters together with the final metrics (no ``hp_metric`` placeholder); a figure of
-predicted vs. demonstrated curves.
+Checkpoints are written by :class:`~tdcr_torch.training.checkpoint.TdcrCheckpoint` (``best.ckpt`` on
+``val/frechet``, ``last.ckpt`` every epoch). Each carries ``checkpoint["tdcr"]``: the model kind,
+its hyperparameters and the :class:`~tdcr_torch.training.data.TaskInfo`, all plain types, so
+:func:`tdcr_torch.planning.load_planner` restores it with ``torch.load(weights_only=True)``.
+
+Logged (TensorBoard): ``train/loss``; ``val/loss``, ``val/frechet`` (predicted waypoints vs
+demonstrated keyframes, discrete Fréchet, m); every ``executed_every_n_epochs`` and in the last
+epoch ``val/executed_frechet`` and ``val/ik_error`` (the waypoints executed on the robot by
+warm-started IK, m); at test the same under ``test/``; the figure ``val/curves``; the
+hyperparameters with the final metrics (``val/best_frechet``), no ``hp_metric`` placeholder.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import lightning.pytorch as pl
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from ..evaluation.frechet import frechet
-from ..models import build_model, model_kind
+from ..models import TrajectoryModel, build_model, model_kind
+from ..models.record import CHECKPOINT_FORMAT, TaskInfo
 
 __all__ = ["TrajectoryLearner"]
 
 
 class TrajectoryLearner(pl.LightningModule):
     """Args:
-        kind: ``ridge`` | ``kernel_ridge`` | ``mlp``.
-        context_dim, n_waypoints: set from the data module (linked by the CLI).
-        alpha, gamma, n_centers: ridge / kernel ridge hyperparameters.
-        depth, width: trajectory-network architecture.
-        standardize: z-score contexts and waypoints inside the model.
-        lr, weight_decay: Adam settings (network only).
+        model: a :class:`TrajectoryModel`, or a factory called as ``model(context_dim, n_waypoints)``
+            (the configs' ``model.model: {class_path: LinearRidge, init_args: {alpha: 0.01}}``).
+        lr, weight_decay: Adam settings (trainable models only).
         executed_every_n_epochs: evaluate executed curves (IK on the robot) every N epochs
             (0: only in the last epoch of fitting; always at test).
         validate_executed: ``False`` skips executed curves during fitting altogether (sweeps).
-        task_info: task/robot description from the data module (saved in the checkpoint).
+        context_dim, n_waypoints, task_info: set from the data module (linked by the CLI).
     """
 
-    def __init__(self, kind: str = "mlp", context_dim: int = 6, n_waypoints: int = 9, alpha: float = 0.1,
-                 gamma: float = 10.0, n_centers: int | None = None, depth: int = 2, width: int = 128,
-                 standardize: bool = False, lr: float = 1e-3, weight_decay: float = 0.0,
-                 executed_every_n_epochs: int = 0, validate_executed: bool = True, task_info: dict | None = None):
+    def __init__(self, model: TrajectoryModel | Callable[[int, int], TrajectoryModel], lr: float = 1e-3,
+                 weight_decay: float = 0.0, executed_every_n_epochs: int = 0, validate_executed: bool = True,
+                 context_dim: int | None = None, n_waypoints: int | None = None,
+                 task_info: TaskInfo | dict | None = None):
         super().__init__()
-        self.save_hyperparameters()
+        if not isinstance(model, TrajectoryModel):
+            if context_dim is None or n_waypoints is None:
+                raise ValueError("model: a model factory needs context_dim and n_waypoints (from the data)")
+            model = model(int(context_dim), int(n_waypoints))
+        if not isinstance(model, TrajectoryModel):
+            raise ValueError(f"model: expected a TrajectoryModel, got {type(model).__name__}")
+        if not lr > 0 or not weight_decay >= 0 or executed_every_n_epochs < 0:
+            raise ValueError(f"lr > 0, weight_decay >= 0 and executed_every_n_epochs >= 0 required, got {lr}, "
+                             f"{weight_decay}, {executed_every_n_epochs}")
+        self.model = model
+        self.task_info = None if task_info is None else TaskInfo.from_dict(task_info, "task_info")
+        self.save_hyperparameters(ignore=["model", "task_info"])
+        self.hparams.update(context_dim=model.context_dim, n_waypoints=model.n_waypoints)
         self.automatic_optimization = False
-        hp: dict[str, Any] = dict(context_dim=context_dim, n_waypoints=n_waypoints, standardize=standardize)
-        if kind == "ridge":
-            hp.update(alpha=alpha)
-        elif kind == "kernel_ridge":
-            hp.update(alpha=alpha, gamma=gamma, n_centers=n_centers)
-        elif kind == "mlp":
-            hp.update(depth=depth, width=width)
-        self.model = build_model(kind, **hp)
-        self._anchor = nn.Parameter(torch.zeros(0))
         self._robot = None
         self._best_val = float("inf")
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def kind(self) -> str:
+        return model_kind(self.model)
+
     @property
     def closed_form(self) -> bool:
         return self.model.closed_form
@@ -79,56 +94,70 @@ class TrajectoryLearner(pl.LightningModule):
         if self._robot is None:
             from ..robot import TendonRobot, robot_from_dict
 
-            info = self.hparams.task_info or {}
-            if "robot" not in info:
+            if self.task_info is None:
                 raise ValueError("task_info: no robot recorded; cannot execute curves")
-            self._robot = TendonRobot(robot_from_dict(info["robot"], "checkpoint"))
+            self._robot = TendonRobot(robot_from_dict(self.task_info.robot, "checkpoint"))
         return self._robot
 
     def execute(self, waypoints: Tensor) -> Tensor:
         """Executed tip positions ``(B, M, 3)``: bounded IK along the waypoints, warm-started."""
-        from ..planning.plan import execute_waypoints
+        from ..robot.ik import execute_waypoints
 
         return execute_waypoints(self.robot(), waypoints.cpu())[1]
 
     # ------------------------------------------------------------------ fit
+    def setup(self, stage: str) -> None:
+        if stage == "fit" and self.closed_form:
+            from lightning.pytorch.strategies import DDPStrategy
+
+            strategy = self.trainer.strategy
+            if isinstance(strategy, DDPStrategy):
+                # nothing takes a gradient: DistributedDataParallel refuses such a module, and there
+                # is nothing to all-reduce (each process solves the same system, on_fit_start)
+                strategy._setup_model = lambda module: module
+
     def on_fit_start(self) -> None:
-        dm = self.trainer.datamodule
-        X, T = dm.train_data
+        """The one place where a closed-form model is solved (or a network's scaling is set)."""
+        X, T = self.trainer.datamodule.train_data
         if self.closed_form:
-            self.model.fit(X, T)
+            self.model.fit(X.to(self.device), T.to(self.device))
         else:
-            self.model.set_scaling(X, T)
+            self.model.set_scaling(X.to(self.device), T.to(self.device))
 
     def configure_optimizers(self):
         params = [p for p in self.parameters() if p.requires_grad]
+        if self.closed_form or not params:
+            return None
         return torch.optim.Adam(params, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
 
     def training_step(self, batch, batch_idx):
         X, T = batch
-        opt = self.optimizers()
-        opt.zero_grad()
         if self.closed_form:
             with torch.no_grad():
                 loss = self._loss(self.model(X), T)
         else:
+            opt = self.optimizers()
+            opt.zero_grad()
             loss = self._loss(self.model(X), T)
             self.manual_backward(loss)
-        opt.step()
-        self.log("train/loss", loss.float(), prog_bar=True, on_epoch=True, on_step=False, batch_size=len(X))
+            opt.step()
+        self.log("train/loss", loss.float(), prog_bar=True, on_epoch=True, on_step=False, batch_size=len(X),
+                 sync_dist=True)
         return loss
 
     def _eval(self, batch, prefix: str, executed: bool):
         X, T = batch
         pred = self.model(X)
         n = len(X)
-        self.log(f"{prefix}/loss", self._loss(pred, T).float(), prog_bar=True, batch_size=n)
+        self.log(f"{prefix}/loss", self._loss(pred, T).float(), prog_bar=True, batch_size=n, sync_dist=True)
         fr = frechet(pred.double(), T.double()).mean()
-        self.log(f"{prefix}/frechet", fr.float(), prog_bar=True, batch_size=n)
+        self.log(f"{prefix}/frechet", fr.float(), prog_bar=True, batch_size=n, sync_dist=True)
         if executed:
             ex = self.execute(pred)
-            self.log(f"{prefix}/executed_frechet", frechet(ex, T.double().cpu()).mean().float(), batch_size=n)
-            self.log(f"{prefix}/ik_error", (ex - pred.double().cpu()).norm(dim=-1).max().float(), batch_size=n)
+            self.log(f"{prefix}/executed_frechet", frechet(ex, T.double().cpu()).mean().float(), batch_size=n,
+                     sync_dist=True)
+            self.log(f"{prefix}/ik_error", (ex - pred.double().cpu()).norm(dim=-1).max().float(), batch_size=n,
+                     sync_dist=True, reduce_fx="max")
         return pred
 
     def _executed_now(self) -> bool:
@@ -161,8 +190,9 @@ class TrajectoryLearner(pl.LightningModule):
             return
         metrics = {k: float(v) for k, v in self.trainer.callback_metrics.items() if k.startswith(("val/", "train/"))}
         metrics["val/best_frechet"] = self._best_val
-        hp = {k: v for k, v in self.hparams.items() if k != "task_info" and v is not None}
-        hp["task"] = (self.hparams.task_info or {}).get("task", "?")
+        hp = {**{k: v for k, v in self.hparams.items() if v is not None}, "model": self.kind,
+              **{f"model.{k}": v for k, v in self.model.hparams().items() if v is not None},
+              "task": self.task_info.task if self.task_info else "?"}
         try:
             logger.log_hyperparams(hp, metrics)
         except TypeError:  # loggers without a metrics argument
@@ -172,19 +202,27 @@ class TrajectoryLearner(pl.LightningModule):
         exp = getattr(self.logger, "experiment", None)
         if exp is None or not hasattr(exp, "add_figure"):
             return
-        from ..apps.plots import curves_figure
+        from ..evaluation.plots import curves_figure
 
         fig = curves_figure(pred[:3].detach().double().cpu(), T[:3].double().cpu(),
-                            title=f"{self.hparams.kind}: predicted vs demonstrated (epoch {self.current_epoch})")
-        exp.add_figure("val/curves", fig, global_step=self.global_step)
+                            title=f"{self.kind}: predicted vs demonstrated (epoch {self.current_epoch})")
+        exp.add_figure("val/curves", fig, global_step=self.current_epoch)
 
     # ------------------------------------------------------------------ checkpoint
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        # closed-form buffers (e.g. the kernel centres) have data-dependent shapes: rebuild first
         meta = checkpoint.get("tdcr")
-        if meta:
-            self.model = build_model(meta["kind"], **meta["model_hparams"])
+        if not meta:
+            raise ValueError("checkpoint: not a tdcr checkpoint (no 'tdcr' metadata)")
+        if meta["kind"] != self.kind:
+            raise ValueError(f"checkpoint: holds a {meta['kind']} model, but the config asks for {self.kind}")
+        info = TaskInfo.from_dict(meta.get("task_info"))
+        if self.task_info is not None and info.task != self.task_info.task:
+            raise ValueError(f"checkpoint: was trained on the {info.task} task, but the data is of the "
+                             f"{self.task_info.task} task")
+        # closed-form buffers (e.g. the kernel centres) have data-dependent shapes: rebuild first
+        self.model = build_model(meta["kind"], **meta["model_hparams"]).to(self.device)
+        checkpoint["state_dict"].pop("_anchor", None)  # checkpoints written before the anchor was removed
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        checkpoint["tdcr"] = {"format": 1, "kind": model_kind(self.model), "model_hparams": self.model.hparams(),
-                              "task_info": self.hparams.task_info}
+        checkpoint["tdcr"] = {"format": CHECKPOINT_FORMAT, "kind": self.kind, "model_hparams": self.model.hparams(),
+                              "task_info": None if self.task_info is None else self.task_info.to_dict()}

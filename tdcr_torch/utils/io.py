@@ -8,7 +8,40 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["write_bytes_atomic", "write_text_atomic", "write_json_atomic", "default_file_mode"]
+__all__ = ["write_bytes_atomic", "write_text_atomic", "write_json_atomic", "default_file_mode", "OutputError",
+           "check_output_dir", "check_output_file"]
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written (a ``ValueError``: the CLI prints one line, exit 2)."""
+
+
+def _os_error(path, e: OSError, field: str | None = None) -> OutputError:
+    what = f"{field}: " if field else ""
+    return OutputError(f"{what}cannot write {path}: {e.strerror or e}")
+
+
+def check_output_dir(path: str | Path, field: str) -> Path:
+    """Make sure ``path`` is (or can be made) a writable folder; raises :class:`OutputError` naming
+    ``field`` otherwise. Call it before long work, so a bad ``--out`` fails at once."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tdcr-write-check.", dir=p)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise _os_error(p, e, field) from None
+    return p
+
+
+def check_output_file(path: str | Path, field: str) -> Path:
+    """:func:`check_output_dir` for the folder of a file to be written; ``path`` must not be a folder."""
+    p = Path(path)
+    if p.is_dir():
+        raise OutputError(f"{field}: {p} is a folder, expected a file path")
+    check_output_dir(p.parent, field)
+    return p
 
 
 def default_file_mode() -> int:
@@ -23,8 +56,11 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same folder, fsync, then rename
     (the file gets the mode a plain ``open`` would give it)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise _os_error(path, e) from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -32,9 +68,11 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, default_file_mode())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise _os_error(path, e) from None
         raise
 
 

@@ -1,4 +1,0 @@
-# Trajectory network (ReLU MLP, the paper's best 2 x 128) on the pleural task, Adam on the eq. 4 MSE.
-model: {kind: mlp, depth: 2, width: 128, standardize: true, lr: 0.003, executed_every_n_epochs: 100}
-data: {data_dir: data/pleural}
-trainer: {max_epochs: 400, logger: {class_path: lightning.pytorch.loggers.TensorBoardLogger, init_args: {save_dir: runs, name: pleural_mlp, default_hp_metric: false}}}

@@ -1,0 +1,12 @@
+# Linear ridge on the eight task (closed form: solved once, one epoch).
+#   tdcr fit --config configs/eight/ridge.yaml      (or --config eight/ridge from any folder)
+model:
+  model:
+    class_path: tdcr_torch.models.LinearRidge
+    init_args: {alpha: 0.1}
+data: {data_dir: data/eight}
+trainer:
+  max_epochs: 1
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args: {save_dir: runs, name: eight_ridge, default_hp_metric: false}
