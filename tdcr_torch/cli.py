@@ -12,21 +12,38 @@
     tdcr sweep --data data/eight --model all [--out sweep.csv]   # hyperparameter grids, validation selection
 
 ``FILE`` is a project YAML, a lab TOML, or a shipped name (``paper_plane``, ``paper_pleural``).
-Results are printed as JSON. Bad input prints one line ``tdcr: error: ...`` and exits with code 2.
+Results are printed as JSON.
+
+Exit status: ``0`` done; ``2`` bad input or an output that cannot be written (one line
+``tdcr: error: ...`` on stderr, nothing computed); ``3`` computed, but a target or waypoint was
+not reached within the IK tolerance (``tdcr ik``, ``tdcr plan``: the JSON is still written and
+names them); ``130`` interrupted (Ctrl-C; what was saved is kept and reported).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 
 __all__ = ["main"]
 
 
+EXIT_OK, EXIT_USAGE, EXIT_UNREACHED, EXIT_INTERRUPTED = 0, 2, 3, 130
+
+
 class _UsageError(Exception):
     pass
+
+
+class _Unreached(Exception):
+    """The result is printed, but the command exits with :data:`EXIT_UNREACHED`."""
+
+    def __init__(self, out: dict, what: str):
+        super().__init__(what)
+        self.out = out
 
 
 def _floats(text: str, name: str) -> list[float]:
@@ -60,9 +77,11 @@ def _q(robot, text, name):
 
 def _cmd_fk(args) -> dict:
     robot = _robot(args)
-    q = _q(robot, args.q, "--q")
+    q = robot.check_q(_q(robot, args.q, "--q"), "--q", check_bounds=not args.unbounded)
+    if args.nodes is not None and args.nodes < 2:
+        raise _UsageError(f"--nodes: must be >= 2, got {args.nodes}")
     t = time.perf_counter()
-    res = robot.fk(q, n_nodes=args.nodes)
+    res = robot.fk(q, n_nodes=args.nodes, check_bounds=not args.unbounded)
     dt = time.perf_counter() - t
     out = {"robot": robot.spec.name, "q_names": robot.spec.q_names, "q": q.tolist(), "tip": res.tip.tolist(),
            "converged": bool(res.converged), "strain_residual": float(res.residual),
@@ -82,13 +101,21 @@ def _cmd_ik(args) -> dict:
     tgt = _floats(args.target, "--target")
     if len(tgt) != 3:
         raise _UsageError(f"--target: expected x,y,z (3 values, metres), got {len(tgt)}")
-    q0 = None if args.q0 is None else _q(robot, args.q0, "--q0")
+    if not (math.isfinite(args.tol) and args.tol > 0):
+        raise _UsageError(f"--tol: must be a finite number > 0 (m), got {args.tol}")
+    if args.max_iter < 1:
+        raise _UsageError(f"--max-iter: must be >= 1, got {args.max_iter}")
+    q0 = None if args.q0 is None else robot.check_q(_q(robot, args.q0, "--q0"), "--q0")
     t = time.perf_counter()
     res = solve_ik(robot, torch.tensor(tgt, dtype=robot.dtype), q0, tol=args.tol, max_iter=args.max_iter)
     dt = time.perf_counter() - t
-    return {"robot": robot.spec.name, "q_names": robot.spec.q_names, "target": tgt, "q": res.q.tolist(),
-            "tip": res.tip.tolist(), "error": float(res.error), "converged": bool(res.converged),
-            "iterations": int(res.iterations), "seconds": dt}
+    out = {"robot": robot.spec.name, "q_names": robot.spec.q_names, "target": tgt, "q": res.q.tolist(),
+           "tip": res.tip.tolist(), "error": float(res.error), "converged": bool(res.converged),
+           "iterations": int(res.iterations), "seconds": dt}
+    if not res.converged:
+        raise _Unreached(out, f"target not reached: IK error {float(res.error):.3g} m > --tol {args.tol:g} m "
+                              f"(closest configuration printed)")
+    return out
 
 
 def _cmd_demo(args) -> dict:
@@ -129,8 +156,14 @@ def _task(args):
 def _cmd_demos_generate(args) -> dict:
     from .demos import generate, load_dataset
 
+    from .demos.generate import MAX_LEVEL
+    from .utils.io import check_output_dir
+
     if args.n is not None and args.n < 1:
         raise _UsageError(f"--n: must be >= 1, got {args.n}")
+    if args.level is not None and not 0 <= args.level <= MAX_LEVEL:
+        raise _UsageError(f"--level: must be in [0, {MAX_LEVEL:g}] (1 = the default variation), got {args.level}")
+    check_output_dir(args.out, "--out")
     task = _task(args)
     t = time.perf_counter()
     out = generate(task, n=args.n, seed=args.seed, out=args.out, split=args.split, protocol=args.protocol,
@@ -151,8 +184,12 @@ def _cmd_plan(args) -> dict:
 
     from .planning import load_planner
 
+    from .utils.io import check_output_file
+
     planner = load_planner(args.ckpt)
     ctx = _floats(args.context, "--context")
+    if args.out:
+        check_output_file(args.out, "--out")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # reported in the JSON instead
         t = time.perf_counter()
@@ -164,6 +201,9 @@ def _cmd_plan(args) -> dict:
         out["out"] = str(plan.save(args.out))
     for w in plan.warnings:
         print(f"tdcr: warning: {w}", file=sys.stderr)
+    if out["unreached"]:
+        raise _Unreached(out, f"waypoints {out['unreached']} not reached: max IK error {out['max_ik_error']:.3g} m "
+                              f"> {plan.tol:g} m (plan printed{' and written' if args.out else ''})")
     return out
 
 
@@ -181,15 +221,31 @@ def _cmd_sweep(args) -> dict:
     return {"out": args.out, "selected": [r for r in rows if r.get("selected")], "n_points": len(rows)}
 
 
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tdcr", description="tdcr_torch: tendon-robot kinematics and learned planning")
-    sub = p.add_subparsers(dest="cmd", required=True)
+    p = argparse.ArgumentParser(
+        prog="tdcr", description="tdcr_torch: tendon-robot kinematics and learned planning",
+        epilog="Training (LightningCLI): tdcr fit|validate|test|predict --config configs/<task>/<model>.yaml "
+               "[--data.data_dir DIR] [--trainer.max_epochs N] [--ckpt_path CKPT] [--print_config]; "
+               "see `tdcr fit --help`. Exit status: 0 done, 2 bad input, 3 a target/waypoint not reached, "
+               "130 interrupted.")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{fk,ik,demo,pipeline,sweep,plan,demos,fit,validate,"
+                                                                "test,predict}")
+    for name, what in (("fit", "train a model from a YAML config (LightningCLI)"),
+                       ("validate", "validate a checkpoint on the validation split"),
+                       ("test", "test a checkpoint on the fresh test contexts (needs --ckpt_path)"),
+                       ("predict", "predict waypoints for the test contexts (needs --ckpt_path)")):
+        sub.add_parser(name, help=what, add_help=False)
     f = sub.add_parser("fk", help="forward kinematics, JSON out")
     f.add_argument("--robot", required=True, help="robot YAML/TOML file or shipped name")
     f.add_argument("--q", required=True, help="configuration tau_1..tau_N[,insertion][,rotation] (N, m, rad)")
     f.add_argument("--nodes", type=int, default=None, help="backbone nodes (default: the robot's)")
     f.add_argument("--nodes-out", action="store_true", help="also print the node positions")
     f.add_argument("--float32", action="store_true")
+    f.add_argument("--unbounded", action="store_true",
+                   help="evaluate tensions outside [0, tau_max] too (research use; default: rejected)")
     i = sub.add_parser("ik", help="inverse kinematics on the tip position, JSON out")
     i.add_argument("--robot", required=True)
     i.add_argument("--target", required=True, help="tip target x,y,z (m)")
@@ -235,28 +291,36 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _error(e: BaseException) -> int:
+    msg = " ".join(str(e).split()) if isinstance(e, OSError) else str(e)
+    print(f"tdcr: error: {msg}", file=sys.stderr)
+    return EXIT_USAGE
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("fit", "validate", "test", "predict"):
-        from .training.cli import lightning_main
-
-        try:
-            return lightning_main(argv)
-        except ValueError as e:
-            print(f"tdcr: error: {e}", file=sys.stderr)
-            return 2
-    args = _parser().parse_args(argv)
     try:
+        if argv and argv[0] in LIGHTNING_COMMANDS:
+            from .training.cli import lightning_main
+
+            return lightning_main(argv)
+        args = _parser().parse_args(argv)
         if args.cmd == "demos":
             out = {"generate": _cmd_demos_generate, "show": _cmd_demos_show}[args.demos_cmd](args)
         else:
             out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo, "plan": _cmd_plan,
                    "pipeline": _cmd_pipeline, "sweep": _cmd_sweep}[args.cmd](args)
-    except (_UsageError, ValueError) as e:
-        print(f"tdcr: error: {e}", file=sys.stderr)
-        return 2
+    except _Unreached as e:
+        print(json.dumps(e.out, indent=2))
+        print(f"tdcr: {e}", file=sys.stderr)
+        return EXIT_UNREACHED
+    except KeyboardInterrupt:
+        print("tdcr: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (_UsageError, ValueError, OSError) as e:
+        return _error(e)
     print(json.dumps(out, indent=2))
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from pathlib import Path
 from typing import Any
 
@@ -56,5 +58,11 @@ def dataset_summary(root: str | Path, png: str | Path | None = None, max_panels:
                 ref = reference_curve(task, torch.stack([d.context for d in sel]), [d.tip for d in sel])
                 out[f"reference_frechet_{split}_m"] = {"mean": ref.mean, "std": ref.std}
     fig = Path(png) if png else ds.root / "demos.png"
-    out["png"] = str(plot_demos(task, ds.demos, robot, fig, max_panels=max_panels))
+    from ..utils.io import OutputError
+
+    try:
+        out["png"] = str(plot_demos(task, ds.demos, robot, fig, max_panels=max_panels))
+    except OutputError as e:  # e.g. a read-only dataset: the summary is still printed
+        out["png"] = None
+        print(f"tdcr: warning: figure skipped: {e}", file=sys.stderr)
     return out

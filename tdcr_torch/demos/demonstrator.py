@@ -28,6 +28,8 @@ parallel: one warm-started IK per time step for the whole batch.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import math
 import sys
 from dataclasses import asdict, dataclass, fields
@@ -211,6 +213,11 @@ class ScriptedDemonstrator:
     # ------------------------------------------------------------------ demonstrations
     def demonstrate(self, contexts: Tensor, seeds: list[int], progress: bool = True) -> list[Recording]:
         """Demonstrations for contexts ``(B, k)`` (one seed each), tracked in parallel by IK."""
+        return sorted(self.demonstrate_iter(contexts, seeds, progress), key=lambda r: seeds.index(r.seed))
+
+    def demonstrate_iter(self, contexts: Tensor, seeds: list[int], progress: bool = True) -> Iterator[Recording]:
+        """Like :meth:`demonstrate`, but yields each demonstration as soon as its own trace is
+        finished (shorter ones first), so a caller can save it before the batch ends."""
         contexts = self.task.check_context(contexts)
         if contexts.ndim != 2 or len(seeds) != contexts.shape[0]:
             raise ValueError("contexts: expected (B, k) with one seed per context")
@@ -224,6 +231,13 @@ class ScriptedDemonstrator:
         start = solve_ik(robot, X[:, 0], robot.home((X.shape[0],)), tol=c.ik_tol, restarts=16)
         q = start.q
         Q, TIP, ERR = [q], [start.tip], [start.error]
+
+        def record(b: int) -> Recording:
+            T = lengths[b]
+            col = lambda L: torch.stack([x[b] for x in L[:T]]).double()  # noqa: E731
+            return Recording(t=plans[b][0], q=col(Q), tip=col(TIP), target=X[b, :T].double(), error=col(ERR),
+                             context=contexts[b], seed=int(seeds[b]))
+
         bar = tqdm(total=Tmax - 1, desc=f"demos {self.task.name} x{len(seeds)}", file=sys.stderr, leave=False,
                    disable=not progress)
         for i in range(1, Tmax):
@@ -242,11 +256,7 @@ class ScriptedDemonstrator:
             TIP.append(res.tip)
             ERR.append(res.error)
             bar.update()
+            for b in range(len(plans)):
+                if lengths[b] == i + 1:
+                    yield record(b)
         bar.close()
-        Q, TIP, ERR = torch.stack(Q, 1), torch.stack(TIP, 1), torch.stack(ERR, 1)
-        out = []
-        for b, (t, _) in enumerate(plans):
-            T = lengths[b]
-            out.append(Recording(t=t, q=Q[b, :T].double(), tip=TIP[b, :T].double(), target=X[b, :T].double(),
-                                 error=ERR[b, :T].double(), context=contexts[b], seed=int(seeds[b])))
-        return out

@@ -12,7 +12,9 @@ from ..tasks import Task, load_task
 from .dataset import DatasetWriter, load_dataset
 from .demonstrator import DemonstratorConfig, ScriptedDemonstrator
 
-__all__ = ["generate", "context_stream"]
+__all__ = ["generate", "context_stream", "MAX_LEVEL"]
+
+MAX_LEVEL = 5.0  # variation level: beyond ~5x the default the demonstrations leave the workspace
 
 
 def context_stream(task: Task, n: int, seed: int, split: str) -> torch.Tensor:
@@ -44,8 +46,8 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
     robot = TendonRobot(task.robot)
     cfg = DemonstratorConfig.from_dict(task.config.get("demonstrator"), task.name)
     if level is not None:
-        if not level >= 0:
-            raise ValueError(f"level: must be >= 0, got {level}")
+        if not 0 <= level <= MAX_LEVEL:
+            raise ValueError(f"level: must be in [0, {MAX_LEVEL}] (1 = the default variation), got {level}")
         cfg = DemonstratorConfig(**{**cfg.__dict__, "level": float(level)})
     demo = ScriptedDemonstrator(task, robot, cfg)
     writer = DatasetWriter(out, task, robot.spec)
@@ -53,20 +55,29 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
             else [(split, task.protocol.n_train if (n is None and split == "train") else
                    task.protocol.n_test if n is None else int(n))])
     existing = load_dataset(out)
-    for sp, count in plan:
-        if count <= 0:
-            continue
-        have = len(existing.split(sp))
-        contexts = context_stream(task, have + count, seed, sp)[have:]
-        seeds = [int(seed) * 1_000_003 + {"train": 0, "val": 500_000, "test": 900_000}[sp] + have + i
-                 for i in range(count)]
-        for b0 in range(0, count, batch):
-            recs = demo.demonstrate(contexts[b0:b0 + batch], seeds[b0:b0 + batch], progress=progress)
-            for r in recs:
-                writer.append(t=r.t, tip=r.tip, q=r.q, target=r.target, context=r.context, split=sp,
-                              source="scripted", seed=r.seed,
-                              extra={"demonstrator": cfg.to_dict(), "max_ik_error_m": float(r.error.max()),
-                                     "mean_ik_error_m": float(r.error.mean())})
-            if progress:
-                print(f"[demos] {task.name} {sp}: {min(b0 + batch, count)}/{count} saved to {out}", file=sys.stderr)
+    saved = 0
+    try:
+        for sp, count in plan:
+            if count <= 0:
+                continue
+            have = len(existing.split(sp))
+            contexts = context_stream(task, have + count, seed, sp)[have:]
+            seeds = [int(seed) * 1_000_003 + {"train": 0, "val": 500_000, "test": 900_000}[sp] + have + i
+                     for i in range(count)]
+            for b0 in range(0, count, batch):
+                # each demonstration is saved (atomically) the moment its own trace ends
+                for r in demo.demonstrate_iter(contexts[b0:b0 + batch], seeds[b0:b0 + batch], progress=progress):
+                    writer.append(t=r.t, tip=r.tip, q=r.q, target=r.target, context=r.context, split=sp,
+                                  source="scripted", seed=r.seed,
+                                  extra={"demonstrator": cfg.to_dict(), "max_ik_error_m": float(r.error.max()),
+                                         "mean_ik_error_m": float(r.error.mean())})
+                    saved += 1
+                if progress:
+                    print(f"[demos] {task.name} {sp}: {min(b0 + batch, count)}/{count} saved to {out}",
+                          file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"[demos] interrupted: {saved} demonstration{'s' if saved != 1 else ''} of this run saved to {out} "
+              f"(the dataset holds {len(load_dataset(out))}); run the same command again to add more",
+              file=sys.stderr, flush=True)
+        raise
     return Path(out)

@@ -34,7 +34,8 @@ __all__ = ["Plan", "Planner", "load_planner", "execute_waypoints"]
 @dataclass
 class Plan:
     """``waypoints (M, 3)`` predicted (m); ``q (M, n_q)`` the IK configuration trajectory;
-    ``executed (M, 3)`` the tip at those configurations (m); ``ik_error (M,)`` (m);
+    ``executed (M, 3)`` the tip at those configurations (m); ``ik_error (M,)`` (m), a waypoint
+    counting as reached when it is within ``tol`` (the IK tolerance, m);
     ``warnings``: e.g. a context outside the training range."""
 
     context: Tensor
@@ -44,11 +45,18 @@ class Plan:
     ik_error: Tensor
     q_names: list[str]
     warnings: list[str] = field(default_factory=list)
+    tol: float = 1e-5
+
+    @property
+    def unreached(self) -> list[int]:
+        """Indices of the waypoints the IK did not reach within ``tol`` (m)."""
+        return (self.ik_error > self.tol).nonzero()[:, 0].tolist()
 
     def to_dict(self) -> dict:
         return {"context": self.context.tolist(), "waypoints": self.waypoints.tolist(), "q_names": self.q_names,
                 "q": self.q.tolist(), "executed": self.executed.tolist(), "ik_error": self.ik_error.tolist(),
-                "max_ik_error": float(self.ik_error.max()), "warnings": self.warnings}
+                "max_ik_error": float(self.ik_error.max()), "ik_tol": self.tol, "unreached": self.unreached,
+                "warnings": self.warnings}
 
     def save(self, path: str | Path) -> Path:
         """``.json`` (everything) or ``.csv`` (one row per waypoint); written atomically."""

@@ -32,6 +32,7 @@ backward through the FK, vmapped over the three output coordinates. The differen
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import torch
@@ -224,6 +225,10 @@ def solve_ik(
     """
     if jacobian not in ("sensitivity", "autograd"):
         raise ValueError(f"jacobian must be 'sensitivity' or 'autograd', got {jacobian!r}")
+    if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol: must be a finite number > 0 (m), got {tol}")
+    if int(max_iter) < 1 or int(restarts) < 0:
+        raise ValueError(f"max_iter: must be >= 1 and restarts >= 0, got {max_iter}, {restarts}")
     target = _check_target(robot, target)
     batch = target.shape[:-1]
     x = target.reshape(-1, 3)

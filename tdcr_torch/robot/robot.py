@@ -182,8 +182,12 @@ class TendonRobot(nn.Module):
         beta = q[..., -1] if self.spec.rotation else None
         return tau, ell, beta
 
-    def check_q(self, q: Tensor, name: str = "q") -> Tensor:
-        """Validate a configuration tensor; raises ``ValueError`` naming ``name``."""
+    def check_q(self, q: Tensor, name: str = "q", check_bounds: bool = True) -> Tensor:
+        """Validate a configuration tensor; raises ``ValueError`` naming ``name``.
+
+        With ``check_bounds`` (default) tensions must lie in ``[0, τ_max]`` (a tendon cannot push;
+        beyond ``τ_max`` the model is outside the robot's rating); ``check_bounds=False`` lets
+        research code evaluate the mechanics anyway. Insertion is always range-checked."""
         if not isinstance(q, Tensor):
             q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
         if q.ndim == 0 or q.shape[-1] != self.n_q:
@@ -194,6 +198,16 @@ class TendonRobot(nn.Module):
             raise ValueError(f"{name}: dtype {q.dtype} does not match the robot's {self.dtype}")
         if not bool(torch.isfinite(q).all()):
             raise ValueError(f"{name}: contains NaN or inf")
+        if check_bounds:
+            tau = q[..., : self.n_tendons]
+            hi_t = self.q_upper[: self.n_tendons].to(tau)
+            bad = ((tau < -1e-9 * hi_t) | (tau > hi_t * (1 + 1e-9))).reshape(-1, self.n_tendons).any(0)
+            if bool(bad.any()):
+                i = int(bad.nonzero()[0, 0])
+                v = tau.reshape(-1, self.n_tendons)[:, i]
+                worst = float(v.min()) if float(v.min()) < 0 else float(v.max())
+                raise ValueError(f"{name}: tension {self.spec.q_names[i]} = {worst:g} N outside [0, {float(hi_t[i]):g}] N "
+                                 f"(a tendon cannot push; opt out: check_bounds=False, `tdcr fk --unbounded`)")
         if self.spec.insertion:
             ell = q[..., self.n_tendons]
             lo, hi = self.spec.insertion_range
@@ -245,6 +259,7 @@ class TendonRobot(nn.Module):
         max_iter: int = 30,
         chunk_size: int | None = None,
         n_colloc: int | None = None,
+        check_bounds: bool = True,
     ) -> FKResult:
         """Forward kinematics (local-equilibrium path).
 
@@ -258,12 +273,14 @@ class TendonRobot(nn.Module):
             n_colloc: Chebyshev–Lobatto points at which the strains are solved (interpolated to
                 the integration grid); ``0`` solves at every grid point (the reference). Default:
                 the robot's ``n_colloc``.
+            check_bounds: reject tensions outside ``[0, τ_max]`` (``ValueError`` naming the
+                tendon); ``False`` evaluates any finite tension (research use).
 
         Returns:
             :class:`FKResult` with leading dims ``...``.
         """
-        q = self.check_q(q)
-        S = int(n_nodes or self.spec.backbone.n_nodes)
+        q = self.check_q(q, check_bounds=check_bounds)
+        S = int(self.spec.backbone.n_nodes if n_nodes is None else n_nodes)
         if S < 2:
             raise ValueError(f"n_nodes: must be >= 2, got {S}")
         nc = self.n_colloc if n_colloc is None else int(n_colloc)

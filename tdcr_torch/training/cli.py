@@ -207,7 +207,7 @@ def _cli(args: list[str], run: bool = True) -> TdcrCLI:
     try:
         return TdcrCLI(TrajectoryLearner, DemoDataModule, args=_resolve_configs(args), seed_everything_default=0,
                        save_config_kwargs={"overwrite": True}, trainer_defaults=_trainer_defaults(), run=run,
-                       parser_kwargs={"prog": f"tdcr {args[0] if args else ''}".strip(), "exit_on_error": False})
+                       parser_kwargs={"prog": f"tdcr {args[0] if args else ''}".strip(), "exit_on_error": False, "allow_abbrev": False})
     except ArgumentError as e:  # a typo'd key, a bad value: one line, not a usage dump
         msg = " ".join(str(e).split())
         raise ValueError(f"{msg[:400]} (see `tdcr {args[0] if args else 'fit'} --help`)") from None
