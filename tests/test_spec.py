@@ -8,14 +8,29 @@ from conftest import ROOT, assert_yaml_error_names, shared_file
 from tdcr_torch.robot import TendonRobot, load_robot, robot_from_dict
 
 
+def _helix_revolutions(spec, i, n=2001):
+    """Turns of tendon ``i`` about the backbone from base to tip, from the routing the robot uses
+    (tendon position ``D(s)·[sin θ(s), cos θ(s), 0]``, angle unwrapped along a fine grid)."""
+    from tdcr_torch.robot.routing import routing
+
+    robot = TendonRobot(spec, compile=False)
+    s = torch.linspace(0, spec.backbone.length, n, dtype=torch.float64)[None]
+    r, _ = routing(robot.theta_c, robot.dist_c, s)  # (1, n, N, 3)
+    ang = torch.atan2(r[0, :, i, 0], r[0, :, i, 1])
+    d = torch.remainder(ang.diff() + math.pi, 2 * math.pi) - math.pi
+    return float(d.sum()) / (2 * math.pi)
+
+
 def test_paper_plane_yaml_values():
     s = load_robot(ROOT / "configs/robots/paper_plane.yaml")
     assert s.n_tendons == 5 and s.n_q == 5 and not s.insertion and not s.rotation
     assert s.backbone.length == 0.2 and s.backbone.outer_radius == 0.01
     assert s.backbone.youngs_modulus == 2.1e6 and s.backbone.poisson_ratio == 0.3
     assert [t.theta for t in s.tendons[3:]] == [(math.pi / 2, 20.0), (-math.pi / 2, -20.0)]
-    # 20 rad/m over 0.2 m is 0.64 revolutions
-    assert 20.0 * 0.2 / (2 * math.pi) == pytest.approx(0.6366, abs=1e-4)
+    # the helices wind 0.64 revolutions over the 0.2 m backbone (20 rad/m), measured on the routing
+    assert _helix_revolutions(s, 3) == pytest.approx(0.6366, abs=1e-4)
+    assert _helix_revolutions(s, 4) == pytest.approx(-0.6366, abs=1e-4)
+    assert _helix_revolutions(s, 0) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_paper_pleural_yaml_values():
@@ -23,7 +38,7 @@ def test_paper_pleural_yaml_values():
     assert s.n_tendons == 3 and s.insertion and s.rotation and s.n_q == 5
     assert s.q_names == ["tau1", "tau2", "tau3", "insertion", "rotation"]
     assert s.backbone.length == 0.2 and s.tendons[1].theta == (1.571, 50.0)
-    assert 50.0 * 0.2 / (2 * math.pi) == pytest.approx(1.59, abs=0.01)
+    assert _helix_revolutions(s, 1) == pytest.approx(1.59, abs=0.01)  # the paper's 1.59 revolutions
     assert s.insertion_range == (0.05, 0.2)
 
 

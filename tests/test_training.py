@@ -119,9 +119,11 @@ def test_plan_cli_and_errors(tmp_path, tiny_eight, capsys):
     assert "expected 6 values" in capsys.readouterr().err
     assert main(["plan", "--ckpt", str(ck), "--context", "0.1,a,0.12"]) == 2
     assert main(["plan", "--ckpt", str(tmp_path / "nope.ckpt"), "--context", ctx]) == 2
-    # outside the training range: a warning in the output
-    assert main(["plan", "--ckpt", str(ck), "--context", "0.3,0.0,0.125,0.02,0.02,1"]) == 0
-    assert "outside the training range" in capsys.readouterr().out
+    # outside the training range: a warning in the output; 0.3 m out is beyond the 0.2 m robot's
+    # reach, so the IK misses and the command exits 3 (the plan is still printed)
+    assert main(["plan", "--ckpt", str(ck), "--context", "0.3,0.0,0.125,0.02,0.02,1"]) == 3
+    cap = capsys.readouterr()
+    assert "outside the training range" in cap.out and json.loads(cap.out)["unreached"]
 
 
 def test_sweep_selects_on_validation(tmp_path, tiny_eight, capsys):

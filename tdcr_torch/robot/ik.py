@@ -38,6 +38,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
+from ..utils.threads import threads_for
 from .robot import TendonRobot
 from .sensitivity import tip_jacobian_sensitivity
 
@@ -230,6 +231,12 @@ def solve_ik(
     if int(max_iter) < 1 or int(restarts) < 0:
         raise ValueError(f"max_iter: must be >= 1 and restarts >= 0, got {max_iter}, {restarts}")
     target = _check_target(robot, target)
+    S = int(robot.spec.backbone.n_nodes if n_nodes is None else n_nodes)
+    with threads_for(target[..., 0].numel() * (2 * S - 1)):  # small batches: one thread
+        return _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian)
+
+
+def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian) -> IKResult:
     batch = target.shape[:-1]
     x = target.reshape(-1, 3)
     B = x.shape[0]

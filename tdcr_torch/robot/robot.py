@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 import numpy as np
 
+from ..utils.threads import threads_for
 from .collocation import clenshaw_curtis_weights, interp_matrix, lobatto_points
 from . import kernels, native
 from .lie import compose_chain, magnus4_simpson, rot_z, se3_exp
@@ -292,7 +293,8 @@ class TendonRobot(nn.Module):
         qf = q.reshape(-1, self.n_q)
         if chunk_size is None:  # fused kernels keep no large intermediates: bigger chunks
             chunk_size = max(1, (2**20 if self.fused else 16384) // (2 * S - 1))
-        parts = [self._fk_flat(c, S, nc, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
+        with threads_for(qf.shape[0] * (2 * S - 1)):  # small batches: one thread (utils/threads.py)
+            parts = [self._fk_flat(c, S, nc, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
         out = {}
         for k in parts[0]:
             if k == "iterations":

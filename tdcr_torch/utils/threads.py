@@ -1,0 +1,46 @@
+"""Threads by work size: small batches run on one thread.
+
+A parallel region costs a fork/join of torch's OpenMP team. On a quiet machine that is a few
+microseconds; on a shared one, where another process holds a core, a region waits for the
+descheduled thread's next time slice, and a tiny batch spread over two threads runs several times
+slower than on one (measured: ``scripts/bench_busy.py``). :func:`threads_for` lowers torch's
+thread count (which the C kernels follow too: they take ``torch.get_num_threads()``) for the
+duration of a call whose work is below ``min_work_per_thread`` items per thread; larger work keeps
+every thread. The kinematics count work in integration points (batch × grid points).
+
+The threshold is ``TDCR_MIN_WORK_PER_THREAD`` (default 8192 points; FK on both paper robots gains
+from a second thread only from a few thousand points on a quiet machine).
+"""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from typing import Iterator
+
+import torch
+
+__all__ = ["threads_for", "min_work_per_thread"]
+
+
+def min_work_per_thread() -> int:
+    try:
+        return max(1, int(os.environ.get("TDCR_MIN_WORK_PER_THREAD", "8192")))
+    except ValueError:
+        return 8192
+
+
+@contextmanager
+def threads_for(work: int) -> Iterator[int]:
+    """Run the block on ``min(threads, work // min_work_per_thread())`` threads (at least one);
+    yields the count used. Nested uses only ever lower the count."""
+    cur = torch.get_num_threads()
+    want = max(1, min(cur, int(work) // min_work_per_thread()))
+    if want >= cur:
+        yield cur
+        return
+    torch.set_num_threads(want)
+    try:
+        yield want
+    finally:
+        torch.set_num_threads(cur)
