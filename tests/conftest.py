@@ -81,3 +81,18 @@ def assert_fused_fk_matches_eager(robot_file: str, dtype, tol: float, compile) -
     (gb,) = torch.autograd.grad(fast.fk(q).tip.sum(), q)
     assert (ga - gb).abs().max() <= 1e3 * tol * float(ga.abs().max())
     return fast
+
+
+def ideal_eight_dataset(root, seed: int = 0, n_train: int = 24, n_test: int = 6):
+    """A small eight dataset whose 'demonstrations' are ideal curves of sampled contexts (fast)."""
+    from tdcr_torch.demos import DatasetWriter
+    from tdcr_torch.tasks import load_task
+
+    task = load_task("eight")
+    w = DatasetWriter(root, task, load_robot("paper_plane"))
+    g = torch.Generator().manual_seed(seed)
+    for split, n in (("train", n_train), ("test", n_test)):
+        for k in task.sample_contexts(n, g):
+            w.append(t=torch.arange(60, dtype=torch.float64) * 0.05, tip=task.ideal_curve(k, 60),
+                     q=torch.zeros(60, 5), context=k, split=split, seed=0)
+    return root

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import ROOT
+from conftest import ROOT, ideal_eight_dataset
 from tdcr_torch.cli import main
 from tdcr_torch.demos import DatasetWriter, load_dataset
 from tdcr_torch.robot import TendonRobot, load_robot
@@ -32,15 +32,7 @@ def _one_error_line(capsys, *needles):
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """24 train + 6 test ideal-curve demonstrations of the eight."""
-    root = tmp_path_factory.mktemp("robust") / "eight"
-    task = load_task("eight")
-    w = DatasetWriter(root, task, load_robot("paper_plane"))
-    g = torch.Generator().manual_seed(1)
-    for split, n in (("train", 24), ("test", 6)):
-        for k in task.sample_contexts(n, g):
-            w.append(t=torch.arange(60, dtype=torch.float64) * 0.05, tip=task.ideal_curve(k, 60),
-                     q=torch.zeros(60, 5), context=k, split=split, seed=0)
-    return root
+    return ideal_eight_dataset(tmp_path_factory.mktemp("robust") / "eight", seed=1)
 
 
 def _fit(tmp_path, data, kind="ridge", extra=()):

@@ -15,16 +15,9 @@ from tdcr_torch.tasks import load_task
 @pytest.fixture(scope="module")
 def tiny_eight(tmp_path_factory):
     """24 train + 6 test 'demonstrations': the ideal curves of sampled contexts (fast)."""
-    root = tmp_path_factory.mktemp("data") / "eight"
-    task = load_task("eight")
-    w = DatasetWriter(root, task, load_robot("paper_plane"))
-    g = torch.Generator().manual_seed(0)
-    for split, n in (("train", 24), ("test", 6)):
-        for k in task.sample_contexts(n, g):
-            tip = task.ideal_curve(k, 60)
-            w.append(t=torch.arange(60, dtype=torch.float64) * 0.05, tip=tip, q=torch.zeros(60, 5), context=k,
-                     split=split, seed=0)
-    return root
+    from conftest import ideal_eight_dataset
+
+    return ideal_eight_dataset(tmp_path_factory.mktemp("data") / "eight", seed=0)
 
 
 CLASSES = {"ridge": "LinearRidge", "kernel_ridge": "RBFKernelRidge", "mlp": "TrajectoryNetwork"}
