@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["TaskInfo", "checkpoint_meta", "CHECKPOINT_FORMAT"]
+__all__ = ["TaskInfo", "checkpoint_meta", "check_checkpoint", "CHECKPOINT_FORMAT"]
 
 CHECKPOINT_FORMAT = 1
 
@@ -63,13 +63,24 @@ class TaskInfo:
         return cls(**{k: v for k, v in d.items() if k in known})
 
 
+def check_checkpoint(ckpt: Any, source: str, kind: str | None = None, task: str | None = None) -> dict[str, Any]:
+    """Check a loaded checkpoint dict: it has the tdcr record, and (when given) holds a ``kind``
+    model trained on ``task``. Returns ``ckpt``; raises ``ValueError`` naming ``source``."""
+    meta = ckpt.get("tdcr") if isinstance(ckpt, dict) else None
+    if not isinstance(meta, dict) or "kind" not in meta or "state_dict" not in ckpt:
+        raise ValueError(f"{source}: not a tdcr checkpoint (no 'tdcr' metadata)")
+    info = TaskInfo.from_dict(meta.get("task_info"), source)
+    if kind is not None and meta["kind"] != kind:
+        raise ValueError(f"{source}: holds a {meta['kind']} model, but the config asks for {kind}")
+    if task is not None and info.task != task:
+        raise ValueError(f"{source}: was trained on the {info.task} task, but the data is of the {task} task")
+    return ckpt
+
 
 def checkpoint_meta(path, kind: str | None = None, task: str | None = None) -> dict[str, Any]:
-    """Read and check a tdcr checkpoint's metadata (``weights_only`` load, nothing unpickled).
-
-    Returns the checkpoint dict. Raises ``ValueError`` naming the file when it is missing,
-    truncated or foreign, or holds another model ``kind`` or ``task`` than asked for.
-    """
+    """Read a tdcr checkpoint (``weights_only`` load, nothing unpickled) and check it with
+    :func:`check_checkpoint`. Returns the checkpoint dict; raises ``ValueError`` naming the file
+    when it is missing, truncated or foreign, or holds another model ``kind`` or ``task``."""
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"ckpt_path: file not found: {p}")
@@ -78,12 +89,4 @@ def checkpoint_meta(path, kind: str | None = None, task: str | None = None) -> d
     except Exception as e:  # truncated, corrupt, or needs unpickling of foreign classes
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ValueError(f"{p}: not a readable tdcr checkpoint ({type(e).__name__}: {first[:160]})") from None
-    meta = ckpt.get("tdcr") if isinstance(ckpt, dict) else None
-    if not isinstance(meta, dict) or "kind" not in meta or "state_dict" not in ckpt:
-        raise ValueError(f"{p}: not a tdcr checkpoint (no 'tdcr' metadata)")
-    info = TaskInfo.from_dict(meta.get("task_info"), str(p))
-    if kind is not None and meta["kind"] != kind:
-        raise ValueError(f"{p}: holds a {meta['kind']} model, but the config asks for {kind}")
-    if task is not None and info.task != task:
-        raise ValueError(f"{p}: was trained on the {info.task} task, but the data is of the {task} task")
-    return ckpt
+    return check_checkpoint(ckpt, str(p), kind=kind, task=task)

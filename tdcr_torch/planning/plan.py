@@ -45,7 +45,7 @@ class Plan:
     ik_error: Tensor
     q_names: list[str]
     warnings: list[str] = field(default_factory=list)
-    tol: float = 1e-5
+    tol: float = 1e-5  # the IK tolerance the plan was executed to (Planner.plan's tol)
 
     @property
     def unreached(self) -> list[int]:
@@ -78,7 +78,7 @@ class Plan:
 
 
 class Planner:
-    """A trained model with its task/robot description (:class:`~tdcr_torch.training.data.TaskInfo`)."""
+    """A trained model with its task/robot description (:class:`~tdcr_torch.models.record.TaskInfo`)."""
 
     def __init__(self, model: TrajectoryModel, task_info: TaskInfo | dict, kind: str):
         self.model = model.eval()
@@ -130,18 +130,18 @@ class Planner:
         return self.model(self.check_context(context)).double()
 
     @torch.no_grad()
-    def plan(self, context, ik_restarts: int = 8) -> Plan | list[Plan]:
-        """Predict, then execute by bounded IK (sequential, warm-started); one :class:`Plan` per
-        context (a single one for a ``(k,)`` context)."""
+    def plan(self, context, ik_restarts: int = 8, tol: float = 1e-5) -> Plan | list[Plan]:
+        """Predict, then execute by bounded IK (sequential, warm-started, position tolerance
+        ``tol`` in m); one :class:`Plan` per context (a single one for a ``(k,)`` context)."""
         single = torch.as_tensor(context).ndim == 1
         k = self.check_context(context)
         warns = self.range_warnings(k)
         for w in warns:
             warnings.warn(w, stacklevel=2)
         W = self.model(k).double()
-        q, tip, err = execute_waypoints(self.robot, W, first_restarts=ik_restarts)
+        q, tip, err = execute_waypoints(self.robot, W, first_restarts=ik_restarts, tol=tol)
         plans = [Plan(k[i], W[i], q[i], tip[i], err[i], list(self.robot.spec.q_names),
-                      [w for w in warns if w.startswith(f"context {i}:")]) for i in range(len(k))]
+                      [w for w in warns if w.startswith(f"context {i}:")], tol) for i in range(len(k))]
         return plans[0] if single else plans
 
 

@@ -295,15 +295,17 @@ def solve_ik_trajectory(
                        for f in fields(IKResult)})
 
 
-def execute_waypoints(robot: TendonRobot, waypoints: Tensor, first_restarts: int = 8, restarts: int = 2):
+def execute_waypoints(robot: TendonRobot, waypoints: Tensor, first_restarts: int = 8, restarts: int = 2,
+                      tol: float = 1e-5):
     """Execute planned waypoints ``(B, M, 3)`` as the paper does: the first by a cold-start IK
     (with ``first_restarts`` random restarts), each following one warm-started from the previous
-    solution. Returns ``q (B, M, n_q)``, executed ``tip (B, M, 3)`` and ``error (B, M)`` (m)."""
+    solution, each to the position tolerance ``tol`` (m). Returns ``q (B, M, n_q)``, executed
+    ``tip (B, M, 3)`` and ``error (B, M)`` (m)."""
     # leave any inference mode / no_grad of the caller (solve_ik(jacobian="autograd") needs a graph)
     with torch.inference_mode(False), torch.enable_grad():
         W = waypoints.detach().clone().to(dtype=robot.dtype, device=robot.device)
-        first = solve_ik(robot, W[:, 0], restarts=first_restarts)
-        rest = solve_ik_trajectory(robot, W[:, 1:], first.q, restarts=restarts)
+        first = solve_ik(robot, W[:, 0], restarts=first_restarts, tol=tol)
+        rest = solve_ik_trajectory(robot, W[:, 1:], first.q, restarts=restarts, tol=tol)
         q = torch.cat((first.q[:, None], rest.q), 1)
         tip = torch.cat((first.tip[:, None], rest.tip), 1)
         err = torch.cat((first.error[:, None], rest.error), 1)

@@ -31,7 +31,7 @@ from ..utils.io import check_output_dir, write_json_atomic
 from ..utils.resources import shipped_config
 from .checkpoint import TdcrCheckpoint
 from .data import DemoDataModule
-from ..models.record import checkpoint_meta
+from ..models.record import check_checkpoint, checkpoint_meta
 from .module import TrajectoryLearner
 
 __all__ = ["TdcrCLI", "lightning_main", "run_config", "fit_and_test", "PredictionsJSON", "quiet_lightning"]
@@ -100,6 +100,8 @@ class TdcrCLI(LightningCLI):
         cfg = self.config[sub] if sub else None
         if cfg is not None:
             ckpt = cfg.get("ckpt_path")
+            if sub == "fit" and cfg.get("out") is not None:
+                raise ValueError("--out: only for validate/test/predict (fit writes to trainer.logger's save_dir)")
             if sub != "fit" and not ckpt:
                 raise ValueError(f"{sub}: needs --ckpt_path (a checkpoint written by `tdcr fit`, e.g. "
                                  f"runs/<name>/version_0/checkpoints/best.ckpt)")
@@ -113,22 +115,18 @@ class TdcrCLI(LightningCLI):
         sub = self.config.subcommand
         cfg = self.config[sub]
         ckpt = cfg.get("ckpt_path")
-        if ckpt:
-            meta = self._ckpt["tdcr"]
-            model_cp = str(cfg.model.model.class_path) if cfg.get("model") and cfg.model.get("model") else ""
+        if ckpt:  # the checkpoint read in _parse_ckpt_path must fit the configured model and data
             from ..models import MODELS
 
-            want = next((k for k, c in MODELS.items() if model_cp.endswith("." + c.__name__) or model_cp == c.__name__),
-                        None)
-            checkpoint_meta(ckpt, kind=want)  # raises naming the file on a kind mismatch
+            model_cp = str(cfg.model.model.class_path) if cfg.get("model") and cfg.model.get("model") else ""
+            kind = {c.__name__: k for k, c in MODELS.items()}.get(model_cp.rsplit(".", 1)[-1])
             data_dir = cfg.data.get("data_dir") if cfg.get("data") else None
+            task = None
             if data_dir and Path(data_dir).is_dir():
                 from ..demos.dataset import load_dataset
 
                 task = load_dataset(data_dir).task_name
-                if meta["task_info"]["task"] != task:
-                    raise ValueError(f"{ckpt}: was trained on the {meta['task_info']['task']} task, but "
-                                     f"data.data_dir {data_dir} holds the {task} task")
+            check_checkpoint(self._ckpt, str(ckpt), kind=kind, task=task)
         if sub == "fit":
             save = cfg.trainer.get("logger")
             if save and hasattr(save, "init_args") and save.init_args.get("save_dir"):

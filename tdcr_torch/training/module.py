@@ -17,7 +17,7 @@ training logic.
 
 Checkpoints are written by :class:`~tdcr_torch.training.checkpoint.TdcrCheckpoint` (``best.ckpt`` on
 ``val/frechet``, ``last.ckpt`` every epoch). Each carries ``checkpoint["tdcr"]``: the model kind,
-its hyperparameters and the :class:`~tdcr_torch.training.data.TaskInfo`, all plain types, so
+its hyperparameters and the :class:`~tdcr_torch.models.record.TaskInfo`, all plain types, so
 :func:`tdcr_torch.planning.load_planner` restores it with ``torch.load(weights_only=True)``.
 
 Logged (TensorBoard): ``train/loss``; ``val/loss``, ``val/frechet`` (predicted waypoints vs
@@ -37,7 +37,7 @@ from torch import Tensor
 
 from ..evaluation.frechet import frechet
 from ..models import TrajectoryModel, build_model, model_kind
-from ..models.record import CHECKPOINT_FORMAT, TaskInfo
+from ..models.record import CHECKPOINT_FORMAT, TaskInfo, check_checkpoint
 
 __all__ = ["TrajectoryLearner"]
 
@@ -210,15 +210,9 @@ class TrajectoryLearner(pl.LightningModule):
 
     # ------------------------------------------------------------------ checkpoint
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        meta = checkpoint.get("tdcr")
-        if not meta:
-            raise ValueError("checkpoint: not a tdcr checkpoint (no 'tdcr' metadata)")
-        if meta["kind"] != self.kind:
-            raise ValueError(f"checkpoint: holds a {meta['kind']} model, but the config asks for {self.kind}")
-        info = TaskInfo.from_dict(meta.get("task_info"))
-        if self.task_info is not None and info.task != self.task_info.task:
-            raise ValueError(f"checkpoint: was trained on the {info.task} task, but the data is of the "
-                             f"{self.task_info.task} task")
+        check_checkpoint(checkpoint, "checkpoint", kind=self.kind,
+                         task=None if self.task_info is None else self.task_info.task)
+        meta = checkpoint["tdcr"]
         # closed-form buffers (e.g. the kernel centres) have data-dependent shapes: rebuild first
         self.model = build_model(meta["kind"], **meta["model_hparams"]).to(self.device)
         checkpoint["state_dict"].pop("_anchor", None)  # checkpoints written before the anchor was removed
