@@ -204,21 +204,21 @@ def _env():
 
 
 def test_ctrl_c_keeps_finished_demonstrations(tmp_path):
+    """60 demonstrations are tracked as a batch of 50, then one of 10; Ctrl-C during the second
+    keeps all 50 of the first (and any of the second already finished) and says how many."""
     out = tmp_path / "eight"
-    p = subprocess.Popen([sys.executable, "-m", "tdcr_torch.cli", "demos", "generate", "--task", "eight", "--n", "12",
+    p = subprocess.Popen([sys.executable, "-m", "tdcr_torch.cli", "demos", "generate", "--task", "eight", "--n", "60",
                           "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=_env())
     t0 = time.time()
-    while time.time() - t0 < 120 and p.poll() is None:
-        if len(list(out.glob("demos/*"))) >= 2 or len(list(out.rglob("*.npz"))) >= 2:
-            break
-        time.sleep(0.05)
+    while time.time() - t0 < 300 and p.poll() is None and len(list(out.glob("demos/*.npz"))) < 50:
+        time.sleep(0.02)
     assert p.poll() is None, p.communicate()
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=60)
     assert p.returncode == 130, stderr
     n = len(load_dataset(out))
-    assert 2 <= n < 12
+    assert 50 <= n < 60
     assert f"interrupted: {n} demonstrations of this run saved" in stderr, stderr
 
 
@@ -289,3 +289,25 @@ def test_wheel_install_loads_shipped_files(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=elsewhere,
                        env={**_env(), "PYTHONPATH": str(target)})
     assert r.returncode == 0 and r.stdout.startswith("ok 5 eight"), r.stderr[-2000:]
+
+
+def test_fit_rejects_out_and_bad_thread_setting(tmp_path, tiny, capsys, monkeypatch):
+    assert main(["fit", "--config", "eight/ridge", "--data.data_dir", str(tiny), "--out", str(tmp_path / "o")]) == 2
+    _one_error_line(capsys, "--out", "only for validate/test/predict")
+    monkeypatch.setenv("TDCR_MIN_WORK_PER_THREAD", "lots")
+    assert main(["fk", "--robot", "paper_plane", "--q", "0,0,0,0,0"]) == 2
+    _one_error_line(capsys, "TDCR_MIN_WORK_PER_THREAD")
+
+
+def test_threads_for_work_size(monkeypatch):
+    from tdcr_torch.utils.threads import threads_for
+
+    n = torch.get_num_threads()
+    with threads_for(10) as used:
+        assert used == 1 and torch.get_num_threads() == 1
+    assert torch.get_num_threads() == n
+    with threads_for(10**9) as used:
+        assert used == n
+    monkeypatch.setenv("TDCR_MIN_WORK_PER_THREAD", "1")
+    with threads_for(n) as used:
+        assert used == n

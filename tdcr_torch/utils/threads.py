@@ -24,10 +24,15 @@ __all__ = ["threads_for", "min_work_per_thread"]
 
 
 def min_work_per_thread() -> int:
+    """Items per thread below which fewer threads are used (``TDCR_MIN_WORK_PER_THREAD``, default 8192)."""
+    raw = os.environ.get("TDCR_MIN_WORK_PER_THREAD", "8192")
     try:
-        return max(1, int(os.environ.get("TDCR_MIN_WORK_PER_THREAD", "8192")))
+        n = int(raw)
     except ValueError:
-        return 8192
+        n = 0
+    if n < 1:
+        raise ValueError(f"TDCR_MIN_WORK_PER_THREAD: expected a whole number >= 1, got {raw!r}")
+    return n
 
 
 @contextmanager
