@@ -209,7 +209,10 @@ def test_ctrl_c_keeps_finished_demonstrations(tmp_path):
     out = tmp_path / "eight"
     p = subprocess.Popen([sys.executable, "-m", "tdcr_torch.cli", "demos", "generate", "--task", "eight", "--n", "60",
                           "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=_env())
+                         env=_env(),
+                         # a test runner started in the background inherits SIGINT ignored, and Python
+                         # then installs no Ctrl-C handler: give the child the default disposition
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t0 = time.time()
     while time.time() - t0 < 300 and p.poll() is None and len(list(out.glob("demos/*.npz"))) < 50:
         time.sleep(0.02)
