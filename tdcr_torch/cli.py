@@ -4,6 +4,7 @@
     tdcr ik   --robot FILE --target x,y,z [--q0 ...] [--tol 1e-5]
     tdcr demo [--robot FILE]          # the quick-start job: FK + IK on the paper robot, with timing
     tdcr demos generate --task eight --n 50 --seed 0 --out data/eight [--protocol] [--split test]
+                        [--level 1] [--persona careful|average|hasty|ideal]
                         [--mesh FILE --mesh-scale 0.001 --mesh-transform "x y z roll pitch yaw"]
     tdcr demos show DIR [--png FILE]  # summary JSON + a PNG of the demonstrations with the environment
     tdcr fit|validate|test|predict --config configs/<task>/<model>.yaml   (LightningCLI)
@@ -166,8 +167,13 @@ def _cmd_demos_generate(args) -> dict:
     check_output_dir(args.out, "--out")
     task = _task(args)
     t = time.perf_counter()
+    if args.persona is not None:
+        from .demos.human import PERSONAS
+
+        if args.persona not in PERSONAS:
+            raise _UsageError(f"--persona: unknown {args.persona!r} (shipped: {', '.join(sorted(PERSONAS))})")
     out = generate(task, n=args.n, seed=args.seed, out=args.out, split=args.split, protocol=args.protocol,
-                   level=args.level, progress=not args.quiet)
+                   level=args.level, persona=args.persona, progress=not args.quiet)
     ds = load_dataset(out)
     return {"out": str(out), "task": task.name, "n_train": len(ds.split("train")), "n_test": len(ds.split("test")),
             "seconds": time.perf_counter() - t}
@@ -278,7 +284,11 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="dataset folder (appended to if it exists)")
     g.add_argument("--split", default="train", choices=["train", "test"])
     g.add_argument("--protocol", action="store_true", help="the paper protocol: n_train train + n_test test demos")
-    g.add_argument("--level", type=float, default=None, help="variation level (0 = ideal curve; default 1)")
+    g.add_argument("--level", type=float, default=None,
+                   help="random variation level (default 1; 0 keeps each persona's deterministic style)")
+    g.add_argument("--persona", default=None,
+                   help="one demonstrator for all: careful, average, hasty, or ideal (traces the ideal curve exactly); "
+                        "default: the task config's mix")
     g.add_argument("--mesh", default=None, help="pleural task: anatomy mesh (STL/OBJ/PLY)")
     g.add_argument("--mesh-scale", type=float, default=1.0, help="mesh units to metres (3D Slicer mm: 0.001)")
     g.add_argument("--mesh-transform", default=None, help="'x y z roll pitch yaw' or 16 numbers (4x4) into the robot frame")

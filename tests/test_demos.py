@@ -19,7 +19,7 @@ from tdcr_torch.evaluation import frechet
 from tdcr_torch.robot import TendonRobot
 from tdcr_torch.tasks import load_task, resample_polyline
 
-FAST = dict(duration=2.5, rate_hz=12.0)  # short demonstrations keep the tests quick
+FAST = dict(time_scale=0.3, rate_hz=12.0)  # short demonstrations keep the tests quick
 
 
 @pytest.fixture(scope="module")
@@ -56,14 +56,14 @@ def test_demonstrations_deterministic_and_batch_independent(eight, plane, demos)
 
 def test_variation_level(eight, plane):
     k = eight.sample_contexts(1, torch.Generator().manual_seed(1))
-    ideal = ScriptedDemonstrator(eight, plane, DemonstratorConfig(level=0.0, **FAST))
-    human = ScriptedDemonstrator(eight, plane, DemonstratorConfig(**FAST))
-    a = ideal.demonstrate(k, [1], progress=False)[0]
-    b = human.demonstrate(k, [1], progress=False)[0]
-    fa = spread_to_ideal(eight, k, [a.tip])[0].item()
-    fb = spread_to_ideal(eight, k, [b.tip])[0].item()
-    # level 0 follows the ideal curve up to the IK tolerance and the sampling of the curve
-    assert fa < 1.5e-3 and 1e-3 < fb < 1.5e-2, (fa, fb)
+    ideal = ScriptedDemonstrator(eight, plane, DemonstratorConfig(level=0.0, **FAST).with_persona("ideal"))
+    style = ScriptedDemonstrator(eight, plane, DemonstratorConfig(level=0.0, **FAST).with_persona("average"))
+    human = ScriptedDemonstrator(eight, plane, DemonstratorConfig(**FAST).with_persona("average"))
+    a, s, b = (d.demonstrate(k, [1], progress=False)[0] for d in (ideal, style, human))
+    fa, fs, fb = (spread_to_ideal(eight, k, [r.tip])[0].item() for r in (a, s, b))
+    # the ideal persona follows the ideal curve up to the IK tolerance and the sampling of the curve;
+    # level 0 keeps a persona's style (mm), level 1 adds the random variation on top
+    assert fa < 1.5e-3 and 1e-3 < fs < fb < 1.5e-2, (fa, fs, fb)
     t, x = human.targets(k[0], 5)
     assert eight.plane.distance(x).max() < 2e-3  # small normal deviation only
 

@@ -67,6 +67,7 @@ def test_fk_bounds_in_the_api_and_opt_out(capsys):
     (["ik", "--robot", "paper_plane", "--target", "0,0,0.19", "--max-iter", "0"], "--max-iter"),
     (["fk", "--robot", "paper_plane", "--q", "0,0,0,0,0", "--nodes", "0"], "--nodes"),
     (["demos", "generate", "--task", "eight", "--n", "1", "--level", "1e6", "--out", "unused"], "--level"),
+    (["demos", "generate", "--task", "eight", "--n", "1", "--persona", "bogus", "--out", "unused"], "--persona"),
 ])
 def test_bad_numbers_rejected(argv, needle, capsys):
     assert main(argv) == 2

@@ -14,7 +14,8 @@ from ..demos.dataset import load_dataset
 from ..demos.reference import reference_curve, spread_to_ideal
 from ..robot import TendonRobot
 from ..tasks import load_task, task_from_dict
-from ..evaluation.plots import plot_demos
+from ..demos.analysis import affine_fit, max_step, speed_curvature_exponent
+from ..evaluation.plots import plot_demos, plot_personas
 
 __all__ = ["dataset_summary", "task_of"]
 
@@ -57,12 +58,47 @@ def dataset_summary(root: str | Path, png: str | Path | None = None, max_panels:
             if len(sel) >= 2:
                 ref = reference_curve(task, torch.stack([d.context for d in sel]), [d.tip for d in sel])
                 out[f"reference_frechet_{split}_m"] = {"mean": ref.mean, "std": ref.std}
+    out["personas"] = persona_summary(task, ds.demos)
     fig = Path(png) if png else ds.root / "demos.png"
     from ..utils.io import OutputError
 
     try:
         out["png"] = str(plot_demos(task, ds.demos, robot, fig, max_panels=max_panels))
+        out["personas_png"] = str(plot_personas(task, ds.demos, fig.with_name(fig.stem + "_personas.png")))
     except OutputError as e:  # e.g. a read-only dataset: the summary is still printed
-        out["png"] = None
+        out["png"] = out["personas_png"] = None
         print(f"tdcr: warning: figure skipped: {e}", file=sys.stderr)
+    return out
+
+
+def persona_summary(task, demos) -> dict[str, Any]:
+    """Per persona (``meta["persona"]``; ``"all"`` for every demonstration): the count, the
+    Fréchet spread to the ideal curve (m), the share of the keyframes' variance an affine fit in
+    the context explains and its RMS residual (m; needs more demonstrations than context
+    entries), the largest step between samples (m) and the fitted speed-curvature exponent
+    (mean and std over demonstrations; the two-thirds power law predicts -1/3)."""
+    groups: dict[str, list] = {"all": list(demos)}
+    for d in demos:
+        groups.setdefault(d.meta.get("persona", "unknown"), []).append(d)
+    M = task.protocol.keyframes
+    out = {}
+    for name, ds in groups.items():
+        ctx = torch.stack([d.context for d in ds])
+        row: dict[str, Any] = {"n": len(ds),
+                               "frechet_to_ideal_m": _stats(spread_to_ideal(task, ctx, [d.tip for d in ds]).numpy()),
+                               "max_step_m": max(max_step(d.tip) for d in ds)}
+        if len(ds) > ctx.shape[1] + 1:
+            fit = affine_fit(ctx, torch.stack([d.keyframes(M) for d in ds]))
+            row["affine_explained"] = fit["explained"]
+            row["affine_rms_m"] = fit["rms_m"]
+        else:
+            row["affine_explained"] = row["affine_rms_m"] = None
+        ex = []
+        for d in ds:
+            try:
+                ex.append(speed_curvature_exponent(d.t, d.tip))
+            except ValueError:
+                pass
+        row["speed_exponent"] = _stats(ex) if ex else None
+        out[name] = row
     return out

@@ -1,4 +1,5 @@
-"""Demonstrations: the scripted human-like demonstrator, the dataset format, reference curves.
+"""Demonstrations: the scripted human-like demonstrator (personas and movement laws in
+:mod:`.human`, measures in :mod:`.analysis`), the dataset format, reference curves.
 
     >>> from tdcr_torch.demos import generate, load_dataset
     >>> generate("eight", n=50, seed=0, out="data/eight")      # or protocol=True for train + test
@@ -9,7 +10,8 @@
 from .dataset import FORMAT, VERSION, DatasetWriter, Demo, DemoDataset, load_dataset
 from .demonstrator import DemonstratorConfig, Recording, ScriptedDemonstrator
 from .generate import generate
+from .human import PERSONAS, Persona
 from .reference import ReferenceCurve, reference_curve, spread_to_ideal
 
 __all__ = ["FORMAT", "VERSION", "DatasetWriter", "Demo", "DemoDataset", "load_dataset", "DemonstratorConfig",
-           "Recording", "ScriptedDemonstrator", "generate", "ReferenceCurve", "reference_curve", "spread_to_ideal"]
+           "Recording", "ScriptedDemonstrator", "generate", "Persona", "PERSONAS", "ReferenceCurve", "reference_curve", "spread_to_ideal"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -11,10 +12,11 @@ from ..robot import TendonRobot
 from ..tasks import Task, load_task
 from .dataset import DatasetWriter, load_dataset
 from .demonstrator import DemonstratorConfig, ScriptedDemonstrator
+from .human import PERSONAS
 
 __all__ = ["generate", "context_stream", "MAX_LEVEL"]
 
-MAX_LEVEL = 5.0  # variation level: beyond ~5x the default the demonstrations leave the workspace
+MAX_LEVEL = 5.0  # random-variation level: beyond ~5x the default the demonstrations leave the workspace
 
 
 def context_stream(task: Task, n: int, seed: int, split: str) -> torch.Tensor:
@@ -26,8 +28,8 @@ def context_stream(task: Task, n: int, seed: int, split: str) -> torch.Tensor:
 
 
 def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | Path = "data/demos", *,
-             split: str = "train", protocol: bool = False, level: float | None = None, batch: int = 50,
-             progress: bool = True) -> Path:
+             split: str = "train", protocol: bool = False, level: float | None = None, persona: str | None = None,
+             batch: int = 50, progress: bool = True) -> Path:
     """Record scripted demonstrations into a dataset folder (appending if it exists).
 
     Args:
@@ -38,7 +40,10 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
         split: ``train`` or ``test`` (ignored with ``protocol``).
         protocol: record the paper's protocol: ``n_train`` training and ``n_test`` test
             demonstrations (test contexts are fresh draws).
-        level: demonstrator variation level (default: the task config's, 1.0).
+        level: demonstrator random-variation level (default: the task config's, 1.0); 0 keeps
+            each persona's deterministic style.
+        persona: one shipped persona for every demonstration (default: the task config's mix,
+            ``demonstrator.personas``); ``ideal`` traces the ideal curve exactly.
         batch: demonstrations tracked in parallel.
     """
     if isinstance(task, str):
@@ -48,7 +53,8 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
     if level is not None:
         if not 0 <= level <= MAX_LEVEL:
             raise ValueError(f"level: must be in [0, {MAX_LEVEL}] (1 = the default variation), got {level}")
-        cfg = DemonstratorConfig(**{**cfg.__dict__, "level": float(level)})
+        cfg = replace(cfg, level=float(level))
+    cfg = cfg.with_persona(persona)
     demo = ScriptedDemonstrator(task, robot, cfg)
     writer = DatasetWriter(out, task, robot.spec)
     plan = ([("train", task.protocol.n_train), ("test", task.protocol.n_test)] if protocol
@@ -69,7 +75,8 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
                 for r in demo.demonstrate_iter(contexts[b0:b0 + batch], seeds[b0:b0 + batch], progress=progress):
                     writer.append(t=r.t, tip=r.tip, q=r.q, target=r.target, context=r.context, split=sp,
                                   source="scripted", seed=r.seed,
-                                  extra={"demonstrator": cfg.to_dict(), "max_ik_error_m": float(r.error.max()),
+                                  extra={"persona": r.persona, "persona_style": PERSONAS[r.persona].to_dict(),
+                                         "demonstrator": cfg.to_dict(), "max_ik_error_m": float(r.error.max()),
                                          "mean_ik_error_m": float(r.error.mean())})
                     saved += 1
                 if progress:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["plot_demos", "save_figure", "curves_figure", "plot_plans"]
+__all__ = ["plot_demos", "plot_personas", "save_figure", "curves_figure", "plot_plans"]
 
 
 def _plt():
@@ -109,6 +109,65 @@ def plot_demos(task, demos, robot=None, path: str | Path = "demos.png", max_pane
         a.view_init(elev=float(np.degrees(np.arcsin(np.clip(nz, -1, 1)))) * 0.6 + 10,
                     azim=float(np.degrees(np.arctan2(ny, nx))) + 25)
         a.legend(fontsize=7, loc="upper left")
+    return save_figure(fig, path)
+
+
+def plot_personas(task, demos, path: str | Path = "personas.png", title: str = "") -> Path:
+    """The demonstrators side by side: per persona (``meta["persona"]``), every demonstration
+    in the task's tangent frame at its start (the eight mapped to its reference frame first), the
+    ideal curves dashed; and a last panel of speed against curvature (log-log, the two-thirds
+    power law's slope -1/3 for reference). Returns the PNG path."""
+    from ..demos.analysis import _gauss_smooth
+
+    plt = _plt()
+    groups: dict[str, list] = {}
+    for d in demos:
+        groups.setdefault(d.meta.get("persona", "unknown"), []).append(d)
+    names = sorted(groups)
+    fig, axes = plt.subplots(1, len(names) + 1, figsize=(4.2 * (len(names) + 1), 4.2))
+    axes = np.atleast_1d(axes)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, name, col in zip(axes, names, colors):
+        for d in groups[name]:
+            p0, e1, e2, _ = task.tangent_frame(d.context)
+            for curve, style in ((task.ideal_curve(d.context, 300), dict(color="k", lw=0.6, ls="--", alpha=0.5)),
+                                 (d.tip, dict(color=col, lw=0.8))):
+                x = task.to_reference(d.context, curve[None].double())[0] - p0
+                ax.plot((x @ e1).numpy() * 1e3, (x @ e2).numpy() * 1e3, **style)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"{name}: {len(groups[name])} demonstrations", fontsize=9)
+        ax.set_xlabel("e1 (mm)")
+        ax.set_ylabel("e2 (mm)")
+    ax = axes[-1]
+    every_v, every_k = [], []
+    for name, col in zip(names, colors):
+        lv, lk = [], []
+        for d in groups[name]:
+            t, X = d.t.numpy(), d.tip.numpy()
+            if len(t) < 8:
+                continue
+            Xs = _gauss_smooth(X, 0.06 / float(np.median(np.diff(t))))
+            v = np.gradient(Xs, t, axis=0)
+            a = np.gradient(v, t, axis=0)
+            sp = np.linalg.norm(v, axis=1)
+            k = np.linalg.norm(np.cross(v, a), axis=1) / np.maximum(sp, 1e-12) ** 3
+            ok = (sp > 0.2 * np.median(sp)) & (k > 0)
+            lv.append(np.log10(sp[ok]))
+            lk.append(np.log10(k[ok]))
+        if lv:
+            ax.scatter(np.concatenate(lk), np.concatenate(lv), s=1, alpha=0.3, color=col, label=name)
+            every_v += lv
+            every_k += lk
+    if every_v:
+        kc, vc = np.median(np.concatenate(every_k)), np.median(np.concatenate(every_v))
+        xs = np.array(ax.get_xlim())
+        ax.plot(xs, vc - (xs - kc) / 3, "k--", lw=1, label="slope -1/3")
+        ax.legend(fontsize=7, markerscale=6)
+    ax.set_xlabel("log10 curvature (1/m)")
+    ax.set_ylabel("log10 speed (m/s)")
+    ax.set_title("speed against curvature", fontsize=9)
+    fig.suptitle(title or f"{task.name}: demonstrators side by side")
+    fig.tight_layout()
     return save_figure(fig, path)
 
 

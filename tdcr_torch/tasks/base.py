@@ -165,6 +165,23 @@ class Task:
         ``p_ref``."""
         raise NotImplementedError
 
+    def tangent_frame(self, kappa: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(p_ref, e1, e2, n)``, each ``(3,)``: the start point, two unit tangent axes of the
+        surface there (the task's "width" and "height" directions) and the unit normal towards
+        the robot. A demonstrator's figural style (scale, aspect, tilt) acts in this frame."""
+        raise NotImplementedError
+
+    def workspace_center(self) -> Tensor:
+        """``(3,)`` m: the centre of the region the task's contexts use, where a teleoperation
+        device's workspace is centred (its mapping error grows away from it)."""
+        raise NotImplementedError
+
+    def via_fractions(self, kappa: Tensor) -> Tensor:
+        """Arc-length fractions ``(V,)`` in ``(0, 1)`` of the ideal curve's via-points (corners a
+        person stops at, e.g. a diamond's vertices); empty for a smooth curve. The start and
+        end are always via-points and are not listed."""
+        return torch.zeros(0, dtype=torch.float64)
+
     def start(self, kappa: Tensor) -> Tensor:
         """Start point ``p_ref (3,)`` of a context."""
         return self.check_context(kappa)[..., :3]

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .base import Protocol, Task, point_and_pair_fields, sample_point_and_pair
+from .base import Protocol, Task, point_and_pair_fields, polyline_length, sample_point_and_pair
 from .geometry import Plane, Sphere, SphereUnion
 
 __all__ = ["DoubleSphereTask"]
@@ -85,6 +85,24 @@ class DoubleSphereTask(Task):
 
     def environment(self, kappa):
         return SphereUnion(list(self.spheres(kappa)))
+
+    def workspace_center(self):
+        return self.patch.origin.clone()
+
+    def tangent_frame(self, kappa):
+        k = self.check_context(kappa)
+        s1, _ = self.spheres(k)
+        n = (k[:3] - s1.center) / s1.radius
+        e1 = self.patch.width.clone()
+        e2 = self.patch.height - (self.patch.height @ n) * n
+        return k[:3], e1, e2 / e2.norm(), n
+
+    def via_fractions(self, kappa):
+        """The contact point, where the curve turns from sphere 1 onto sphere 2."""
+        c = self.ideal_curve(kappa, 400)
+        s1, _ = self.spheres(kappa)
+        n1 = max(2, int(round(400 * s1.radius / (s1.radius + self.spheres(kappa)[1].radius))))
+        return (polyline_length(c[:n1]) / polyline_length(c)).reshape(1)
 
     def ideal_curve(self, kappa, n_points=400):
         s1, s2 = self.spheres(kappa)

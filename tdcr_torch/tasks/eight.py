@@ -73,6 +73,14 @@ class EightTask(Task):
         out[-1] = out[0]  # closed exactly
         return out
 
+    def workspace_center(self):
+        return self.plane.origin.clone()
+
+    def tangent_frame(self, kappa):
+        k = self.check_context(kappa)
+        P = self.plane
+        return k[:3], P.width.clone(), P.height.clone(), P.normal
+
     def to_reference(self, kappa, p):
         k = self.check_context(kappa)
         w, h = k[..., 3], k[..., 4]

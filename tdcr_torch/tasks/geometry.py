@@ -55,6 +55,85 @@ class Surface:
         """Closest surface points ``(..., 3)``."""
         return self.closest_point(p)[0]
 
+    def project_near(self, p: Tensor, seed: Tensor, radius) -> tuple[Tensor, Tensor]:
+        """Closest points ``(..., 3)`` and unit normals ``(..., 3)`` among the surface within
+        ``radius`` (m, scalar or ``(...)``) of ``seed (..., 3)``: the projection a continuous
+        surface walk uses (the seed is the previous foot point), so a point cannot jump to a
+        far part of the surface that happens to be about as close. Analytic surfaces (plane,
+        spheres) have no such far parts: there it is :meth:`closest_point`."""
+        return self.closest_point(p)
+
+    def follow(self, p: Tensor) -> tuple[Tensor, Tensor]:
+        """Foot points ``(P, 3)`` and normals ``(P, 3)`` of a dense polyline ``p (P, 3)`` near the
+        surface, projected in order, each near the previous foot point (within twice its
+        distance from it, which always holds the local closest point): a continuous path on
+        the surface wherever the polyline stays closer to the local part of the surface than to
+        any other. Analytic surfaces: :meth:`closest_point`."""
+        if type(self).project_near is Surface.project_near:
+            return self.closest_point(p)
+        q0, n0 = self.closest_point(p[:1])
+        fast = getattr(self, "_follow_native", None)
+        if fast is not None:
+            out = fast(p, q0[0])
+            if out is not None:
+                return out
+        feet, nrms = [q0[0]], [n0[0]]
+        for x in p[1:]:
+            f = feet[-1]
+            q, n = self.project_near(x[None], f[None], 2 * float((x - f).norm()) + 1e-4)
+            feet.append(q[0])
+            nrms.append(n[0])
+        return torch.stack(feet), torch.stack(nrms)
+
+    def march(self, start: Tensor, headings: Tensor, lengths, step: float = 2.5e-4,
+              goal: Tensor | None = None) -> tuple[Tensor, list[int]]:
+        """A path drawn on the surface like a pen: from ``start (3,)`` (on the surface), for
+        each leg ``e`` a march of ``lengths[e]`` m in steps of at most ``step`` m along the
+        fixed direction ``headings[e] (3,)`` projected into the local tangent plane, each step
+        projected near the previous foot point. Where the heading is nearly along the normal
+        (the surface turned by ~90°) the last heading is carried on. Returns the path ``(n, 3)``
+        and the index in it where each leg ends. Every step is local, so the path is continuous
+        (a hand could trace it) on any mesh, and unchanged by a rigid motion or a change of units
+        of surface and arguments together.
+
+        With ``goal (3,)``, a last leg marches towards it (the direction to the goal projected
+        into the tangent plane) until within one step, for at most three times the straight
+        distance, and ends exactly at it: a closed figure on a curved surface does not close by
+        itself. A mesh bridges what such a march cannot reach by its shortest edge path."""
+        x, nrm = self.project_near(start[None], start[None], 1e-6)
+        x, nrm = x[0], nrm[0]
+        pts, ends = [x], []
+        d_prev = None
+        for hd, ln in zip(headings, torch.as_tensor(lengths, dtype=torch.float64).reshape(-1).tolist()):
+            n_steps = max(1, int(math.ceil(ln / step)))
+            h = ln / n_steps
+            hd = hd / hd.norm()
+            for _ in range(n_steps):
+                d = hd - (hd @ nrm) * nrm
+                if float(d.norm()) < 0.2 and d_prev is not None:
+                    d = d_prev - (d_prev @ nrm) * nrm
+                d = d / d.norm().clamp_min(1e-300)
+                y, n2 = self.project_near((x + h * d)[None], x[None], 2 * h)
+                x, nrm, d_prev = y[0], n2[0], d
+                pts.append(x)
+            ends.append(len(pts) - 1)
+        if goal is not None:
+            h = step
+            for _ in range(max(4, int(math.ceil(3 * float((goal - x).norm()) / h)))):
+                g = goal - x
+                if float(g.norm()) <= h:
+                    break
+                d = g - (g @ nrm) * nrm
+                d = (d if float(d.norm()) > 1e-3 * float(g.norm()) else g) / d.norm().clamp_min(1e-300)
+                y, n2 = self.project_near((x + h * d)[None], x[None], 2 * h)
+                x, nrm = y[0], n2[0]
+                pts.append(x)
+            if float((goal - x).norm()) > 2 * h and hasattr(self, "edge_path"):  # stuck behind a fold
+                pts.extend(self.edge_path(x, goal, h)[1:-1])
+            pts.append(goal)
+            ends.append(len(pts) - 1)
+        return torch.stack(pts), ends
+
 
 @dataclass
 class Plane(Surface):
@@ -228,6 +307,13 @@ class TriangleMesh(Surface):
         n = torch.linalg.cross(self.triangles[:, 1] - self.triangles[:, 0], self.triangles[:, 2] - self.triangles[:, 0])
         self._area2 = torch.linalg.vector_norm(n, dim=-1)
         self._fn = n / self._area2.clamp_min(1e-300)[:, None]  # outward for a positively wound mesh
+        cen = self.triangles.mean(1)
+        self._centers_soa = cen.T.contiguous()  # (3, F)
+        self._radii = torch.linalg.vector_norm(self.triangles - cen[:, None], dim=-1).max(1).values.contiguous()
+        vn = torch.zeros_like(self.vertices)
+        for k in range(3):  # area-weighted (n is twice the area times the unit normal), into the cavity
+            vn.index_add_(0, self.faces[:, k], -n)
+        self._vertex_normals = vn / torch.linalg.vector_norm(vn, dim=-1, keepdim=True).clamp_min(1e-300)
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -299,6 +385,114 @@ class TriangleMesh(Surface):
         n = -self._fn[fi]  # into the cavity
         return q.reshape(*shape, 3).to(p), n.reshape(*shape, 3).to(p)
 
+    def project_near(self, p, seed, radius, native: bool = True):
+        """Closest points among the triangles whose bounding spheres come within ``radius`` of
+        ``seed`` (falling back to all triangles where none does), with the *smooth* normal there
+        (vertex normals interpolated barycentrically, into the cavity): continuous along a walk,
+        unlike the per-face normal of :meth:`closest_point`. See :meth:`Surface.project_near`."""
+        q, fi, shape = self._near(p, seed, radius, native)
+        n = self.smooth_normal(q, fi)
+        return q.reshape(*shape, 3).to(p), n.reshape(*shape, 3).to(p)
+
+    def _near(self, p, seed, radius, native: bool = True):
+        shape = p.shape[:-1]
+        P = p.reshape(-1, 3).to(torch.float64).contiguous()
+        S = torch.as_tensor(seed, dtype=torch.float64).expand(*shape, 3).reshape(-1, 3).contiguous()
+        r = torch.as_tensor(radius, dtype=torch.float64).expand(shape).reshape(-1).contiguous()
+        fn = _native_closest_near() if native and P.device.type == "cpu" else None
+        if fn is not None:
+            q = torch.empty_like(P)
+            fi = torch.empty(len(P), dtype=torch.int64)
+            a, b, c = self._corners_soa
+            fn(len(P), len(self.faces), P.data_ptr(), S.data_ptr(), r.data_ptr(), a.data_ptr(), b.data_ptr(),
+               c.data_ptr(), self._centers_soa.data_ptr(), self._radii.data_ptr(), q.data_ptr(), fi.data_ptr(),
+               torch.get_num_threads())
+        else:
+            step = max(1, self._chunk // len(self.faces))
+            qs, fis = [], []
+            for x, sd, rr in zip(P.split(step), S.split(step), r.split(step)):
+                near = (torch.cdist(sd, self._centers_soa.T) - self._radii) <= rr[:, None]
+                near = near | ~near.any(1, keepdim=True)  # none near: all triangles
+                q1, f1 = _closest_on_triangles(x, self.triangles, near)
+                qs.append(q1)
+                fis.append(f1)
+            q, fi = torch.cat(qs), torch.cat(fis)
+        return q, fi, shape
+
+    def edge_path(self, a: Tensor, b: Tensor, step: float) -> Tensor:
+        """A path on the mesh from ``a (3,)`` to ``b (3,)`` (both on it): the shortest path
+        along the mesh's edges (Dijkstra) between the corners of their triangles, sampled every
+        ``step`` m or less. ``(n, 3)``, every point on the surface. The bridge of last resort for
+        a march that cannot reach its goal across a fold."""
+        import heapq
+
+        if getattr(self, "_adj", None) is None:
+            F = self.faces.tolist()
+            V = self.vertices
+            adj: dict[int, dict[int, float]] = {}
+            for f in F:
+                for i, j in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
+                    w = float((V[i] - V[j]).norm())
+                    adj.setdefault(i, {})[j] = w
+                    adj.setdefault(j, {})[i] = w
+            self._adj = adj
+        (qa, qb), fis, _ = self._near(torch.stack((a, b)), torch.stack((a, b)), 1e-9)
+        src = {int(v): float((self.vertices[v] - a).norm()) for v in self.faces[fis[0]]}
+        dst = {int(v): float((self.vertices[v] - b).norm()) for v in self.faces[fis[1]]}
+        dist, prev = dict(src), {}
+        heap = [(d, v) for v, d in src.items()]
+        heapq.heapify(heap)
+        best, end = math.inf, None
+        while heap:
+            d, v = heapq.heappop(heap)
+            if d > dist.get(v, math.inf) or d >= best:
+                continue
+            if v in dst and d + dst[v] < best:
+                best, end = d + dst[v], v
+            for u, w in self._adj.get(v, {}).items():
+                if d + w < dist.get(u, math.inf):
+                    dist[u], prev[u] = d + w, v
+                    heapq.heappush(heap, (d + w, u))
+        chain = [end]
+        while chain[-1] in prev:
+            chain.append(prev[chain[-1]])
+        knots = torch.cat((a[None], self.vertices[chain[::-1]], b[None]))
+        out = [a[None]]
+        for x, y in zip(knots[:-1], knots[1:]):
+            n = max(1, int(math.ceil(float((y - x).norm()) / step)))
+            out.append(x + torch.linspace(0, 1, n + 1, dtype=x.dtype)[1:, None] * (y - x))
+        return torch.cat(out)
+
+    def _follow_native(self, p: Tensor, seed0: Tensor):
+        """:meth:`Surface.follow` in C (``None`` where the kernel is unavailable)."""
+        fn = _native_follow()
+        if fn is None or p.device.type != "cpu":
+            return None
+        P = p.reshape(-1, 3).to(torch.float64).contiguous()
+        s0 = seed0.to(torch.float64).contiguous()
+        q = torch.empty_like(P)
+        fi = torch.empty(len(P), dtype=torch.int64)
+        a, b, c = self._corners_soa
+        fn(len(P), len(self.faces), P.data_ptr(), s0.data_ptr(), ctypes.c_double(1e-4), a.data_ptr(), b.data_ptr(),
+           c.data_ptr(), self._centers_soa.data_ptr(), self._radii.data_ptr(), q.data_ptr(), fi.data_ptr())
+        return q.to(p), self.smooth_normal(q, fi).to(p)
+
+    def smooth_normal(self, q: Tensor, fi: Tensor) -> Tensor:
+        """Unit normals ``(P, 3)`` into the cavity at points ``q (P, 3)`` on triangles ``fi (P,)``:
+        area-weighted vertex normals interpolated with the barycentric coordinates."""
+        tri = self.triangles[fi]
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+        v0, v1, v2 = b - a, c - a, q - a
+        d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
+        d20, d21 = (v2 * v0).sum(-1), (v2 * v1).sum(-1)
+        den = (d00 * d11 - d01 * d01).clamp_min(1e-300)
+        wb = (d11 * d20 - d01 * d21) / den
+        wc = (d00 * d21 - d01 * d20) / den
+        wa = 1 - wb - wc
+        vn = self._vertex_normals[self.faces[fi]]  # (P, 3, 3)
+        n = wa[:, None] * vn[:, 0] + wb[:, None] * vn[:, 1] + wc[:, None] * vn[:, 2]
+        return n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp_min(1e-300)
+
     def winding_number(self, p: Tensor) -> Tensor:
         """Generalized winding number ``(...)`` (1 inside a closed positively-wound mesh, 0 outside)."""
         shape = p.shape[:-1]
@@ -340,10 +534,41 @@ def _native_closest():
     return fn
 
 
-def _closest_on_triangles(p: Tensor, tri: Tensor) -> tuple[Tensor, Tensor]:
+@functools.lru_cache(maxsize=None)
+def _native_closest_near():
+    """The C kernel of :meth:`TriangleMesh.project_near`, or ``None`` (torch is used)."""
+    from ..utils import cbuild
+
+    try:
+        fn = cbuild.load(Path(__file__).with_name("csrc") / "closest_point.c").tdcr_closest_point_near
+    except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError):
+        return None  # _native_closest warns once
+    p, i64 = ctypes.c_void_p, ctypes.c_int64
+    fn.argtypes = [i64, i64, p, p, p, p, p, p, p, p, p, p, ctypes.c_int]
+    fn.restype = None
+    return fn
+
+
+@functools.lru_cache(maxsize=None)
+def _native_follow():
+    """The C kernel of :meth:`Surface.follow` on meshes, or ``None`` (Python loop)."""
+    from ..utils import cbuild
+
+    try:
+        fn = cbuild.load(Path(__file__).with_name("csrc") / "closest_point.c").tdcr_follow
+    except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError):
+        return None
+    p, i64 = ctypes.c_void_p, ctypes.c_int64
+    fn.argtypes = [i64, i64, p, p, ctypes.c_double, p, p, p, p, p, p, p]
+    fn.restype = None
+    return fn
+
+
+def _closest_on_triangles(p: Tensor, tri: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Closest point over all triangles (Ericson, *Real-Time Collision Detection* 5.1.5).
 
     ``p (P, 3)``, ``tri (F, 3, 3)`` -> closest point ``(P, 3)`` and the triangle index ``(P,)``.
+    ``mask (P, F)`` bool, if given, restricts each point to its ``True`` triangles.
     """
     a, b, c = tri[None, :, 0], tri[None, :, 1], tri[None, :, 2]
     x = p[:, None]
@@ -385,5 +610,7 @@ def _closest_on_triangles(p: Tensor, tri: Tensor) -> tuple[Tensor, Tensor]:
     put((d3 >= 0) & (d4 <= d3), b.expand_as(q))
     put((d1 <= 0) & (d2 <= 0), a.expand_as(q))
     dist = torch.linalg.vector_norm(q - x, dim=-1)
+    if mask is not None:
+        dist = torch.where(mask, dist, torch.full_like(dist, math.inf))
     i = dist.argmin(1)
     return q[torch.arange(len(p)), i], i

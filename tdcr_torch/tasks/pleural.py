@@ -6,11 +6,18 @@ entry point (the base frame origin); ``p_ref`` is the nominal start point (scale
 perturbed by ``U(−0.01, 0.01) m`` per axis and projected onto the scaled surface. (A given
 nominal start is snapped onto the surface first.)
 
-The ideal curve is a diamond in the wall's tangent plane at ``p_ref``, projected onto the
-surface: with ``n`` the inward normal, ``e1`` the robot's +z projected onto the tangent plane and
-``e2 = n × e1``, the vertices are ``p_ref``, ``p_ref + a e1 + b e2``, ``p_ref + 2a e1``,
-``p_ref + a e1 − b e2`` (``a, b`` = half-diagonals × ``s``), traced once round and then back
-the other way to ``p_ref``.
+The ideal curve is a diamond in the wall's tangent plane at ``p_ref`` brought onto the surface:
+with ``n`` the inward (smooth) normal at ``p_ref``, ``e1`` the robot's +z projected onto the
+tangent plane and ``e2 = n × e1``, the vertices are ``p_ref``, ``p_ref + a e1 + b e2``,
+``p_ref + 2a e1``, ``p_ref + a e1 − b e2`` (``a, b`` = half-diagonals × ``s``), traced once round
+and then back the same way to ``p_ref``. It is drawn on the surface like a pen
+(:meth:`~tdcr_torch.tasks.geometry.Surface.march`): the first three edges, ``√(a² + b²)`` m
+long, are marched in 0.25 mm × ``s`` steps along their tangent-plane directions, each step
+projected near the previous point, and the last edge marches back to ``p_ref`` (a closed figure
+on a curved surface does not close by itself). The curve is continuous on any anatomy (a global closest-point projection of the planar
+diamond jumps where two parts of a lumpy surface are nearly equidistant, and at concave creases
+of a triangle mesh), and the same mesh in other units or another frame (``mesh_scale``,
+``mesh_transform``) gives the same curve.
 
 The anatomy is the project's deterministic stand-in (:mod:`tdcr_torch.tasks.anatomy`) unless a
 mesh file is given (``mesh``, ``mesh_scale``, ``mesh_transform``). Without a ``start``, the task
@@ -19,13 +26,14 @@ picks a reachable nominal start on the surface itself (:meth:`PleuralTask.choose
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 
 import torch
 
 from .anatomy import default_pleural_mesh
-from .base import ContextField, Protocol, Task, resample_polyline
+from .base import ContextField, Protocol, Task, polyline_length, resample_polyline
 from .geometry import TriangleMesh
 
 __all__ = ["PleuralTask"]
@@ -52,6 +60,7 @@ class PleuralTask(Task):
             if self.start_point is None:
                 self.start_point = DEFAULT_START
         self._scaled: dict[float, TriangleMesh] = {}
+        self._curves: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
         if self.start_point is not None:  # a given start is snapped onto the surface
             p = torch.tensor(self.start_point, dtype=torch.float64)[None]
             self.start_point = tuple(self.mesh.project(p)[0].tolist())
@@ -84,9 +93,11 @@ class PleuralTask(Task):
         s = lo + (hi - lo) * u[:, 0]
         p0 = self.nominal_start()
         out = []
-        for i in range(n):  # one surface projection per context (its own scaled mesh)
-            p = s[i] * p0 + (u[i, 1:] * 2 - 1) * self.start_noise
-            out.append(self.anatomy(float(s[i])).project(p[None])[0])
+        for i in range(n):  # one surface projection per context (its own scaled mesh), near the scaled start
+            off = (u[i, 1:] * 2 - 1) * self.start_noise
+            seed = s[i] * p0
+            out.append(self.anatomy(float(s[i])).project_near((seed + off)[None], seed[None],
+                                                              1.25 * float(off.norm()) + 1e-3)[0][0])
         p = torch.stack(out)
         return torch.cat((p, s[:, None], torch.ones(n, 1, dtype=torch.float64)), -1)
 
@@ -95,7 +106,7 @@ class PleuralTask(Task):
         return self.anatomy(float(k[3]))
 
     def _frame(self, surf, p):
-        q, n = surf.closest_point(p[None])
+        q, n = surf.project_near(p[None], p[None], 2e-3)
         q, n = q[0], n[0]
         z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
         e1 = z - (z @ n) * n
@@ -105,20 +116,49 @@ class PleuralTask(Task):
         e1 = e1 / e1.norm()
         return q, n, e1, torch.linalg.cross(n, e1)
 
-    def ideal_curve(self, kappa, n_points=400):
+    def workspace_center(self):
+        return self.nominal_start()
+
+    def tangent_frame(self, kappa):
         k = self.check_context(kappa)
+        p, n, e1, e2 = self._frame(self.environment(k), k[:3])
+        return p, e1, e2, n
+
+    def _diamond(self, k):
+        """Dense surface polyline of the diamond and its vertices' arc-length fractions (cached)."""
+        key = tuple(k.tolist())
+        if key in self._curves:
+            return self._curves[key]
         surf = self.environment(k)
         p, n, e1, e2 = self._frame(surf, k[:3])
         a, b = (h * float(k[3]) for h in self.half_diagonals)
-        V = torch.stack((p, p + a * e1 + b * e2, p + 2 * a * e1, p + a * e1 - b * e2))
-        loop = [0, 1, 2, 3, 0, 3, 2, 1, 0]
-        n_seg = len(loop) - 1
-        per = max(8, n_points // 2)
-        t = torch.linspace(0, 1, per + 1, dtype=torch.float64)[:-1, None]
-        pts = [V[loop[i]] + t * (V[loop[i + 1]] - V[loop[i]]) for i in range(n_seg)]
-        dense = surf.project(torch.cat(pts + [V[:1]], 0))
-        curve = surf.project(resample_polyline(dense, n_points))
-        curve[0] = curve[-1] = p
+        legs = torch.stack((a * e1 + b * e2, a * e1 - b * e2, -a * e1 - b * e2, -a * e1 + b * e2))
+        step = 2.5e-4 * float(k[3])
+        # the diamond drawn on the surface like a pen: each edge marched from the previous point
+        # along its tangent-plane direction (continuous whatever the anatomy's folds)
+        lap, ends = surf.march(p, legs[:3], torch.linalg.vector_norm(legs[:3], dim=-1), step, goal=p)
+        lap[0] = p
+        s_lap = torch.cat((torch.zeros(1, dtype=torch.float64),
+                           torch.cumsum(torch.linalg.vector_norm(lap[1:] - lap[:-1], dim=-1), 0)))
+        at = (s_lap[ends[:3]] / s_lap[-1]).tolist()  # the vertices' fractions of one lap
+        dense = torch.cat((lap, lap.flip(0)[1:]), 0)  # once round and back the same way
+        fr = torch.tensor([x / 2 for x in at] + [0.5] + [1 - x / 2 for x in reversed(at)], dtype=torch.float64)
+        out = (dense, fr)
+        if len(self._curves) > 256:
+            self._curves.clear()
+        self._curves[key] = out
+        return out
+
+    def via_fractions(self, kappa):
+        return self._diamond(self.check_context(kappa))[1]
+
+    def ideal_curve(self, kappa, n_points=400):
+        k = self.check_context(kappa)
+        surf = self.environment(k)
+        dense, _ = self._diamond(k)
+        chord = resample_polyline(dense, n_points)  # chords of steps of 0.25 mm x s: back onto the surface
+        curve = surf.project_near(chord, chord, 1e-3 * float(k[3]))[0]
+        curve[0] = curve[-1] = dense[0]
         return curve
 
     def choose_start(self, n_candidates: int = 96, seed: int = 0) -> torch.Tensor:

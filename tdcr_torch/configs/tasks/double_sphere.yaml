@@ -13,4 +13,6 @@ start_elevation: 45.0        # deg: p_ref's elevation on sphere 1
 sweep_azimuth: 50.0          # deg: sideways sweep on sphere 1
 end_elevation: -15.0         # deg: the curve ends on sphere 2 at this elevation ...
 end_azimuth: 90.0            # deg: ... and this azimuth (round its side)
-demonstrator: {}
+# demonstrators are drawn from this persona mix (tdcr_torch/demos/human.py); other fields: see
+# tdcr_torch/demos/demonstrator.py (DemonstratorConfig)
+demonstrator: {personas: {careful: 1, average: 1, hasty: 1}}

@@ -10,4 +10,6 @@ plane:
   height: [-0.6216099682706644, 0.0, 0.7833269096274834]
 p_ref_size: [0.08, 0.04]     # start rectangle, width x height (m)
 size_range: [0.01, 0.04]     # w, h ~ U(low, high) (m)
-demonstrator: {}             # defaults (see tdcr_torch/demos/demonstrator.py)
+# demonstrators are drawn from this persona mix (tdcr_torch/demos/human.py); other fields: see
+# tdcr_torch/demos/demonstrator.py (DemonstratorConfig)
+demonstrator: {personas: {careful: 1, average: 1, hasty: 1}}

@@ -13,4 +13,6 @@ start_point: [0.0692, 0.0, 0.0586]   # nominal start on the wall (m, s = 1; snap
 scale_range: [0.5, 1.5]
 start_noise: 0.01            # m, per axis, before projecting onto the surface
 half_diagonals: [0.015, 0.012]
-demonstrator: {}
+# demonstrators are drawn from this persona mix (tdcr_torch/demos/human.py); other fields: see
+# tdcr_torch/demos/demonstrator.py (DemonstratorConfig)
+demonstrator: {personas: {careful: 1, average: 1, hasty: 1}}

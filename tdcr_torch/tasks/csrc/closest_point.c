@@ -95,3 +95,65 @@ void tdcr_closest_point(int64_t P, int64_t F, const double *restrict p, const do
         free(dist);
     }
 }
+
+/* The same query restricted to the triangles near a seed point per query: triangle f is a
+ * candidate for query i only if its bounding sphere (centre fc, radius fr) comes within r[i] of
+ * seed[i]. A continuous surface walk passes the previous foot point as the seed, so a point never
+ * jumps to a far part of the surface that happens to be about as close (a fold, the other wall of
+ * a thin cavity). Where no triangle is a candidate the query falls back to all triangles.
+ *
+ *   seed (P, 3); r (P); fc (3, F) component-major; fr (F).
+ */
+static int64_t near_one(int64_t F, double x0, double x1, double x2, double s0, double s1, double s2, double ri,
+                        const double *restrict a, const double *restrict b, const double *restrict c,
+                        const double *restrict fc, const double *restrict fr, double *restrict out)
+{
+    int64_t best = -1;
+    double bd = INFINITY;
+    for (int pass = 0; pass < 2 && best < 0; ++pass) {
+        for (int64_t f = 0; f < F; ++f) {
+            if (pass == 0) {
+                const double g0 = fc[f] - s0, g1 = fc[F + f] - s1, g2 = fc[2 * F + f] - s2;
+                if (sqrt(g0 * g0 + g1 * g1 + g2 * g2) - fr[f] > ri) continue;
+            }
+            CANDIDATE(f)
+            const double e0 = q0 - x0, e1 = q1 - x1, e2 = q2 - x2;
+            const double d = sqrt(e0 * e0 + e1 * e1 + e2 * e2);
+            if (d < bd) { bd = d; best = f; } /* first minimum, as torch.argmin */
+        }
+    }
+    {
+        CANDIDATE(best)
+        out[0] = q0; out[1] = q1; out[2] = q2;
+    }
+    return best;
+}
+
+void tdcr_closest_point_near(int64_t P, int64_t F, const double *restrict p, const double *restrict seed,
+                             const double *restrict r, const double *restrict a, const double *restrict b,
+                             const double *restrict c, const double *restrict fc, const double *restrict fr,
+                             double *restrict q, int64_t *restrict idx, int nthreads)
+{
+#pragma omp parallel for schedule(static) num_threads(nthreads)
+    for (int64_t i = 0; i < P; ++i)
+        idx[i] = near_one(F, p[3 * i], p[3 * i + 1], p[3 * i + 2], seed[3 * i], seed[3 * i + 1], seed[3 * i + 2],
+                          r[i], a, b, c, fc, fr, q + 3 * i);
+}
+
+/* Follow a polyline along the surface: point i is projected near the foot point of point i - 1
+ * (within twice its distance from it, plus 1e-4 m), point 0 near seed0 within r0. Sequential. */
+void tdcr_follow(int64_t P, int64_t F, const double *restrict p, const double *restrict seed0, double r0,
+                 const double *restrict a, const double *restrict b, const double *restrict c,
+                 const double *restrict fc, const double *restrict fr, double *restrict q, int64_t *restrict idx)
+{
+    for (int64_t i = 0; i < P; ++i) {
+        const double *s = i ? q + 3 * (i - 1) : seed0;
+        const double x0 = p[3 * i], x1 = p[3 * i + 1], x2 = p[3 * i + 2];
+        double ri = r0;
+        if (i) {
+            const double e0 = x0 - s[0], e1 = x1 - s[1], e2 = x2 - s[2];
+            ri = 2 * sqrt(e0 * e0 + e1 * e1 + e2 * e2) + 1e-4;
+        }
+        idx[i] = near_one(F, x0, x1, x2, s[0], s[1], s[2], ri, a, b, c, fc, fr, q + 3 * i);
+    }
+}
