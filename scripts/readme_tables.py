@@ -1,15 +1,18 @@
 #!/usr/bin/env python
-"""Print the README's kinematics timing tables (markdown) from the benchmark JSON files.
+"""Print the README's tables (markdown) from the benchmark JSON files.
 
     python scripts/bench_kinematics.py --robot paper_plane --compile --repeat 3 --out docs/bench/kinematics_paper_plane.json
     python scripts/bench_kinematics.py --robot paper_pleural --compile --repeat 3 --out docs/bench/kinematics_paper_pleural.json
-    python scripts/readme_tables.py            # FK table, then the IK rows
+    python scripts/demos_measures.py           # docs/bench/demos.json
+    python scripts/readme_tables.py            # FK table, the IK rows, then the demonstrator measures
+    python scripts/readme_tables.py demos      # only the demonstrator measures
 """
 
 from __future__ import annotations
 
 import json
 import statistics
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,7 +28,33 @@ def _fk_cell(runs, dtype, backend, batch):
     return f"{ms:.3g} ms ({statistics.median(rate):,.0f}/s; runs {min(rate):,.0f}–{max(rate):,.0f})"
 
 
+def demos_table() -> None:
+    d = json.loads((ROOT / "docs" / "bench" / "demos.json").read_text())
+    a0, ex = d["affine_level0"], d["exponent_level1"]
+    mm = lambda x: f"{1e3 * x:.2f} mm"  # noqa: E731
+    exp = lambda r: f"{r['exponent_mean']:.2f} ± {r['exponent_std']:.2f}"  # noqa: E731
+    print("| measure (`scripts/demos_measures.py`) | target | measured |\n|---|---|---|")
+    print(f"| affine (OLS) residual of the 9 keyframes, 40 eights, `--level 0`, the protocol's persona mix | ≥ 1 mm | "
+          f"{mm(a0['mix']['affine_rms_m'])} (explained {100 * a0['mix']['affine_explained']:.2f} %) |")
+    print("| the same, one persona alone | (≥ 1 mm) | " + ", ".join(
+        f"{p} {mm(a0[p]['affine_rms_m'])}" for p in ("careful", "average", "hasty", "ideal")) + " |")
+    print(f"| speed–curvature exponent, eight, 40 demonstrations, level 1 | −0.33 ± 0.08 | mix "
+          f"{exp(d['affine_level1']['mix'])}; " + ", ".join(f"{p} {exp(ex[p])}" for p in ("careful", "average", "hasty"))
+          + " |")
+    c, f = d["continuity"], d["frame_invariance"]
+    print("| largest step between 20 Hz samples, 30 pleural demonstrations | ≤ 3 mm | " + ", ".join(
+        f"{k.replace('_', ' ')} {mm(v['max_step_m'])} (median {mm(v['median_step_m'])})" for k, v in c.items()) + " |")
+    print("| same mesh in mm in another frame, mapped back: largest tip difference | ≤ 1e-5 m | " + ", ".join(
+        f"{k.replace('_', ' ')} {v['max_tip_difference_m']:.1e} m" for k, v in f.items()) + " |")
+    t = d["protocol_seconds"]
+    print(f"| protocol generation (median of {d['machine']['repeat']}) | ≤ 2× (eight 9 s, pleural 12.8 s) | eight "
+          f"{t['eight']:.1f} s, double sphere {t['double_sphere']:.1f} s, pleural {t['pleural']:.1f} s |")
+
+
 def main() -> None:
+    if sys.argv[1:] == ["demos"]:
+        demos_table()
+        return
     print("| robot | dtype | path | B = 1 | B = 64 | B = 4096 |\n|---|---|---|---|---|---|")
     ik = []
     for robot in ("paper_plane", "paper_pleural"):
@@ -50,6 +79,8 @@ def main() -> None:
     print()
     for robot, line in ik:
         print(f"- {robot} IK: {line}")
+    print()
+    demos_table()
 
 
 if __name__ == "__main__":

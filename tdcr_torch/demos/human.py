@@ -36,11 +36,14 @@ rounded much more than a 4 cm one, and ``ζ < 1`` overshoots after a via-point (
 Speed–accuracy trade-off in path following: Accot & Zhai, CHI 1997 (the steering law); corner
 cutting grows with speed: Pastel, CHI 2006.
 
-**A per-person style.** Each :class:`Persona` has a consistent bias in scale (−3 … +5 %),
-aspect (−5 … +8 %) and tilt (−0.05 … +0.08 rad) of the figure about its start, a preferred
-drift direction and size (0.6–2 mm over a demonstration), its own lag, speed and exponent.
+**A per-person style.** Each :class:`Persona` has a consistent bias in scale (−5 … +6 %),
+aspect (−6 … +8 %) and tilt (−0.06 … +0.10 rad) of the figure about its start, a preferred
+drift direction and size (0.8–2.5 mm over a demonstration), its own lag, speed and exponent.
 Individual, stable drawing styles: Viviani & Schneider (1991); the sizes are this project's
-choice, of the order of the human spread the paper reports (a few mm).
+choice, of the order of the human spread the paper reports (a few mm), set so that the three
+personas' eights differ by more than an affine function of the context can absorb (1 mm RMS over
+40 demonstrations of the equal mix; with 3 … 5 % and 0.03 … 0.08 rad it was 0.94–1.05 mm
+across seeds).
 
 **Context-dependent error from the haptic mapping.** The authors' haptic device was mapped to the
 robot by a translation and a 0.5 scale. A stylus device's accuracy falls off towards the edge of
@@ -124,13 +127,13 @@ class Persona:
 PERSONAS: dict[str, Persona] = {p.name: p for p in (
     Persona("ideal", tempo=0.05, noise=0.0, device=False),
     # slow and precise: traces a little small, barely rounds corners
-    Persona("careful", scale=0.97, aspect=1.03, tilt=0.03, drift=0.0006, drift_angle=math.radians(200),
+    Persona("careful", scale=0.95, aspect=1.04, tilt=0.04, drift=0.0008, drift_angle=math.radians(200),
             bandwidth_hz=0.75, damping=0.9, tempo=0.042, beta=0.33, max_speed=0.018, ramp_s=0.5, noise=0.7),
     # the middle of the road
-    Persona("average", scale=1.0, aspect=0.95, tilt=-0.05, drift=0.0012, drift_angle=math.radians(60),
+    Persona("average", scale=1.0, aspect=0.94, tilt=-0.06, drift=0.0015, drift_angle=math.radians(60),
             bandwidth_hz=0.6, damping=0.85, tempo=0.055, beta=0.33, max_speed=0.022, ramp_s=0.4, noise=1.0),
     # quick: big, wide, tilted, rounds small lobes and overshoots corners
-    Persona("hasty", scale=1.05, aspect=1.08, tilt=0.08, drift=0.002, drift_angle=math.radians(300),
+    Persona("hasty", scale=1.06, aspect=1.08, tilt=0.10, drift=0.0025, drift_angle=math.radians(300),
             bandwidth_hz=0.5, damping=0.8, tempo=0.07, beta=0.35, max_speed=0.026, ramp_s=0.35, noise=1.4),
 )}
 
