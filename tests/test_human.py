@@ -313,3 +313,24 @@ def test_generate_records_the_persona_and_show_reports_per_persona(tmp_path):
     assert ideal["n"] == 2 and ideal["frechet_to_ideal_m"]["max"] < 1.5e-3  # traces the ideal curve
     assert out["personas"]["all"]["affine_explained"] is not None  # 10 demonstrations > 6 context entries + 1
     assert (tmp_path / "fig_personas.png").stat().st_size > 10_000
+
+
+def test_walk_kernels_match_the_torch_reference():
+    from tdcr_torch.tasks.anatomy import default_pleural_mesh
+
+    m = default_pleural_mesh()
+    g = torch.Generator().manual_seed(0)
+    p = m.vertices[torch.randint(len(m.vertices), (300,), generator=g)] + 0.003 * torch.randn(
+        300, 3, generator=g, dtype=torch.float64)
+    seed = m.project(p)
+    for r in (0.002, 0.02):
+        q1, n1 = m.project_near(p, seed, r)
+        q2, n2 = m.project_near(p, seed, r, native=False)
+        assert float((q1 - q2).abs().max()) < 1e-15 and float((n1 - n2).abs().max()) < 1e-12
+    # follow (C) against the same rule in Python: each point near the previous foot, within 2 d + 1e-4
+    line = seed[0] + torch.linspace(0, 1, 200, dtype=torch.float64)[:, None] * (seed[1] - seed[0])
+    feet = m.follow(line)[0]
+    ref = [m.closest_point(line[:1])[0][0]]
+    for x in line[1:]:
+        ref.append(m.project_near(x[None], ref[-1][None], 2 * float((x - ref[-1]).norm()) + 1e-4, native=False)[0][0])
+    assert float((feet - torch.stack(ref)).abs().max()) < 1e-15

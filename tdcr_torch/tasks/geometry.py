@@ -399,7 +399,7 @@ class TriangleMesh(Surface):
         P = p.reshape(-1, 3).to(torch.float64).contiguous()
         S = torch.as_tensor(seed, dtype=torch.float64).expand(*shape, 3).reshape(-1, 3).contiguous()
         r = torch.as_tensor(radius, dtype=torch.float64).expand(shape).reshape(-1).contiguous()
-        fn = _native_closest_near() if native and P.device.type == "cpu" else None
+        fn = _walk_kernel("tdcr_closest_point_near") if native and P.device.type == "cpu" else None
         if fn is not None:
             q = torch.empty_like(P)
             fi = torch.empty(len(P), dtype=torch.int64)
@@ -465,7 +465,7 @@ class TriangleMesh(Surface):
 
     def _follow_native(self, p: Tensor, seed0: Tensor):
         """:meth:`Surface.follow` in C (``None`` where the kernel is unavailable)."""
-        fn = _native_follow()
+        fn = _walk_kernel("tdcr_follow")
         if fn is None or p.device.type != "cpu":
             return None
         P = p.reshape(-1, 3).to(torch.float64).contiguous()
@@ -534,32 +534,24 @@ def _native_closest():
     return fn
 
 
-@functools.lru_cache(maxsize=None)
-def _native_closest_near():
-    """The C kernel of :meth:`TriangleMesh.project_near`, or ``None`` (torch is used)."""
-    from ..utils import cbuild
-
-    try:
-        fn = cbuild.load(Path(__file__).with_name("csrc") / "closest_point.c").tdcr_closest_point_near
-    except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError):
-        return None  # _native_closest warns once
-    p, i64 = ctypes.c_void_p, ctypes.c_int64
-    fn.argtypes = [i64, i64, p, p, p, p, p, p, p, p, p, p, ctypes.c_int]
-    fn.restype = None
-    return fn
+_P, _I64, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+_WALK_KERNELS = {  # C kernels of the continuous surface walks (csrc/closest_point.c): argument types
+    "tdcr_closest_point_near": [_I64, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
+    "tdcr_follow": [_I64, _I64, _P, _P, _D, _P, _P, _P, _P, _P, _P, _P],
+}
 
 
 @functools.lru_cache(maxsize=None)
-def _native_follow():
-    """The C kernel of :meth:`Surface.follow` on meshes, or ``None`` (Python loop)."""
+def _walk_kernel(name: str):
+    """A walk kernel (``_WALK_KERNELS``), or ``None`` where it cannot be built (torch is used;
+    :func:`_native_closest` warns once)."""
     from ..utils import cbuild
 
     try:
-        fn = cbuild.load(Path(__file__).with_name("csrc") / "closest_point.c").tdcr_follow
+        fn = getattr(cbuild.load(Path(__file__).with_name("csrc") / "closest_point.c"), name)
     except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError):
         return None
-    p, i64 = ctypes.c_void_p, ctypes.c_int64
-    fn.argtypes = [i64, i64, p, p, ctypes.c_double, p, p, p, p, p, p, p]
+    fn.argtypes = _WALK_KERNELS[name]
     fn.restype = None
     return fn
 
