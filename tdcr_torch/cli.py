@@ -9,6 +9,7 @@
     tdcr demos show DIR [--png FILE]  # summary JSON + a PNG of the demonstrations with the environment
     tdcr fit|validate|test|predict --config configs/<task>/<model>.yaml   (LightningCLI)
     tdcr plan --ckpt PATH --context k1,k2,... [--out plan.json|plan.csv]
+    tdcr evaluate --ckpt PATH --data DIR [--split test] --out eval.json   # the paper's metric, the authors' way
     tdcr pipeline [--task eight] [--out runs/pipeline]   # the main job: demos -> 3 models -> test -> plan
     tdcr sweep --data data/eight --model all [--out sweep.csv]   # hyperparameter grids, validation selection
 
@@ -213,6 +214,17 @@ def _cmd_plan(args) -> dict:
     return out
 
 
+def _cmd_evaluate(args) -> dict:
+    from .apps.evaluate import evaluate
+
+    if not (args.tol > 0 and args.tol == args.tol):
+        raise _UsageError(f"--tol: must be a positive number (m), got {args.tol}")
+    if args.restarts < 0:
+        raise _UsageError(f"--restarts: must be >= 0, got {args.restarts}")
+    res = evaluate(args.ckpt, args.data, args.out, split=args.split, tol=args.tol, restarts=args.restarts)
+    return {k: v for k, v in res.items() if k not in ("contexts", "reference_displacement")}
+
+
 def _cmd_pipeline(args) -> dict:
     from .apps.pipeline import run_pipeline
 
@@ -237,8 +249,8 @@ def _parser() -> argparse.ArgumentParser:
                "[--data.data_dir DIR] [--trainer.max_epochs N] [--ckpt_path CKPT] [--print_config]; "
                "see `tdcr fit --help`. Exit status: 0 done, 2 bad input, 3 a target/waypoint not reached, "
                "130 interrupted.")
-    sub = p.add_subparsers(dest="cmd", required=True, metavar="{fk,ik,demo,pipeline,sweep,plan,demos,fit,validate,"
-                                                                "test,predict}")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{fk,ik,demo,pipeline,sweep,plan,evaluate,demos,"
+                                                                "fit,validate,test,predict}")
     for name, what in (("fit", "train a model from a YAML config (LightningCLI)"),
                        ("validate", "validate a checkpoint on the validation split"),
                        ("test", "test a checkpoint on the fresh test contexts (needs --ckpt_path)"),
@@ -275,6 +287,16 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) of any model type")
     pl.add_argument("--context", required=True, help="context vector, comma-separated (SI units, bias 1 last)")
     pl.add_argument("--out", default=None, help="also write plan.json or plan.csv")
+    ev = sub.add_parser("evaluate", help="score a checkpoint on a dataset split by the paper's metric, the "
+                                         "authors' way; full result JSON to --out")
+    ev.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) of any model type")
+    ev.add_argument("--data", required=True, help="dataset folder of the checkpoint's task")
+    ev.add_argument("--split", default="test", help="train | val | test (default test)")
+    ev.add_argument("--out", required=True, help="result JSON (per context: waypoints, q, executed tips, score)")
+    ev.add_argument("--tol", type=float, default=1e-5, help="IK position tolerance (m)")
+    ev.add_argument("--restarts", type=int, default=4,
+                    help="random IK restarts where a waypoint is missed from its warm start (default 4; 0: a single "
+                         "local solve, which from rest stalls at the zero-tension bound for about half the eights)")
     dm = sub.add_parser("demos", help="scripted demonstrations: generate and inspect datasets")
     dsub = dm.add_subparsers(dest="demos_cmd", required=True)
     g = dsub.add_parser("generate", help="record scripted demonstrations into a dataset folder")
@@ -318,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "demos":
             out = {"generate": _cmd_demos_generate, "show": _cmd_demos_show}[args.demos_cmd](args)
         else:
-            out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo, "plan": _cmd_plan,
+            out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo, "plan": _cmd_plan, "evaluate": _cmd_evaluate,
                    "pipeline": _cmd_pipeline, "sweep": _cmd_sweep}[args.cmd](args)
     except _Unreached as e:
         print(json.dumps(e.out, indent=2))

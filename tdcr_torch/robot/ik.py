@@ -296,15 +296,17 @@ def solve_ik_trajectory(
 
 
 def execute_waypoints(robot: TendonRobot, waypoints: Tensor, first_restarts: int = 8, restarts: int = 2,
-                      tol: float = 1e-5):
-    """Execute planned waypoints ``(B, M, 3)`` as the paper does: the first by a cold-start IK
-    (with ``first_restarts`` random restarts), each following one warm-started from the previous
-    solution, each to the position tolerance ``tol`` (m). Returns ``q (B, M, n_q)``, executed
-    ``tip (B, M, 3)`` and ``error (B, M)`` (m)."""
+                      tol: float = 1e-5, from_rest: bool = False):
+    """Execute planned waypoints ``(B, M, 3)``: the first by a cold-start IK (with
+    ``first_restarts`` random restarts; ``from_rest``: a solve from the rest configuration
+    ``q = 0``, insertion at its default, as the authors' scripts do), each following one
+    warm-started from the previous solution, each to the position tolerance ``tol`` (m). Returns
+    ``q (B, M, n_q)``, executed ``tip (B, M, 3)`` and ``error (B, M)`` (m)."""
     # leave any inference mode / no_grad of the caller (solve_ik(jacobian="autograd") needs a graph)
     with torch.inference_mode(False), torch.enable_grad():
         W = waypoints.detach().clone().to(dtype=robot.dtype, device=robot.device)
-        first = solve_ik(robot, W[:, 0], restarts=first_restarts, tol=tol)
+        first = solve_ik(robot, W[:, 0], robot.home((W.shape[0],)) if from_rest else None, restarts=first_restarts,
+                         tol=tol)
         rest = solve_ik_trajectory(robot, W[:, 1:], first.q, restarts=restarts, tol=tol)
         q = torch.cat((first.q[:, None], rest.q), 1)
         tip = torch.cat((first.tip[:, None], rest.tip), 1)

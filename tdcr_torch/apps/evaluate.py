@@ -1,0 +1,95 @@
+"""``tdcr evaluate``: a checkpoint scored on a dataset split by the paper's metric, the authors'
+way (:mod:`tdcr_torch.evaluation.metrics`), with the human band or the oracle floor and this
+project's dense-curve metrics beside it."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..demos.dataset import load_dataset
+from ..evaluation.metrics import (dense_execution, eight_scores, execute_from_rest, keyframe_scores,
+                                  oracle_keyframes, reference_displacement)
+from ..planning import load_planner
+from ..utils.io import check_output_file, write_json_atomic
+from .report import task_of
+
+__all__ = ["evaluate"]
+
+
+def _ms(x) -> dict[str, float]:
+    a = np.asarray(x, dtype=np.float64)
+    return {"mean": float(a.mean()), "std": float(a.std()), "n": int(a.size)}
+
+
+def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "test", tol: float = 1e-5,
+             restarts: int = 4) -> dict[str, Any]:
+    """Score ``ckpt`` on the ``split`` demonstrations of the dataset ``data``; write the full
+    result (per context: context, waypoints, configurations, executed tips, score) to ``out``
+    (JSON, SI units, atomically) and return it.
+
+    The metric is the eight's reference-displacement Fréchet (``eight_reference_frechet``, in the
+    reference frame) or, for the other tasks, the Fréchet distance of the executed tips to the
+    held-out demonstration's keyframes (``keyframe_frechet``, robot frame). Each waypoint is
+    solved from the previous solution (the first from rest); where that misses ``tol``, from up
+    to ``restarts`` random starts: the authors' solver reached its waypoints, while a single local
+    solve of this one from rest stalls at the zero-tension bound for about half the eights
+    (``restarts=0`` shows it)."""
+    check_output_file(out, "--out")
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"--split: expected train, val or test, got {split!r}")
+    planner = load_planner(ckpt)
+    ds = load_dataset(data)
+    if ds.task_name != planner.task:
+        raise ValueError(f"--data: {data} holds task {ds.task_name!r}, the checkpoint is for {planner.task!r}")
+    task = task_of(ds)
+    demos = ds.split(split)
+    if not demos:
+        raise ValueError(f"--split: {data} has no {split!r} demonstrations")
+    M = planner.model.n_waypoints
+    t0 = time.perf_counter()
+    ctx = torch.stack([d.context for d in demos])
+    K = torch.stack([d.keyframes(M) for d in demos])
+    W = planner.predict(ctx)
+    q, E, err = execute_from_rest(planner.robot, W, tol=tol, restarts=restarts)
+    res: dict[str, Any] = {"task": task.name, "model": planner.kind, "ckpt": str(ckpt), "data": str(data),
+                           "split": split, "n_waypoints": M, "ik_tol_m": tol, "ik_restarts": restarts}
+    if task.name == "eight":
+        train = ds.split("train")
+        if not train:
+            raise ValueError(f"--data: {data} has no training demonstrations for the reference displacement")
+        kt = torch.stack([d.context for d in train])
+        Kt = torch.stack([d.keyframes(M) for d in train])
+        dbar = reference_displacement(task, kt, Kt)
+        scores = eight_scores(task, ctx, E, dbar)
+        res["metric"] = "eight_reference_frechet"
+        res["reference_displacement"] = dbar.tolist()
+        res["human_band"] = {"train": _ms(eight_scores(task, kt, Kt, dbar)),
+                             f"held_out_{split}": _ms(eight_scores(task, ctx, K, dbar))}
+    else:
+        scores = keyframe_scores(E, K)
+        res["metric"] = "keyframe_frechet"
+        oracle = keyframe_scores(oracle_keyframes(task, ctx, M), K)
+        res["oracle_floor"] = _ms(oracle)
+    res.update(_ms(scores))
+    dense = dense_execution(planner.robot, task, ctx, q)
+    res["dense_frechet_to_ideal_m"] = _ms(dense["dense_frechet_m"])
+    res["dense_off_surface_m"] = _ms(dense["off_surface_m"])
+    res["max_ik_error_m"] = float(err.max())
+    res["unreached"] = int((err > tol).any(-1).sum())
+    res["seconds"] = time.perf_counter() - t0
+    res["contexts"] = [{"context": c.tolist(), "waypoints": w.tolist(), "q": qq.tolist(), "executed": e.tolist(),
+                        "ik_error": ee.tolist(), "score": float(s), "dense_frechet_m": float(df),
+                        "off_surface_m": float(of)}
+                       for c, w, qq, e, ee, s, df, of in zip(ctx, W, q, E, err, scores, dense["dense_frechet_m"],
+                                                             dense["off_surface_m"])]
+    if task.name != "eight":
+        for row, o in zip(res["contexts"], oracle):
+            row["oracle_floor"] = float(o)
+    write_json_atomic(out, res)
+    res["out"] = str(out)
+    return res
