@@ -113,3 +113,26 @@ def test_tdcr_evaluate_bad_input(tmp_path, capsys):
     assert main(["evaluate", "--ckpt", str(CKPT / "eight_mlp.ckpt"), "--data", str(data), "--split", "train",
                  "--out", str(blocker / "x.json")]) == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_frechet_kernel_matches_torch_form_and_handles_unequal_lengths():
+    g = torch.Generator().manual_seed(3)
+    P = torch.randn(40, 30, 3, generator=g, dtype=torch.float64).cumsum(1)
+    Q = torch.randn(40, 25, 3, generator=g, dtype=torch.float64).cumsum(1)
+    assert float((frechet(P, Q) - frechet(P, Q, native=False)).abs().max()) < 1e-12
+    pl = torch.randint(1, 31, (40,), generator=g)
+    ql = torch.randint(1, 26, (40,), generator=g)
+    ragged = frechet(P, Q, pl, ql)
+    one_by_one = torch.stack([frechet(P[i, :pl[i]], Q[i, :ql[i]], native=False) for i in range(40)])
+    assert float((ragged - one_by_one).abs().max()) < 1e-12
+    assert torch.equal(frechet(P[:1, :1], Q[:1, :1]), (P[:1, 0] - Q[:1, 0]).norm(dim=-1))  # one point each
+    with pytest.raises(ValueError, match="lengths"):
+        frechet(P, Q, torch.zeros(40, dtype=torch.int64))
+    sm = pytest.importorskip("similaritymeasures")
+    ref = torch.tensor([sm.frechet_dist(P[i, :pl[i]].numpy(), Q[i, :ql[i]].numpy()) for i in range(40)],
+                       dtype=torch.float64)
+    assert float((ragged - ref).abs().max()) < 1e-12
+    # a gradient is needed: the torch form runs (differentiable)
+    X = P.clone().requires_grad_()
+    frechet(X, Q).sum().backward()
+    assert X.grad is not None and float(X.grad.abs().sum()) > 0
