@@ -10,6 +10,7 @@
     tdcr fit|validate|test|predict --config configs/<task>/<model>.yaml   (LightningCLI)
     tdcr plan --ckpt PATH --context k1,k2,... [--out plan.json|plan.csv]
     tdcr evaluate --ckpt PATH --data DIR [--split test] --out eval.json   # the paper's metric, the authors' way
+    tdcr experiments table1|fig3|fig5|all [--quick] [--out reports]     # the paper's experiments, with controls
     tdcr pipeline [--task eight] [--out runs/pipeline]   # the main job: demos -> 3 models -> test -> plan
     tdcr sweep --data data/eight --model all [--out sweep.csv]   # hyperparameter grids, validation selection
 
@@ -225,6 +226,19 @@ def _cmd_evaluate(args) -> dict:
     return {k: v for k, v in res.items() if k not in ("contexts", "reference_displacement")}
 
 
+def _cmd_experiments(args) -> dict:
+    from .apps.experiments import EXPERIMENTS, run_experiment
+    from .utils.io import check_output_dir
+
+    names = list(EXPERIMENTS) if args.name == "all" else [args.name]
+    if args.name != "all" and args.name not in EXPERIMENTS:
+        raise _UsageError(f"experiment: expected one of {', '.join(EXPERIMENTS)} or all, got {args.name!r}")
+    check_output_dir(args.out, "--out")
+    res = [run_experiment(n, args.out, quick=args.quick, progress=not args.quiet) for n in names]
+    return {"out": args.out, "quick": args.quick,
+            "experiments": {r["experiment"]: {"seconds": r["seconds"], "rows": r["rows"]} for r in res}}
+
+
 def _cmd_pipeline(args) -> dict:
     from .apps.pipeline import run_pipeline
 
@@ -249,8 +263,8 @@ def _parser() -> argparse.ArgumentParser:
                "[--data.data_dir DIR] [--trainer.max_epochs N] [--ckpt_path CKPT] [--print_config]; "
                "see `tdcr fit --help`. Exit status: 0 done, 2 bad input, 3 a target/waypoint not reached, "
                "130 interrupted.")
-    sub = p.add_subparsers(dest="cmd", required=True, metavar="{fk,ik,demo,pipeline,sweep,plan,evaluate,demos,"
-                                                                "fit,validate,test,predict}")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{fk,ik,demo,pipeline,sweep,plan,evaluate,"
+                                                                "experiments,demos,fit,validate,test,predict}")
     for name, what in (("fit", "train a model from a YAML config (LightningCLI)"),
                        ("validate", "validate a checkpoint on the validation split"),
                        ("test", "test a checkpoint on the fresh test contexts (needs --ckpt_path)"),
@@ -297,6 +311,11 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--restarts", type=int, default=4,
                     help="random IK restarts where a waypoint is missed from its warm start (default 4; 0: a single "
                          "local solve, which from rest stalls at the zero-tension bound for about half the eights)")
+    ex = sub.add_parser("experiments", help="the paper's experiments with controls and repeated runs; reports/")
+    ex.add_argument("name", help="table1 | fig3 | fig5 | all")
+    ex.add_argument("--quick", action="store_true", help="a small version (CI): 2 seeds, fewer epochs and contexts")
+    ex.add_argument("--out", default="reports", help="report folder (default reports)")
+    ex.add_argument("--quiet", action="store_true")
     dm = sub.add_parser("demos", help="scripted demonstrations: generate and inspect datasets")
     dsub = dm.add_subparsers(dest="demos_cmd", required=True)
     g = dsub.add_parser("generate", help="record scripted demonstrations into a dataset folder")
@@ -341,6 +360,7 @@ def main(argv: list[str] | None = None) -> int:
             out = {"generate": _cmd_demos_generate, "show": _cmd_demos_show}[args.demos_cmd](args)
         else:
             out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo, "plan": _cmd_plan, "evaluate": _cmd_evaluate,
+                   "experiments": _cmd_experiments,
                    "pipeline": _cmd_pipeline, "sweep": _cmd_sweep}[args.cmd](args)
     except _Unreached as e:
         print(json.dumps(e.out, indent=2))
