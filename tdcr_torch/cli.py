@@ -235,6 +235,9 @@ def _cmd_experiments(args) -> dict:
         raise _UsageError(f"experiment: expected one of {', '.join(EXPERIMENTS)} or all, got {args.name!r}")
     check_output_dir(args.out, "--out")
     res = [run_experiment(n, args.out, quick=args.quick, progress=not args.quiet) for n in names]
+    from .apps.experiments import write_claims
+
+    write_claims(args.out)
     return {"out": args.out, "quick": args.quick,
             "experiments": {r["experiment"]: {"seconds": r["seconds"], "rows": r["rows"]} for r in res}}
 

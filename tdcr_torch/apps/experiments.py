@@ -41,8 +41,8 @@ import torch
 from tqdm.auto import tqdm
 
 from ..demos import generate, load_dataset
-from ..evaluation.metrics import (eight_scores, execute_from_rest, keyframe_scores, oracle_keyframes,
-                                  reference_displacement)
+from ..evaluation.metrics import (dense_execution, eight_scores, execute_from_rest, keyframe_scores,
+                                  oracle_keyframes, reference_displacement)
 from ..models import LinearRidge, RBFKernelRidge, TrajectoryNetwork
 from ..robot import TendonRobot
 from ..tasks import load_task
@@ -204,10 +204,10 @@ def _score(task, robot, test: Split, train: Split, W: torch.Tensor):
         s = eight_scores(task, test.contexts, E, reference_displacement(task, train.contexts, train.keyframes))
     else:
         s = keyframe_scores(E, test.keyframes)
-    return s, E, err
+    return s, E, err, q
 
 
-def _cells(exp: str, budget: Budget, cache: Path, progress: bool):
+def _cells(exp: str, budget: Budget, cache: Path, progress: bool, figures: list | None = None):
     """Yields result rows (dicts) of an experiment."""
     tasks = ["eight"] if exp in ("table1", "fig3") else ["double_sphere", "pleural"]
     for task_name in tasks:
@@ -234,7 +234,15 @@ def _cells(exp: str, budget: Budget, cache: Path, progress: bool):
                                    "run": seed, "dataset_seed": seed, "init": 0, "context_index": i, "score_m": v}
                 for name, arch, init, predict in runs:
                     W = predict(test.contexts)
-                    s, E, err = _score(task, robot, test, tr, W)
+                    s, E, err, q = _score(task, robot, test, tr, W)
+                    if (name, arch, init, seed, D) == ("mlp_project", "2x128", 0, 0, max(d_list)) and figures is not None:
+                        ds = load_dataset(cache / f"{task_name}_seed{seed}_{budget.n_train[task_name]}_"
+                                                  f"{budget.n_test[task_name]}")
+                        dense = dense_execution(robot, task, test.contexts[:1], q[:1])["dense"][0]
+                        figures.append({"task": task, "robot": robot, "context": test.contexts[0],
+                                        "demo": ds.split("test")[0].tip, "q": q[0], "dense": dense,
+                                        "label": f"{task_name}: network 2x128 (project recipe), D = {D}, "
+                                                 f"score {1e3 * float(s[0]):.1f} mm"})
                     for i in range(len(s)):
                         yield {"task": task_name, "model": name, "arch": arch, "n_demos": D,
                                "run": seed * max(1, budget.inits) + init, "dataset_seed": seed, "init": init,
@@ -316,11 +324,18 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
     t0 = time.perf_counter()
     rows = []
     bar = tqdm(desc=f"experiments {exp}", unit=" scores", file=sys.stderr, disable=not progress)
-    for r in _cells(exp, budget, cache, progress=False):
+    figures: list = []
+    for r in _cells(exp, budget, cache, progress=False, figures=figures):
         rows.append(r)
         bar.update()
     bar.close()
     wall = time.perf_counter() - t0
+    shots = None
+    if figures:
+        from ..evaluation.plots import plot_execution
+
+        shots = plot_execution(figures, out / f"{exp}_execution.png",
+                               title="executed on the robot: demonstration, executed curve, backbones")
     cols = ["task", "model", "arch", "n_demos", "run", "dataset_seed", "init", "context_index", "score_m",
             "max_ik_error_m"]
     buf = io.StringIO()
@@ -341,7 +356,7 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
         s = summ[k]
         lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {1e3 * s['mean']:.2f} | {1e3 * s['std_contexts']:.2f} | "
                      f"{1e3 * s['std_runs']:.2f} | {s['runs']} |")
-    lines += ["", f"![{exp}]({png.name})", "",
+    lines += ["", f"![{exp}]({png.name})", ""] + ([f"![{exp}: executed]({shots.name})", ""] if shots else []) + [
               "Scores: the authors' metrics (`tdcr_torch/evaluation/metrics.py`); eight: Fréchet of the executed "
               "tips' displacement to the training demonstrations' mean displacement in the reference frame; double "
               "sphere and anatomy: Fréchet of the executed tips to the held-out demonstration's keyframes. The "
@@ -349,3 +364,98 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
     write_text_atomic(out / f"{exp}.md", "\n".join(lines) + "\n")
     return {"experiment": exp, "quick": quick, "seconds": wall, "rows": len(rows),
             "summary": {" / ".join(str(x) for x in k if x != ""): v for k, v in summ.items()}}
+
+
+# ---------------------------------------------------------------------- claims
+DEVIATIONS = [
+    ("demonstrations", "one person at a haptic device", "scripted personas (careful / average / hasty, equal mix) "
+     "with the movement model of `tdcr_torch/demos/human.py`", "no human recordings are shipped; the persona model and "
+     "its sources are documented, and `tdcr teleop` is planned for real ones"),
+    ("robot and IK", "the lab's C++ Cosserat FK and `interactive_control` IK", "this project's Cosserat statics and "
+     "bounded damped least squares; a waypoint missed from its warm start is retried from up to 4 random starts",
+     "a single local solve of this IK from rest stalls at the zero-tension bound for about half the eights"),
+    ("eight test contexts", "`pure_test_eight_trajectory_r.py` repeats one fixed context 50 times; the training "
+     "script draws 50 random ones", "fresh contexts from the task's sampler for every dataset seed",
+     "a score over one context says nothing about generalisation"),
+    ("model selection", "the best of ten training runs, chosen on the test set", "every run reported (dataset seeds "
+     "× network initialisations), nothing chosen on test contexts", "selection on the test set flatters the result"),
+    ("network recipe", "Keras ReLU MLP, Adam 0.01, batch 32, 3000 epochs, raw contexts", "that recipe (`mlp_authors`) "
+     "and this project's (`mlp_project`: standardized, Adam 0.003, full batch, 400 epochs), both reported", ""),
+    ("human band", "the training demonstrations scored against their own mean (in-sample)", "that (`human_train`) and "
+     "the held-out demonstrations (`human_held_out`)", "the held-out band is what a new demonstration scores"),
+    ("eight plane", "the plane y = −0.12 m (x–z axes)", "a plane tilted 0.9 rad along the paper_plane robot's "
+     "reachable shell; the reference map along its axes", "this robot model's workspace"),
+    ("anatomy", "a patient pleural mesh", "the stand-in anatomy (the real mesh works with `--mesh`, not used here)",
+     "patient data is not shipped with the project"),
+    ("D subsets (Fig. 3)", "the first D of the recorded demonstrations", "nested subsets of one pool per dataset seed",
+     "the same, with several pools"),
+]
+
+
+def _means(path: Path) -> dict[tuple, dict]:
+    rows = list(csv.DictReader(path.open()))
+    return _summary([{**r, "n_demos": int(r["n_demos"]), "run": int(r["run"]), "score_m": float(r["score_m"])}
+                     for r in rows])
+
+
+def write_claims(out: str | Path = "reports") -> Path:
+    """``out/README.md``: the reports, the paper's claims with holds / does not hold and the
+    numbers, and the deviations from the paper and the authors' code."""
+    out = Path(out)
+    mm = lambda s: f"{1e3 * s['mean']:.1f} ± {1e3 * s['std_runs']:.1f} mm"  # noqa: E731
+    lines = ["# Reports: the paper's experiments on the persona demonstrations", "",
+             "Made by `tdcr experiments all` (see each report for the commit and wall time). Scores in mm, "
+             "mean over contexts and runs ± std of the run means; the authors' metrics "
+             "(`tdcr_torch/evaluation/metrics.py`).", "",
+             "- [Table I](table1.md): network architectures on the eight, D = 50",
+             "- [Fig. 3](fig3.md): error against the number of demonstrations on the eight",
+             "- [Fig. 5](fig5.md): the double sphere and the anatomy", "", "## Claims", "",
+             "| the paper's claim | here | numbers |", "|---|---|---|"]
+    have = {n: (out / f"{n}.csv").exists() for n in EXPERIMENTS}
+    if have["fig3"]:
+        f3 = _means(out / "fig3.csv")
+        Dmax = max(k[3] for k in f3)
+        get = lambda m, D=Dmax: f3.get(("eight", m, "2x128" if m.startswith("mlp") else "", D))  # noqa: E731
+        lin = get("ridge")
+        others = {m: get(m) for m in ("kernel_ridge", "mlp_authors", "mlp_project")}
+        worst = all(lin["mean"] >= o["mean"] for o in others.values() if o)
+        lines.append(f"| linear (ridge) is worst (eight, D = {Dmax}) | {'holds' if worst else 'does not hold'} | ridge "
+                     f"{mm(lin)}; " + "; ".join(f"{m} {mm(o)}" for m, o in others.items() if o) + " |")
+        kr, mp = others["kernel_ridge"], others["mlp_project"]
+        close = abs(kr["mean"] - mp["mean"]) <= max(kr["std_runs"], mp["std_runs"], 0.1 * mp["mean"])
+        lines.append(f"| RBF ≈ network on the eight | {'holds' if close else 'does not hold'} | kernel ridge {mm(kr)}, "
+                     f"network (project recipe) {mm(mp)}, (authors' recipe) {mm(others['mlp_authors'])} |")
+        hb = get("human_held_out")
+        within = [m for m in ("mlp_authors", "mlp_project") if others[m]["mean"] <= hb["mean"] + hb["std_contexts"]]
+        lines.append(f"| the network at D = {Dmax} is within the human spread | "
+                     f"{'holds' if within else 'does not hold'} ({', '.join(within) or 'neither recipe'}) | held-out "
+                     f"human band {1e3 * hb['mean']:.1f} ± {1e3 * hb['std_contexts']:.1f} mm (over demonstrations); "
+                     f"network {mm(others['mlp_authors'])} (authors), {mm(others['mlp_project'])} (project) |")
+        trend = []
+        for m in ("ridge", "kernel_ridge", "mlp_authors", "mlp_project"):
+            ks = sorted((k for k in f3 if k[1] == m), key=lambda k: k[3])
+            ys = [f3[k]["mean"] for k in ks]
+            trend.append((m, ys[0] > ys[-1], ys[0], ys[-1], ks[0][3], ks[-1][3]))
+        falls = all(t[1] for t in trend)
+        lines.append(f"| error falls with D | {'holds' if falls else 'does not hold for ' + ', '.join(t[0] for t in trend if not t[1])} | "
+                     + "; ".join(f"{m} {1e3 * a:.1f} → {1e3 * b:.1f} mm (D {d0} → {d1})" for m, _, a, b, d0, d1 in trend)
+                     + " |")
+    if have["fig5"]:
+        f5 = _means(out / "fig5.csv")
+        for t in ("double_sphere", "pleural"):
+            cand = {k[1]: f5[k] for k in f5 if k[0] == t and k[1] in ("ridge", "kernel_ridge", "mlp_authors",
+                                                                        "mlp_project", "gmr", "linear_ols")}
+            if not cand:
+                continue
+            best = min(cand, key=lambda m: cand[m]["mean"])
+            ok = best.startswith("mlp")
+            orc = next((f5[k] for k in f5 if k[0] == t and k[1] == "oracle"), None)
+            lines.append(f"| the network is best on the {t.replace('_', ' ')} | {'holds' if ok else 'does not hold'} "
+                         f"(best: {best}) | " + "; ".join(f"{m} {mm(s)}" for m, s in sorted(cand.items(), key=lambda x: x[1]['mean']))
+                         + (f"; oracle floor {mm(orc)}" if orc else "") + " |")
+    lines += ["", "## Deviations from the paper and the authors' code", "",
+              "| what | paper / authors' code | here | why |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in DEVIATIONS]
+    p = out / "README.md"
+    write_text_atomic(p, "\n".join(lines) + "\n")
+    return p

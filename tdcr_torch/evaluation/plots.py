@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["plot_demos", "plot_personas", "save_figure", "curves_figure", "plot_plans"]
+__all__ = ["plot_demos", "plot_personas", "plot_execution", "save_figure", "curves_figure", "plot_plans"]
 
 
 def _plt():
@@ -168,6 +168,39 @@ def plot_personas(task, demos, path: str | Path = "personas.png", title: str = "
     ax.set_title("speed against curvature", fontsize=9)
     fig.suptitle(title or f"{task.name}: demonstrators side by side")
     fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_execution(panels, path: str | Path, title: str = "") -> Path:
+    """The paper's Figs. 2, 4 and 6: per panel the environment, the held-out demonstration, the
+    executed curve (configurations interpolated between waypoints), the executed waypoints and
+    robot backbones along it. ``panels``: dicts with ``task``, ``robot``, ``context (k,)``,
+    ``demo (T, 3)``, ``q (M, n_q)``, ``dense (P, 3)`` and a ``label``. Returns the PNG path."""
+    plt = _plt()
+    fig = plt.figure(figsize=(5.5 * len(panels), 5.2))
+    for i, pn in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1, projection="3d")
+        task, robot, k = pn["task"], pn["robot"], pn["context"]
+        _draw_env(ax, task, k, (0.06, 0.04))
+        demo, dense = np.asarray(pn["demo"]), np.asarray(pn["dense"])
+        ax.plot(demo[:, 0], demo[:, 1], demo[:, 2], color="tab:blue", lw=1, label="demonstration (held out)")
+        ax.plot(dense[:, 0], dense[:, 1], dense[:, 2], color="tab:green", lw=1.6, label="executed")
+        q = pn["q"]
+        with torch.no_grad():
+            fk = robot.fk(torch.as_tensor(q).to(robot.dtype), check_bounds=False)
+        tips = fk.tip.double().numpy()
+        ax.scatter(tips[:, 0], tips[:, 1], tips[:, 2], color="tab:green", s=12)
+        pts = [demo, dense, np.zeros((1, 3))]
+        for j in np.linspace(0, len(q) - 1, min(4, len(q))).round().astype(int):
+            bb = fk.positions[j].double().numpy()
+            ax.plot(bb[:, 0], bb[:, 1], bb[:, 2], color="tab:red", lw=1.5, alpha=0.8,
+                    label="robot" if j == 0 else None)
+            pts.append(bb)
+        _equal(ax, np.concatenate(pts))
+        ax.set_title(pn.get("label", task.name), fontsize=9)
+        ax.legend(fontsize=7, loc="upper left")
+    if title:
+        fig.suptitle(title)
     return save_figure(fig, path)
 
 
