@@ -19,8 +19,9 @@ seed (a fresh protocol each), and the networks two initialisations per seed; wit
 model meets the same test contexts.
 
 The networks are trained here by a plain Adam loop on the same model class and loss as the
-Lightning loop (the MSE of the waypoints): the experiments fit a few hundred small networks, for
-which Lightning's per-step overhead would triple the wall time.
+Lightning loop (the MSE of the waypoints), two at a time in worker processes of one thread each:
+the experiments fit a few hundred small networks, for which Lightning's per-step overhead would
+triple the wall time. Every cell's waypoints are executed in one batched IK call.
 """
 
 from __future__ import annotations
@@ -97,15 +98,19 @@ def _dataset(task_name: str, seed: int, budget: Budget, cache: Path, progress: b
 
 
 # ---------------------------------------------------------------------- models and controls
-def _train_network(K, T, depth, width, recipe: str, seed: int, budget: Budget):
+def _train_network(K, T, depth, width, recipe: str, seed: int, budget: Budget) -> dict:
+    """Train one network (a worker-process job); returns ``(hparams, state_dict)``. One thread: the
+    batches are tiny, and two such jobs run side by side on the two cores."""
+    torch.set_num_threads(1)
     torch.manual_seed(seed)
     net = TrajectoryNetwork(K.shape[1], T.shape[1], depth=depth, width=width, standardize=(recipe == "project"))
     net.set_scaling(K, T)
     Kf, Tf = K.float(), T.float()
     if recipe == "authors":
-        opt, epochs, batch = torch.optim.Adam(net.parameters(), lr=0.01), budget.authors_epochs, 32
+        lr, epochs, batch = 0.01, budget.authors_epochs, 32
     else:
-        opt, epochs, batch = torch.optim.Adam(net.parameters(), lr=0.003), budget.project_epochs, len(K)
+        lr, epochs, batch = 0.003, budget.project_epochs, len(K)
+    opt = torch.optim.Adam(net.parameters(), lr=lr, fused=True)
     g = torch.Generator().manual_seed(seed)
     n = len(K)
     for _ in range(epochs):
@@ -116,6 +121,13 @@ def _train_network(K, T, depth, width, recipe: str, seed: int, budget: Budget):
             loss = torch.nn.functional.mse_loss(net(Kf[idx]), Tf[idx])
             loss.backward()
             opt.step()
+    return {"depth": depth, "width": width, "standardize": recipe == "project"}, net.state_dict()
+
+
+def _network(K, T, hp_state) -> Callable:
+    hp, state = hp_state
+    net = TrajectoryNetwork(K.shape[1], T.shape[1], **hp)
+    net.load_state_dict(state)
     net.eval()
     return lambda k: net(k.float()).detach().double()
 
@@ -170,9 +182,10 @@ def _gmr(K, T, seed: int):
     return predict
 
 
-def _models(names, K, T, seed: int, inits: int, budget: Budget, archs=((2, 128),)):
-    """``(model, arch, init, predict)`` for each requested model and its runs."""
-    out = []
+def _models(names, K, T, seed: int, inits: int, budget: Budget, archs=((2, 128),), pool=None):
+    """``(model, arch, init, predict)`` for each requested model and its runs (the networks
+    trained in ``pool``, a process pool, when given)."""
+    out, jobs = [], []
     k, M = K.shape[1], T.shape[1]
     for name in names:
         if name == "ridge":
@@ -189,11 +202,13 @@ def _models(names, K, T, seed: int, inits: int, budget: Budget, archs=((2, 128),
             if p is not None:
                 out.append((name, "", 0, p))
         elif name.startswith("mlp_"):
-            recipe = name[4:]
             for depth, width in archs:
                 for i in range(inits):
-                    out.append((name, f"{depth}x{width}", i,
-                                _train_network(K, T, depth, width, recipe, 1000 * seed + i, budget)))
+                    args = (K, T, depth, width, name[4:], 1000 * seed + i, budget)
+                    fut = pool.submit(_train_network, *args) if pool is not None else None
+                    jobs.append((name, f"{depth}x{width}", i, fut, args))
+    for name, arch, i, fut, args in jobs:
+        out.append((name, arch, i, _network(K, T, fut.result() if fut is not None else _train_network(*args))))
     return out
 
 
@@ -207,7 +222,7 @@ def _score(task, robot, test: Split, train: Split, W: torch.Tensor):
     return s, E, err, q
 
 
-def _cells(exp: str, budget: Budget, cache: Path, progress: bool, figures: list | None = None):
+def _cells(exp: str, budget: Budget, cache: Path, progress: bool, figures: list | None = None, pool=None):
     """Yields result rows (dicts) of an experiment."""
     tasks = ["eight"] if exp in ("table1", "fig3") else ["double_sphere", "pleural"]
     for task_name in tasks:
@@ -222,7 +237,7 @@ def _cells(exp: str, budget: Budget, cache: Path, progress: bool, figures: list 
                     names, archs = ["mlp_authors", "mlp_project", "linear_ols", "gmr"], budget.archs
                 else:
                     names, archs = ["ridge", "kernel_ridge", "mlp_authors", "mlp_project", "linear_ols", "gmr"], ((2, 128),)
-                runs = _models(names, tr.contexts, tr.keyframes, seed, budget.inits, budget, archs)
+                runs = _models(names, tr.contexts, tr.keyframes, seed, budget.inits, budget, archs, pool)
                 oracle = oracle_keyframes(task, test.contexts, task.protocol.keyframes)
                 runs.append(("oracle", "", 0, lambda x, o=oracle: o))
                 if task_name == "eight":  # the human band: the demonstrations scored the same way
@@ -232,9 +247,14 @@ def _cells(exp: str, budget: Budget, cache: Path, progress: bool, figures: list 
                         for i, v in enumerate(s.tolist()):
                             yield {"task": task_name, "model": f"human_{split}", "arch": "", "n_demos": D,
                                    "run": seed, "dataset_seed": seed, "init": 0, "context_index": i, "score_m": v}
-                for name, arch, init, predict in runs:
-                    W = predict(test.contexts)
-                    s, E, err, q = _score(task, robot, test, tr, W)
+                n = len(test.contexts)
+                Wall = torch.cat([predict(test.contexts) for _, _, _, predict in runs])  # one batched execution
+                s_all, E_all, err_all, q_all = _score(task, robot, Split(test.contexts.repeat(len(runs), 1),
+                                                                         test.keyframes.repeat(len(runs), 1, 1)),
+                                                      tr, Wall)
+                for r_i, (name, arch, init, predict) in enumerate(runs):
+                    sl = slice(r_i * n, (r_i + 1) * n)
+                    s, E, err, q = s_all[sl], E_all[sl], err_all[sl], q_all[sl]
                     if (name, arch, init, seed, D) == ("mlp_project", "2x128", 0, 0, max(d_list)) and figures is not None:
                         ds = load_dataset(cache / f"{task_name}_seed{seed}_{budget.n_train[task_name]}_"
                                                   f"{budget.n_test[task_name]}")
@@ -325,9 +345,13 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
     rows = []
     bar = tqdm(desc=f"experiments {exp}", unit=" scores", file=sys.stderr, disable=not progress)
     figures: list = []
-    for r in _cells(exp, budget, cache, progress=False, figures=figures):
-        rows.append(r)
-        bar.update()
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
+        for r in _cells(exp, budget, cache, progress=False, figures=figures, pool=pool):
+            rows.append(r)
+            bar.update()
     bar.close()
     wall = time.perf_counter() - t0
     shots = None
