@@ -271,6 +271,12 @@ def _cells(exp: str, budget: Budget, cache: Path, progress: bool, figures: list 
 
 
 # ---------------------------------------------------------------------- reports
+def _contexts_json(rows) -> str:
+    """Per-context results (executed tips to 0.1 µm), one compact JSON object per line in a list."""
+    keep = [{**r, "executed": [[round(v, 7) for v in p] for p in r["executed"]]} for r in rows if "executed" in r]
+    return "[\n" + ",\n".join(json.dumps(r, separators=(",", ":")) for r in keep) + "\n]\n"
+
+
 def _summary(rows):
     """(task, model, arch, n_demos) -> mean and std over contexts (pooled) and of the run means."""
     groups: dict[tuple, dict[int, list]] = {}
@@ -368,7 +374,7 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
     for r in rows:
         w.writerow({c: r.get(c, "") for c in cols})
     write_text_atomic(out / f"{exp}.csv", buf.getvalue())
-    write_json_atomic(out / f"{exp}_contexts.json", [r for r in rows if "executed" in r])
+    write_text_atomic(out / f"{exp}_contexts.json", _contexts_json(rows))
     summ = _summary(rows)
     png = _plot(exp, summ, out / f"{exp}.png")
     lines = [f"# {exp} ({'quick' if quick else 'full'})", "",

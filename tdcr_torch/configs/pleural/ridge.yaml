@@ -3,7 +3,7 @@
 model:
   model:
     class_path: tdcr_torch.models.LinearRidge
-    init_args: {alpha: 0.1}
+    init_args: {alpha: 0.01}   # the paper's value (and what tdcr sweep selects)
 data: {data_dir: data/pleural}
 trainer:
   max_epochs: 1
