@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -28,22 +27,17 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from bench_busy import _spin  # noqa: E402
+from bench_kinematics import _time  # noqa: E402  (median of repeats after a warm-up call)
 from tdcr_torch.evaluation.frechet import frechet  # noqa: E402
-
-
-def _time(f, repeat):
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def measure(P, Q, sm, n_sm, repeat):
     c = _time(lambda: frechet(P, Q), repeat)
     t = _time(lambda: frechet(P, Q, native=False), max(1, repeat // 2))
-    s = _time(lambda: [sm.frechet_dist(P[i].numpy(), Q[i].numpy()) for i in range(n_sm)], 1) * len(P) / n_sm
+    t0 = time.perf_counter()
+    for i in range(n_sm):
+        sm.frechet_dist(P[i].numpy(), Q[i].numpy())
+    s = (time.perf_counter() - t0) * len(P) / n_sm
     return {"native_s": c, "torch_s": t, "similaritymeasures_s": s, "speedup_native": s / c, "speedup_torch": s / t}
 
 

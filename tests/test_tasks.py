@@ -160,9 +160,9 @@ def test_native_closest_point_equals_torch_reference():
     for points inside, outside and on the mesh: the same distances to 1e-15 m and the same points
     to 1e-15 m; the same face (normal) except where two faces are equally close (a shared edge or
     vertex: then the distances tie to 1e-15 m)."""
-    from tdcr_torch.tasks.geometry import _native_closest
+    from tdcr_torch.tasks.geometry import _kernel
 
-    if _native_closest() is None:
+    if _kernel("tdcr_closest_point") is None:
         pytest.skip("no C compiler for the native closest-point kernel")
     mesh = default_pleural_mesh()
     lo, hi = mesh.bounds

@@ -16,9 +16,6 @@ batches and the lengths (``p_len``, ``q_len``).
 from __future__ import annotations
 
 import ctypes
-import functools
-import subprocess
-import warnings
 from pathlib import Path
 
 import torch
@@ -27,19 +24,12 @@ from torch import Tensor
 __all__ = ["frechet"]
 
 
-@functools.lru_cache(maxsize=None)
 def _native():
     from ..utils import cbuild
 
-    try:
-        fn = cbuild.load(Path(__file__).with_name("csrc") / "frechet.c").tdcr_frechet
-    except (OSError, RuntimeError, subprocess.SubprocessError) as e:
-        warnings.warn(f"tdcr_torch: native Fréchet kernel unavailable ({e}); using torch", RuntimeWarning)
-        return None
     p, i64 = ctypes.c_void_p, ctypes.c_int64
-    fn.argtypes = [i64, i64, i64, i64, p, p, p, p, p, ctypes.c_int]
-    fn.restype = None
-    return fn
+    return cbuild.function(Path(__file__).with_name("csrc") / "frechet.c", "tdcr_frechet",
+                           (i64, i64, i64, i64, p, p, p, p, p, ctypes.c_int), "Fréchet")
 
 
 def frechet(P: Tensor, Q: Tensor, p_len: Tensor | None = None, q_len: Tensor | None = None,

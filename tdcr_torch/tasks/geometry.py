@@ -19,10 +19,7 @@ dependency is needed at these mesh sizes (≤ ~10^4 triangles).
 from __future__ import annotations
 
 import ctypes
-import functools
 import math
-import subprocess
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -370,7 +367,7 @@ class TriangleMesh(Surface):
         uses the chunked torch form (the reference) instead of the C kernel."""
         shape = p.shape[:-1]
         P = p.reshape(-1, 3).to(torch.float64)
-        fn = _native_closest() if native and P.device.type == "cpu" else None
+        fn = _kernel("tdcr_closest_point") if native and P.device.type == "cpu" else None
         if fn is not None:
             P = P.contiguous()
             q = torch.empty_like(P)
@@ -399,7 +396,7 @@ class TriangleMesh(Surface):
         P = p.reshape(-1, 3).to(torch.float64).contiguous()
         S = torch.as_tensor(seed, dtype=torch.float64).expand(*shape, 3).reshape(-1, 3).contiguous()
         r = torch.as_tensor(radius, dtype=torch.float64).expand(shape).reshape(-1).contiguous()
-        fn = _walk_kernel("tdcr_closest_point_near") if native and P.device.type == "cpu" else None
+        fn = _kernel("tdcr_closest_point_near") if native and P.device.type == "cpu" else None
         if fn is not None:
             q = torch.empty_like(P)
             fi = torch.empty(len(P), dtype=torch.int64)
@@ -465,7 +462,7 @@ class TriangleMesh(Surface):
 
     def _follow_native(self, p: Tensor, seed0: Tensor):
         """:meth:`Surface.follow` in C (``None`` where the kernel is unavailable)."""
-        fn = _walk_kernel("tdcr_follow")
+        fn = _kernel("tdcr_follow")
         if fn is None or p.device.type != "cpu":
             return None
         P = p.reshape(-1, 3).to(torch.float64).contiguous()
@@ -518,42 +515,21 @@ class TriangleMesh(Surface):
         return torch.stack((self.vertices.min(0).values, self.vertices.max(0).values))
 
 
-@functools.lru_cache(maxsize=None)
-def _native_closest():
-    """The C closest-point kernel, or ``None`` (one warning) where it cannot be built."""
-    from ..utils import cbuild
-
-    try:
-        fn = cbuild.load(Path(__file__).with_name("csrc") / "closest_point.c").tdcr_closest_point
-    except (OSError, RuntimeError, subprocess.SubprocessError) as e:
-        warnings.warn(f"tdcr_torch: native closest-point kernel unavailable ({e}); using torch", RuntimeWarning)
-        return None
-    p, i64 = ctypes.c_void_p, ctypes.c_int64
-    fn.argtypes = [i64, i64, p, p, p, p, p, p, ctypes.c_int]
-    fn.restype = None
-    return fn
-
-
 _P, _I64, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
-_WALK_KERNELS = {  # C kernels of the continuous surface walks (csrc/closest_point.c): argument types
+_KERNELS = {  # C kernels of csrc/closest_point.c: argument types
+    "tdcr_closest_point": [_I64, _I64, _P, _P, _P, _P, _P, _P, ctypes.c_int],
     "tdcr_closest_point_near": [_I64, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
     "tdcr_follow": [_I64, _I64, _P, _P, _D, _P, _P, _P, _P, _P, _P, _P],
 }
 
 
-@functools.lru_cache(maxsize=None)
-def _walk_kernel(name: str):
-    """A walk kernel (``_WALK_KERNELS``), or ``None`` where it cannot be built (torch is used;
-    :func:`_native_closest` warns once)."""
+def _kernel(name: str):
+    """A kernel of ``csrc/closest_point.c`` (``_KERNELS``), or ``None`` (torch is used; the
+    closest-point kernel warns once)."""
     from ..utils import cbuild
 
-    try:
-        fn = getattr(cbuild.load(Path(__file__).with_name("csrc") / "closest_point.c"), name)
-    except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError):
-        return None
-    fn.argtypes = _WALK_KERNELS[name]
-    fn.restype = None
-    return fn
+    return cbuild.function(Path(__file__).with_name("csrc") / "closest_point.c", name, tuple(_KERNELS[name]),
+                           "closest-point" if name == "tdcr_closest_point" else None)
 
 
 def _closest_on_triangles(p: Tensor, tri: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:

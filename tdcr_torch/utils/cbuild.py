@@ -94,6 +94,25 @@ def _load(src_path: str, defines: tuple) -> ctypes.CDLL:
     return ctypes.CDLL(str(build(Path(src_path), dict(defines))))
 
 
+@functools.lru_cache(maxsize=None)
+def function(src_path: Path, name: str, argtypes: tuple, what: str | None = None):
+    """The C function ``name`` of the library built from ``src_path``, with its ``argtypes`` and
+    no return value; ``None`` where it cannot be built or lacks it (the caller falls back to its
+    torch form). ``what`` names the kernel in a one-time ``RuntimeWarning``; ``None``: silent."""
+    import subprocess
+    import warnings
+
+    try:
+        fn = getattr(load(Path(src_path)), name)
+    except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as e:
+        if what:
+            warnings.warn(f"tdcr_torch: native {what} kernel unavailable ({e}); using torch", RuntimeWarning)
+        return None
+    fn.argtypes = list(argtypes)
+    fn.restype = None
+    return fn
+
+
 def load(src_path: Path, defines: dict | None = None) -> ctypes.CDLL:
     """The loaded library built from ``src_path`` with ``defines`` (built once per process and
     machine, see :func:`build`)."""
