@@ -54,6 +54,7 @@ from tqdm.auto import tqdm
 from ..robot import TendonRobot
 from ..robot.ik import solve_ik
 from ..tasks.base import Task, resample_polyline
+from ..utils.threads import threads_for
 from .human import PERSONAS, Persona, persona, power_law_timing, track
 
 __all__ = ["DemonstratorConfig", "Recording", "ScriptedDemonstrator", "DEFAULT_MIX"]
@@ -227,7 +228,13 @@ class ScriptedDemonstrator:
     # ------------------------------------------------------------------ targets
     def targets(self, kappa: Tensor, seed: int, persona: Persona | None = None) -> tuple[Tensor, Tensor]:
         """Time stamps ``(T,)`` (s) and commanded tip targets ``(T, 3)`` (m) for one context
-        (``persona``: default the one :meth:`persona_for` draws for ``seed``)."""
+        (``persona``: default the one :meth:`persona_for` draws for ``seed``). Runs on one
+        thread: it is many small operations, which other threads only slow down (and a busy core
+        stalls)."""
+        with threads_for(1):
+            return self._targets(kappa, seed, persona)
+
+    def _targets(self, kappa: Tensor, seed: int, persona: Persona | None) -> tuple[Tensor, Tensor]:
         c = self.config
         task = self.task
         P = persona if persona is not None else self.persona_for(seed)
@@ -412,21 +419,22 @@ class ScriptedDemonstrator:
                     getattr(res, f)[sel] = getattr(again, f)[better]
                 local[sel] = False  # a jump to another IK branch (the recovery) is not slewed
             if bool(local.any()):  # a person cannot drive the joints faster than the robot moves
-                dq = res.q - q
-                if rot:
-                    dq[:, -1] = torch.remainder(dq[:, -1] + math.pi, 2 * math.pi) - math.pi
-                over = (dq.abs() / step_lim).max(-1).values
-                tip_step = torch.linalg.vector_norm(res.tip - TIP[-1], dim=-1)
-                over = torch.maximum(over, tip_step / tip_lim)  # nor catch up faster than a hand moves
-                cut = (local & (over > 1)).nonzero()[:, 0]
-                if cut.numel():
-                    qn = q[cut] + dq[cut] / over[cut, None]
+                with threads_for(1):  # tiny reductions: other threads only stall on a busy core
+                    dq = res.q - q
                     if rot:
-                        qn[:, -1] = torch.remainder(qn[:, -1] + math.pi, 2 * math.pi) - math.pi
-                    qn = torch.maximum(torch.minimum(qn, robot.q_upper), robot.q_lower)
-                    tip = robot.fk(qn).tip
-                    res.q[cut], res.tip[cut] = qn, tip
-                    res.error[cut] = torch.linalg.vector_norm(tip - X[cut, i], dim=-1)
+                        dq[:, -1] = torch.remainder(dq[:, -1] + math.pi, 2 * math.pi) - math.pi
+                    over = (dq.abs() / step_lim).amax(-1)
+                    tip_step = torch.linalg.vector_norm(res.tip - TIP[-1], dim=-1)
+                    over = torch.maximum(over, tip_step / tip_lim)  # nor catch up faster than a hand moves
+                    cut = (local & (over > 1)).nonzero()[:, 0]
+                    if cut.numel():
+                        qn = q[cut] + dq[cut] / over[cut, None]
+                        if rot:
+                            qn[:, -1] = torch.remainder(qn[:, -1] + math.pi, 2 * math.pi) - math.pi
+                        qn = torch.maximum(torch.minimum(qn, robot.q_upper), robot.q_lower)
+                        tip = robot.fk(qn).tip
+                        res.q[cut], res.tip[cut] = qn, tip
+                        res.error[cut] = torch.linalg.vector_norm(tip - X[cut, i], dim=-1)
             q = res.q
             Q.append(q)
             TIP.append(res.tip)
