@@ -1,3 +1,4 @@
+import math
 import pytest
 import torch
 
@@ -77,10 +78,49 @@ def test_implicit_gradients_are_ift(plane):
     target = plane.fk(q_true).tip.detach().requires_grad_()
     q = ik_unrolled(plane, target, backward_mode="implicit")
     assert (plane.fk(q.detach()).tip - target.detach()).norm() < 1e-5
-    # d tip(q*(x)) / dx = I for a reached target on the free variables
+    # d tip(q*(x)) / dx = I for a reached target on the free variables: exactly (1e-9) with the
+    # forward-sensitivity Jacobian the sensitivity is built from, and within that Jacobian's
+    # documented agreement with autograd's (~1e-6 relative) through the autograd FK
+    from tdcr_torch.robot.ik import implicit_sensitivity
+    from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+
+    S = implicit_sensitivity(plane, q.detach())
+    J = tip_jacobian_sensitivity(plane, q.detach())[1]
+    assert torch.allclose(J @ S, torch.eye(3, dtype=torch.float64).expand(1, 3, 3), atol=1e-9)
     grads = torch.stack([torch.autograd.grad(plane.fk(q).tip[0, k], target, retain_graph=True)[0][0]
                          for k in range(3)])
-    assert torch.allclose(grads, torch.eye(3, dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(grads, torch.eye(3, dtype=torch.float64), atol=1e-5)
+
+
+def test_implicit_sensitivity_float32_and_metric(plane, pleural):
+    from tdcr_torch.robot import TendonRobot
+    from tdcr_torch.robot.ik import implicit_sensitivity
+
+    for r64 in (plane, pleural):
+        r32 = TendonRobot(r64.spec, dtype=torch.float32)
+        g = torch.Generator().manual_seed(0)
+        q = r64.q_lower + (r64.q_upper - r64.q_lower) * (0.1 + 0.8 * torch.rand(64, r64.n_q, generator=g,
+                                                                                  dtype=torch.float64))
+        S64 = implicit_sensitivity(r64, q)
+        S32 = implicit_sensitivity(r32, q.float()).double()
+        rel = (S32 - S64).norm(dim=-1) / S64.norm(dim=-1)
+        assert float(rel.median()) < 1e-2, float(rel.median())  # float32 gradients are usable (measured ~3e-6)
+    # minimum norm in the range metric: no other solution of J dq = dx has a smaller scaled norm
+    from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+
+    qm = (plane.q_lower + 0.5 * (plane.q_upper - plane.q_lower))[None]
+    S = implicit_sensitivity(plane, qm)
+    J = tip_jacobian_sensitivity(plane, qm)[1][0]
+    span = plane.q_upper - plane.q_lower
+    dx = torch.tensor([1e-3, -2e-3, 5e-4], dtype=torch.float64)
+    dq = S[0] @ dx
+    null = torch.linalg.svd(J * span)[2][3:]  # null space of J D (in scaled coordinates)
+    z = dq / span
+    assert float((null @ z).abs().max()) < 1e-10 * float(z.norm())  # z has no null-space component
+    # a variable on a bound (a slack tendon) gets no sensitivity
+    qs = qm.clone()
+    qs[0, 1] = 0.0
+    assert float(implicit_sensitivity(plane, qs)[0, 1].abs().max()) == 0.0
 
 
 def test_bad_target_errors(plane):
@@ -147,3 +187,15 @@ def test_ik_autograd_jacobian_option_and_bad_option(plane):
     assert a.converged.all() and b.converged.all()
     with pytest.raises(ValueError, match="jacobian"):
         solve_ik(plane, targets, jacobian="fd")
+
+
+def test_q_difference_wraps_beta(pleural, plane):
+    a = pleural.home((1,))
+    b = a.clone()
+    a[0, -1], b[0, -1] = 3.14, -3.13
+    d = pleural.q_difference(a, b)
+    assert abs(float(d[0, -1]) - (3.14 - (-3.13) - 2 * math.pi)) < 1e-12  # -0.0132 rad, not 6.27
+    assert torch.equal(d[0, :-1], (a - b)[0, :-1])
+    assert float(pleural.wrap_q(torch.tensor([[0, 0, 0, 0.1, 4.0]], dtype=torch.float64))[0, -1]) == 4.0 - 2 * math.pi
+    x = torch.rand(3, 5, dtype=torch.float64)
+    assert torch.equal(plane.q_difference(x, x * 0.5), x - x * 0.5)  # no rotation: plain difference

@@ -387,7 +387,6 @@ class ScriptedDemonstrator:
         step_lim = c.joint_rate * span / (c.rate_hz * c.time_scale)
         tip_lim = c.max_tip_speed / (c.rate_hz * c.time_scale)
         limited = torch.tensor([p.device and c.joint_rate > 0 for p in personas])
-        rot = bool(robot.spec.rotation)
         lengths = [len(p[0]) for p in plans]
         Tmax = max(lengths)
         X = torch.stack([torch.cat((p[1], p[1][-1:].expand(Tmax - len(p[1]), 3))) for p in plans])  # (B, Tmax, 3)
@@ -420,17 +419,13 @@ class ScriptedDemonstrator:
                 local[sel] = False  # a jump to another IK branch (the recovery) is not slewed
             if bool(local.any()):  # a person cannot drive the joints faster than the robot moves
                 with threads_for(1):  # tiny reductions: other threads only stall on a busy core
-                    dq = res.q - q
-                    if rot:
-                        dq[:, -1] = torch.remainder(dq[:, -1] + math.pi, 2 * math.pi) - math.pi
+                    dq = robot.q_difference(res.q, q)
                     over = (dq.abs() / step_lim).amax(-1)
                     tip_step = torch.linalg.vector_norm(res.tip - TIP[-1], dim=-1)
                     over = torch.maximum(over, tip_step / tip_lim)  # nor catch up faster than a hand moves
                     cut = (local & (over > 1)).nonzero()[:, 0]
                     if cut.numel():
-                        qn = q[cut] + dq[cut] / over[cut, None]
-                        if rot:
-                            qn[:, -1] = torch.remainder(qn[:, -1] + math.pi, 2 * math.pi) - math.pi
+                        qn = robot.wrap_q(q[cut] + dq[cut] / over[cut, None])
                         qn = torch.maximum(torch.minimum(qn, robot.q_upper), robot.q_lower)
                         tip = robot.fk(qn).tip
                         res.q[cut], res.tip[cut] = qn, tip

@@ -28,8 +28,6 @@ All distances in metres.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
@@ -91,14 +89,10 @@ def dense_execution(robot: TendonRobot, task: Task, contexts: Tensor, q: Tensor,
     task's surface. Returns ``{"dense_frechet_m": (n,), "off_surface_m": (n,), "dense": (n, P, 3)}``
     with ``P = per_segment (M − 1) + 1`` (every ``per_segment``-th point is an executed tip)."""
     n, M, nq = q.shape
-    dq = q[:, 1:] - q[:, :-1]
-    if robot.spec.rotation:
-        dq[..., -1] = torch.remainder(dq[..., -1] + math.pi, 2 * math.pi) - math.pi
+    dq = robot.q_difference(q[:, 1:], q[:, :-1])
     s = torch.linspace(0, 1, per_segment + 1, dtype=q.dtype)[:-1]
     Q = (q[:, :-1, None] + s[None, None, :, None] * dq[:, :, None]).reshape(n, -1, nq)
-    Q = torch.cat((Q, q[:, -1:]), 1)
-    if robot.spec.rotation:
-        Q[..., -1] = torch.remainder(Q[..., -1] + math.pi, 2 * math.pi) - math.pi
+    Q = robot.wrap_q(torch.cat((Q, q[:, -1:]), 1))
     with torch.no_grad():
         dense = robot.fk(Q.reshape(-1, nq).to(robot.dtype), check_bounds=False).tip.double().reshape(n, -1, 3)
     P = dense.shape[1]

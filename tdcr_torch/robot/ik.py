@@ -18,9 +18,9 @@
     Exact derivative of the ``K``-step map; gradients reach both the targets and ``q0``.
   - ``"truncated"``: solve without a graph, then unroll only the last ``K`` steps.
   - ``"implicit"``: solve without a graph; gradients from the implicit function theorem at the
-    solution, ``dq*/dx = (JᵀJ + μI)⁻¹Jᵀ`` over the free (non-bound) variables; no gradient to
-    ``q0``. Exact for a reached target with a square free Jacobian; for a redundant robot it is
-    the damped minimum-norm sensitivity.
+    solution (:func:`implicit_sensitivity`: the forward-sensitivity Jacobian, the minimum-norm
+    change in the metric of each variable's range, a 3×3 solve in tip space, float32-safe;
+    variables on a bound get none); no gradient to ``q0``.
 
 Jacobians (never finite differences): by default forward sensitivities of the FK solution
 (:mod:`tdcr_torch.robot.sensitivity`: the implicit-function-theorem strain sensitivities
@@ -42,7 +42,7 @@ from ..utils.threads import threads_for
 from .robot import TendonRobot
 from .sensitivity import tip_jacobian_sensitivity
 
-__all__ = ["IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory", "execute_waypoints",
+__all__ = ["implicit_sensitivity", "IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory", "execute_waypoints",
            "ik_unrolled"]
 
 
@@ -64,10 +64,8 @@ class IKResult:
 def project_q(robot: TendonRobot, q: Tensor) -> Tensor:
     """Clamp tensions and insertion into their boxes and wrap ``β`` into ``[−π, π)``."""
     out = torch.minimum(torch.maximum(q, robot.q_lower), robot.q_upper)
-    if robot.spec.rotation:
-        b = q[..., -1]
-        wrapped = torch.remainder(b + torch.pi, 2 * torch.pi) - torch.pi
-        out = torch.cat((out[..., :-1], wrapped[..., None]), -1)
+    if robot.spec.rotation:  # beta: the raw value wrapped (its "bounds" are the wrap)
+        out = robot.wrap_q(torch.cat((out[..., :-1], q[..., -1:]), -1))
     return out
 
 
@@ -314,6 +312,35 @@ def execute_waypoints(robot: TendonRobot, waypoints: Tensor, first_restarts: int
     return q, tip, err
 
 
+def implicit_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | None = None) -> Tensor:
+    """``dq*/dx (B, n_q, 3)`` of an IK solution ``q (B, n_q)`` with respect to its tip target, by
+    the implicit function theorem, from the forward-sensitivity Jacobian (no autograd graph).
+
+    The robots are redundant (n_q > 3), so the change of ``q`` is the minimum-norm one in the
+    metric of each variable's range ``D = diag(q_upper − q_lower)`` (2π for ``β``): ``dq = D_f
+    (J D_f)ᵀ (J D_f (J D_f)ᵀ)⁻¹ dx``, ``D_f`` zero for the variables on a bound. That is the
+    direction ``solve_ik``'s range-scaled steps follow, and the solve is the 3×3 one in tip space,
+    accurate in float32 (the ``n_q × n_q`` normal equations ``JᵀJ`` are not: their null space is
+    below float32 resolution). A variable on a bound (a slack tendon at ``τ = 0``, a tendon at
+    ``τ_max``, insertion at an end) gets zero sensitivity; ``β`` never sits on a bound. A ridge of
+    1e-12 (float64) or 1e-7 (float32) of the trace on the 3×3 system keeps a singular pose finite."""
+    _, J = tip_jacobian_sensitivity(robot, q.detach(), n_nodes=n_nodes)
+    span = (robot.q_upper - robot.q_lower).to(J)
+    if robot.spec.rotation:
+        span = torch.cat((span[:-1], torch.full((1,), 2 * math.pi, dtype=J.dtype, device=J.device)))
+    lo, hi = robot.q_lower, robot.q_upper
+    free = ~((q <= lo) | (q >= hi))
+    if robot.spec.rotation:
+        free[..., -1] = True
+    Df = span * free.to(J.dtype)  # (B, n_q)
+    JD = J * Df[:, None, :]  # (B, 3, n_q)
+    M = JD @ JD.mT  # (B, 3, 3)
+    tr = torch.diagonal(M, dim1=-2, dim2=-1).sum(-1).clamp_min(torch.finfo(J.dtype).tiny)
+    ridge = 1e-12 if J.dtype == torch.float64 else 1e-7
+    M = M + (ridge * tr)[:, None, None] * torch.eye(3, dtype=J.dtype, device=J.device)
+    return Df[:, :, None] * (JD.mT @ torch.linalg.inv(M))
+
+
 def ik_unrolled(
     robot: TendonRobot,
     target: Tensor,
@@ -342,16 +369,7 @@ def ik_unrolled(
             sol = solve_ik(robot, target.detach(), q.detach(), n_nodes=n_nodes, **(solve_kwargs or {}))
         q = sol.q
     if backward_mode == "implicit":
-        _, J = tip_jacobian(robot, q, n_nodes=n_nodes)
-        lo, hi = robot.q_lower, robot.q_upper
-        free = ~((q <= lo) | (q >= hi))
-        if robot.spec.rotation:
-            free[..., -1] = True
-        Jf = J * free[:, None, :]
-        A = Jf.mT @ Jf + 1e-9 * torch.eye(robot.n_q, dtype=q.dtype, device=q.device) * (
-            torch.diagonal(Jf.mT @ Jf, dim1=-2, dim2=-1).amax(-1)[:, None, None])
-        pinv = torch.linalg.solve(A, Jf.mT)  # (B, n_q, 3)
-        return q + (pinv @ (target - target.detach())[..., None])[..., 0]
+        return q + (implicit_sensitivity(robot, q, n_nodes=n_nodes) @ (target - target.detach())[..., None])[..., 0]
     lam = torch.full((B,), damping, dtype=robot.dtype, device=robot.device)
     for _ in range(steps):
         tip, J = tip_jacobian(robot, q, create_graph=True, n_nodes=n_nodes, grad_mode="unroll")

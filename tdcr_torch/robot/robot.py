@@ -20,6 +20,8 @@ when rotation is enabled); metres, newtons, radians.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, fields
 
 import torch
@@ -174,6 +176,22 @@ class TendonRobot(nn.Module):
         if self.spec.insertion:
             q[..., self.n_tendons] = self.spec.insertion_range[1]
         return q
+
+    def q_difference(self, a: Tensor, b: Tensor) -> Tensor:
+        """``a − b`` for configurations ``(..., n_q)``, with the rotation ``β`` (when enabled)
+        taken the shorter way round, in ``[−π, π)``: the one configuration difference every
+        distance, step limit and interpolation uses (a 1 mm change of a target can move ``β``
+        from 3.14 to −3.13, a raw difference of 6.27 rad for a 0.01 rad turn)."""
+        d = a - b
+        if self.spec.rotation:
+            d = torch.cat((d[..., :-1], torch.remainder(d[..., -1:] + math.pi, 2 * math.pi) - math.pi), -1)
+        return d
+
+    def wrap_q(self, q: Tensor) -> Tensor:
+        """``q`` with ``β`` (when enabled) wrapped into ``[−π, π)``."""
+        if not self.spec.rotation:
+            return q
+        return torch.cat((q[..., :-1], torch.remainder(q[..., -1:] + math.pi, 2 * math.pi) - math.pi), -1)
 
     def split_q(self, q: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """``q (..., n_q)`` -> tensions ``(..., N)``, insertion ``(...)`` or None, rotation or None."""
