@@ -104,7 +104,7 @@ def test_implicit_sensitivity_float32_and_metric(plane, pleural):
         S64 = implicit_sensitivity(r64, q)
         S32 = implicit_sensitivity(r32, q.float()).double()
         rel = (S32 - S64).norm(dim=-1) / S64.norm(dim=-1)
-        assert float(rel.median()) < 1e-2, float(rel.median())  # float32 gradients are usable (measured ~3e-6)
+        assert float(rel.median()) < 1e-2, float(rel.median())  # float32 gradients are usable (measured 4e-5 / 6e-6)
     # minimum norm in the range metric: no other solution of J dq = dx has a smaller scaled norm
     from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
 
