@@ -81,13 +81,10 @@ def main() -> None:
         res["workloads"][name] = {"alone_s": a, "busy_s": b, "slowdown": b / a, "alone_runs": alone,
                                   "busy_runs": busy}
         print(f"{name}: alone {a:.2f} s, one core busy {b:.2f} s, slowdown {b / a:.2f}x", file=sys.stderr)
-    text = json.dumps(res, indent=2)
-    if args.out:
-        sys.path.insert(0, str(ROOT))
-        from tdcr_torch.utils.io import write_text_atomic
+    sys.path.insert(0, str(ROOT))
+    from tdcr_torch.utils.io import write_json_atomic
 
-        write_text_atomic(args.out, text + "\n")
-    print(text)
+    print(write_json_atomic(args.out, res) if args.out else json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":

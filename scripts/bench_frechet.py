@@ -28,6 +28,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from bench_busy import _spin  # noqa: E402
 from bench_kinematics import _time  # noqa: E402  (median of repeats after a warm-up call)
+from tdcr_torch.utils.io import write_json_atomic  # noqa: E402
 from tdcr_torch.evaluation.frechet import frechet  # noqa: E402
 
 
@@ -70,12 +71,7 @@ def main():
     finally:
         stop.set()
         p.join()
-    text = json.dumps(res, indent=2)
-    if args.out:
-        from tdcr_torch.utils.io import write_text_atomic
-
-        write_text_atomic(args.out, text + "\n")
-    print(text)
+    print(write_json_atomic(args.out, res) if args.out else json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":

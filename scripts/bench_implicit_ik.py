@@ -23,6 +23,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from bench_kinematics import _time  # noqa: E402
+from tdcr_torch.utils.io import write_json_atomic  # noqa: E402
 from tdcr_torch.robot import TendonRobot  # noqa: E402
 from tdcr_torch.robot.ik import ik_unrolled, implicit_sensitivity, solve_ik  # noqa: E402
 
@@ -57,12 +58,7 @@ def main():
     res["paper_plane"]["solve_ik_warm_s"] = _time(lambda: solve_ik(r, x, q0, restarts=0), args.repeat)
     res["paper_plane"]["implicit_forward_backward_s"] = _time(implicit, args.repeat)
     res["paper_plane"]["implicit_sensitivity_s"] = _time(lambda: implicit_sensitivity(r, q), args.repeat)
-    text = json.dumps(res, indent=2)
-    if args.out:
-        from tdcr_torch.utils.io import write_text_atomic
-
-        write_text_atomic(args.out, text + "\n")
-    print(text)
+    print(write_json_atomic(args.out, res) if args.out else json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["speed_curvature_exponent", "affine_fit", "max_step", "plane_extent_ratio"]
+__all__ = ["speed_and_curvature", "speed_curvature_exponent", "affine_fit", "max_step", "plane_extent_ratio"]
 
 
 def _gauss_smooth(x: np.ndarray, sigma: float) -> np.ndarray:
@@ -29,6 +29,18 @@ def _gauss_smooth(x: np.ndarray, sigma: float) -> np.ndarray:
     k /= k.sum()
     xp = np.pad(x, ((r, r), (0, 0)), mode="reflect")
     return np.stack([np.convolve(xp[:, j], k, mode="valid") for j in range(x.shape[1])], -1)
+
+
+def speed_and_curvature(t: Tensor, tip: Tensor, smooth_s: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
+    """Speed ``(T,)`` (m/s) and curvature ``κ = |ẋ × ẍ| / |ẋ|³`` ``(T,)`` (1/m) of a tip path
+    ``tip (T, 3)`` sampled at ``t (T,)``, after a Gaussian smoothing of ``smooth_s`` s (tremor
+    at 8–12 Hz removed); derivatives by central differences."""
+    tt = t.double().numpy()
+    Xs = _gauss_smooth(tip.double().numpy(), smooth_s / float(np.median(np.diff(tt))))
+    v = np.gradient(Xs, tt, axis=0)
+    a = np.gradient(v, tt, axis=0)
+    sp = np.linalg.norm(v, axis=1)
+    return sp, np.linalg.norm(np.cross(v, a), axis=1) / np.maximum(sp, 1e-12) ** 3
 
 
 def speed_curvature_exponent(t: Tensor, tip: Tensor, smooth_s: float = 0.06, trim: float = 0.05,
@@ -42,13 +54,7 @@ def speed_curvature_exponent(t: Tensor, tip: Tensor, smooth_s: float = 0.06, tri
     not hold) are left out; ``b`` is the ordinary least-squares slope of ``log v`` on ``log κ``.
     The two-thirds power law predicts ``b = −1/3``."""
     tt = t.double().numpy()
-    X = tip.double().numpy()
-    dt = float(np.median(np.diff(tt)))
-    Xs = _gauss_smooth(X, smooth_s / dt)
-    v = np.gradient(Xs, tt, axis=0)
-    a = np.gradient(v, tt, axis=0)
-    sp = np.linalg.norm(v, axis=1)
-    kap = np.linalg.norm(np.cross(v, a), axis=1) / np.maximum(sp, 1e-12) ** 3
+    sp, kap = speed_and_curvature(t, tip, smooth_s)
     T = tt[-1] - tt[0]
     keep = (tt > tt[0] + trim * T) & (tt < tt[-1] - trim * T) & (sp > min_speed * np.median(sp))
     lo, hi = np.quantile(kap[keep], curvature_quantiles)

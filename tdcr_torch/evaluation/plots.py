@@ -117,7 +117,7 @@ def plot_personas(task, demos, path: str | Path = "personas.png", title: str = "
     in the task's tangent frame at its start (the eight mapped to its reference frame first), the
     ideal curves dashed; and a last panel of speed against curvature (log-log, the two-thirds
     power law's slope -1/3 for reference). Returns the PNG path."""
-    from ..demos.analysis import _gauss_smooth
+    from ..demos.analysis import speed_and_curvature
 
     plt = _plt()
     groups: dict[str, list] = {}
@@ -143,14 +143,9 @@ def plot_personas(task, demos, path: str | Path = "personas.png", title: str = "
     for name, col in zip(names, colors):
         lv, lk = [], []
         for d in groups[name]:
-            t, X = d.t.numpy(), d.tip.numpy()
-            if len(t) < 8:
+            if len(d.t) < 8:
                 continue
-            Xs = _gauss_smooth(X, 0.06 / float(np.median(np.diff(t))))
-            v = np.gradient(Xs, t, axis=0)
-            a = np.gradient(v, t, axis=0)
-            sp = np.linalg.norm(v, axis=1)
-            k = np.linalg.norm(np.cross(v, a), axis=1) / np.maximum(sp, 1e-12) ** 3
+            sp, k = speed_and_curvature(d.t, d.tip)
             ok = (sp > 0.2 * np.median(sp)) & (k > 0)
             lv.append(np.log10(sp[ok]))
             lk.append(np.log10(k[ok]))
