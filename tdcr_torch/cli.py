@@ -10,7 +10,8 @@
     tdcr fit|validate|test|predict --config configs/<task>/<model>.yaml   (LightningCLI)
     tdcr plan --ckpt PATH --context k1,k2,... [--out plan.json|plan.csv]
     tdcr evaluate --ckpt PATH --data DIR [--split test] --out eval.json   # the paper's metric, the authors' way
-    tdcr experiments table1|fig3|fig5|all [--quick] [--out reports]     # the paper's experiments, with controls
+    tdcr experiments table1|fig3|fig5|all|robot [--quick] [--out reports]  # the paper's experiments (all), with
+                                                                          # controls; robot: training through the robot
     tdcr pipeline [--task eight] [--out runs/pipeline]   # the main job: demos -> 3 models -> test -> plan
     tdcr sweep --data data/eight --model all [--out sweep.csv]   # hyperparameter grids, validation selection
 
@@ -227,10 +228,10 @@ def _cmd_evaluate(args) -> dict:
 
 
 def _cmd_experiments(args) -> dict:
-    from .apps.experiments import EXPERIMENTS, run_experiment
+    from .apps.experiments import EXPERIMENTS, PAPER, run_experiment
     from .utils.io import check_output_dir
 
-    names = list(EXPERIMENTS) if args.name == "all" else [args.name]
+    names = list(PAPER) if args.name == "all" else [args.name]
     if args.name != "all" and args.name not in EXPERIMENTS:
         raise _UsageError(f"experiment: expected one of {', '.join(EXPERIMENTS)} or all, got {args.name!r}")
     check_output_dir(args.out, "--out")
@@ -315,7 +316,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="random IK restarts where a waypoint is missed from its warm start (default 4; 0: a single "
                          "local solve, which from rest stalls at the zero-tension bound for about half the eights)")
     ex = sub.add_parser("experiments", help="the paper's experiments with controls and repeated runs; reports/")
-    ex.add_argument("name", help="table1 | fig3 | fig5 | all")
+    ex.add_argument("name", help="table1 | fig3 | fig5 | all (the three) | robot (tip MSE vs training through the robot)")
     ex.add_argument("--quick", action="store_true", help="a small version (CI): 2 seeds, fewer epochs and contexts")
     ex.add_argument("--out", default="reports", help="report folder (default reports)")
     ex.add_argument("--quiet", action="store_true")

@@ -8,6 +8,13 @@ controls, several runs, and reports (CSV, PNG, markdown, per-context JSON) in ``
 * **fig3**: ridge, kernel ridge and the network against D ∈ {10, 20, 30, 40, 50} (nested subsets of
   one pool of training demonstrations), with the human band.
 * **fig5**: the models on the double sphere and the anatomy (D = 20).
+* **robot** (not one of the paper's; not in ``all``): the trajectory network trained on the tip
+  MSE alone against the same network trained through the robot (issue 12): ``mlp_config``
+  (+ L_config), ``mlp_exec`` (+ L_exec) and ``mlp_robot`` (both), with the λ's and IK settings of
+  the shipped ``configs/<task>/mlp_robot.yaml``, on the three tasks at D ∈ {10, 20, 50}. Each
+  run holds out the last fifth of its D demonstrations and keeps the epoch with the lowest
+  validation tip MSE (checked every 20 epochs), the same rule for every variant; scored by the
+  authors' metrics and the share of unreachable waypoints (executed IK error above 1 mm).
 
 Controls in every table: ``oracle`` (the ideal curve's keyframes, executed) and ``linear_ols``
 (unpenalized affine least squares), and ``gmr`` (Gaussian mixture regression of the waypoints on
@@ -27,6 +34,7 @@ triple the wall time. Every cell's waypoints are executed in one batched IK call
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import math
@@ -49,9 +57,13 @@ from ..robot import TendonRobot
 from ..tasks import load_task
 from ..utils.io import write_bytes_atomic, write_json_atomic, write_text_atomic
 
-__all__ = ["run_experiment", "EXPERIMENTS", "ARCHS"]
+__all__ = ["run_experiment", "EXPERIMENTS", "PAPER", "ARCHS", "robot_settings"]
 
-EXPERIMENTS = ("table1", "fig3", "fig5")
+EXPERIMENTS = ("table1", "fig3", "fig5", "robot")
+PAPER = ("table1", "fig3", "fig5")  # what ``all`` runs
+ROBOT_VARIANTS = {"mlp_tip": (False, False), "mlp_config": (True, False), "mlp_exec": (False, True),
+                  "mlp_robot": (True, True)}  # (L_config on, L_exec on), weights from configs/<task>/mlp_robot.yaml
+UNREACHABLE_M = 1e-3  # an executed waypoint missed by more than this is unreachable
 ARCHS = ((2, 16), (2, 32), (2, 64), (2, 128), (3, 32), (3, 64), (3, 128))
 
 
@@ -71,6 +83,10 @@ FULL = Budget(5, 2, 3000, 400, (10, 20, 30, 40, 50), {"eight": 50, "double_spher
               {"eight": 50, "double_sphere": 10, "pleural": 10}, ARCHS)
 QUICK = Budget(2, 1, 150, 60, (10, 20), {"eight": 20, "double_sphere": 12, "pleural": 12},
                {"eight": 8, "double_sphere": 4, "pleural": 4}, ((2, 16), (2, 128)))
+ROBOT_FULL = Budget(5, 1, 0, 400, (10, 20, 50), {"eight": 50, "double_sphere": 50, "pleural": 50},
+                    {"eight": 50, "double_sphere": 10, "pleural": 10}, ((2, 128),))
+ROBOT_QUICK = Budget(2, 1, 0, 60, (10,), {"eight": 12, "double_sphere": 12, "pleural": 12},
+                     {"eight": 4, "double_sphere": 4, "pleural": 4}, ((2, 128),))
 
 
 # ---------------------------------------------------------------------- data
@@ -78,6 +94,7 @@ QUICK = Budget(2, 1, 150, 60, (10, 20), {"eight": 20, "double_sphere": 12, "pleu
 class Split:
     contexts: torch.Tensor  # (n, k)
     keyframes: torch.Tensor  # (n, M, 3)
+    q: torch.Tensor | None = None  # (n, M, n_q): the recorded configurations at the keyframes
 
 
 def _dataset(task_name: str, seed: int, budget: Budget, cache: Path, progress: bool) -> tuple[Any, Split, Split]:
@@ -93,8 +110,12 @@ def _dataset(task_name: str, seed: int, budget: Budget, cache: Path, progress: b
     M = task.protocol.keyframes
     tr = [d for d in ds.split("train")][: budget.n_train[task_name]]
     te = [d for d in ds.split("test")][: budget.n_test[task_name]]
-    return (task, Split(torch.stack([d.context for d in tr]), torch.stack([d.keyframes(M) for d in tr])),
-            Split(torch.stack([d.context for d in te]), torch.stack([d.keyframes(M) for d in te])))
+    rot = bool(ds.robot_spec().rotation)
+
+    def split(demos):
+        return Split(torch.stack([d.context for d in demos]), torch.stack([d.keyframes(M) for d in demos]),
+                     torch.stack([d.keyframe_q(M, rot) for d in demos]))
+    return task, split(tr), split(te)
 
 
 # ---------------------------------------------------------------------- models and controls
@@ -125,11 +146,69 @@ def _train_network(K, T, depth, width, recipe: str, seed: int, budget: Budget) -
 
 
 def _network(K, T, hp_state) -> Callable:
-    hp, state = hp_state
+    hp, state = hp_state[:2]
     net = TrajectoryNetwork(K.shape[1], T.shape[1], **hp)
     net.load_state_dict(state)
     net.eval()
     return lambda k: net(k.float()).detach().double()
+
+
+def robot_settings(task_name: str) -> dict:
+    """``lambda_config``, ``lambda_exec``, ``ik`` and ``lr`` of the shipped
+    ``configs/<task>/mlp_robot.yaml`` (the one place those values live)."""
+    import yaml
+
+    from ..utils.resources import shipped_config
+
+    m = yaml.safe_load(shipped_config(f"{task_name}/mlp_robot").read_text())["model"]
+    return {"lambda_config": float(m.get("lambda_config", 0.0)), "lambda_exec": float(m.get("lambda_exec", 0.0)),
+            "ik": dict(m.get("ik") or {}), "lr": float(m.get("lr", 0.003))}
+
+
+@functools.lru_cache(maxsize=None)
+def _worker_robot(name: str):
+    return TendonRobot(name)
+
+
+def _train_robot_network(task_name: str, robot_name: str, train: Split, val: Split, variant: str, seed: int,
+                         epochs: int) -> dict:
+    """One network of the ``robot`` experiment (a worker-process job, one thread): the project
+    recipe (standardized, Adam, full batch) on the objective of
+    :class:`~tdcr_torch.training.robot_loss.RobotObjective` with the variant's terms on, keeping
+    the state with the lowest validation tip MSE (every 20 epochs and at the end). Returns
+    ``(hparams, state_dict, stats)``."""
+    from ..training.robot_loss import RobotObjective
+
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    cfg = robot_settings(task_name)
+    on_c, on_e = ROBOT_VARIANTS[variant]
+    lam_c, lam_e = (cfg["lambda_config"] if on_c else 0.0), (cfg["lambda_exec"] if on_e else 0.0)
+    K, T = train.contexts, train.keyframes
+    net = TrajectoryNetwork(K.shape[1], T.shape[1], depth=2, width=128, standardize=True)
+    net.set_scaling(K, T)
+    robot = _worker_robot(robot_name) if (lam_c or lam_e) else None
+    obj = RobotObjective(robot, lam_c, lam_e, cfg["ik"], train.q if robot is not None else None)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg["lr"], fused=True)
+    idx = torch.arange(len(K))
+    best, best_state, best_epoch = math.inf, None, -1
+    t0 = time.perf_counter()
+    last = {}
+    for epoch in range(epochs):
+        opt.zero_grad(set_to_none=True)
+        terms = obj(net(K), T, train.q, idx)
+        terms["loss"].backward()
+        opt.step()
+        if (epoch + 1) % 20 == 0 or epoch + 1 == epochs:
+            with torch.no_grad():
+                v = float(((net(val.contexts) - val.keyframes) ** 2).mean())
+            if v < best:
+                best, best_epoch = v, epoch + 1
+                best_state = {k: t.detach().clone() for k, t in net.state_dict().items()}
+            last = {k: float(t.detach()) for k, t in terms.items()}
+    stats = {"train_s": time.perf_counter() - t0, "best_epoch": best_epoch, "val_tip_mse": best,
+             **{f"final_{k}": v for k, v in last.items()}}
+    return {"depth": 2, "width": 128, "standardize": True}, best_state, stats
 
 
 def _gmr(K, T, seed: int):
@@ -270,6 +349,63 @@ def _cells(exp: str, budget: Budget, cache: Path, progress: bool, figures: list 
                                "executed": E[i].tolist()}
 
 
+def _robot_cells(budget: Budget, cache: Path, pool=None):
+    """Rows of the ``robot`` experiment: the four variants per task, dataset seed and D."""
+    for task_name in ("eight", "double_sphere", "pleural"):
+        robot = None
+        for seed in range(budget.seeds):
+            task, train, test = _dataset(task_name, seed, budget, cache, progress=False)
+            robot = robot or TendonRobot(task.robot)
+            for D in budget.d_grid:
+                n_val = max(1, D // 5)
+                sl_tr, sl_va = slice(0, D - n_val), slice(D - n_val, D)
+                tr = Split(train.contexts[sl_tr], train.keyframes[sl_tr], train.q[sl_tr])
+                va = Split(train.contexts[sl_va], train.keyframes[sl_va], train.q[sl_va])
+                jobs = []
+                for variant in ROBOT_VARIANTS:
+                    args = (task_name, task.robot, tr, va, variant, 1000 * seed, budget.project_epochs)
+                    jobs.append((variant, pool.submit(_train_robot_network, *args) if pool is not None else args))
+                done = [(v, j.result() if pool is not None else _train_robot_network(*j)) for v, j in jobs]
+                W = torch.cat([_network(tr.contexts, tr.keyframes, r)(test.contexts) for _, r in done])
+                n = len(test.contexts)
+                full = Split(train.contexts[:D], train.keyframes[:D])  # d̄ of the eight: all D demonstrations
+                sc, E, err, _ = _score(task, robot, Split(test.contexts.repeat(len(done), 1),
+                                                          test.keyframes.repeat(len(done), 1, 1)), full, W)
+                for r_i, (variant, (_, _, stats)) in enumerate(done):
+                    sl = slice(r_i * n, (r_i + 1) * n)
+                    for i in range(n):
+                        e = err[sl][i]
+                        yield {"task": task_name, "model": variant, "arch": "2x128", "n_demos": D, "run": seed,
+                               "dataset_seed": seed, "init": 0, "context_index": i, "score_m": float(sc[sl][i]),
+                               "max_ik_error_m": float(e.max()),
+                               "unreachable_share": float((e > UNREACHABLE_M).double().mean()),
+                               "train_s": stats["train_s"], "best_epoch": stats["best_epoch"],
+                               "executed": E[sl][i].tolist()}
+
+
+def _robot_report(rows, summ) -> list[str]:
+    """Markdown lines of the ``robot`` experiment: scores, unreachable shares and the paired
+    difference to the tip-only network (same dataset seed and test contexts)."""
+    by: dict[tuple, dict[int, list]] = {}
+    for r in rows:
+        by.setdefault((r["task"], r["n_demos"], r["model"]), {}).setdefault(r["run"], []).append(r)
+    lines = ["| task | D | variant | score (mm) | Δ vs tip-only (mm, paired) | unreachable waypoints | "
+             "train time (s) | best epoch (mean over runs) |", "|---|---|---|---|---|---|---|---|"]
+    for (task, D, model) in sorted(by, key=lambda k: (k[0], k[1], list(ROBOT_VARIANTS).index(k[2]))):
+        runs = by[(task, D, model)]
+        s = summ[(task, model, "2x128", D)]
+        base = by.get((task, D, "mlp_tip"), {})
+        diffs = [np.mean([x["score_m"] for x in runs[k]]) - np.mean([x["score_m"] for x in base[k]])
+                 for k in runs if k in base]
+        unr = np.mean([x["unreachable_share"] for v in runs.values() for x in v])
+        ts = np.mean([v[0]["train_s"] for v in runs.values()])
+        ep = np.mean([v[0]["best_epoch"] for v in runs.values()])
+        d = "–" if model == "mlp_tip" else f"{1e3 * np.mean(diffs):+.2f} ± {1e3 * np.std(diffs):.2f}"
+        lines.append(f"| {task} | {D} | {model} | {1e3 * s['mean']:.2f} ± {1e3 * s['std_runs']:.2f} | {d} | "
+                     f"{100 * unr:.1f} % | {ts:.1f} | {ep:.0f} |")
+    return lines
+
+
 # ---------------------------------------------------------------------- reports
 def _contexts_json(rows) -> str:
     """Per-context results (executed tips to 0.1 µm), one compact JSON object per line in a list."""
@@ -296,7 +432,22 @@ def _plot(exp, summ, path):
     from ..evaluation.plots import _plt, save_figure
 
     plt = _plt()
-    if exp == "fig3":
+    if exp == "robot":
+        tasks = sorted({k[0] for k in summ})
+        fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4.2), squeeze=False)
+        for ax, t in zip(axes[0], tasks):
+            for m in ROBOT_VARIANTS:
+                ks = sorted((k for k in summ if k[0] == t and k[1] == m), key=lambda k: k[3])
+                if not ks:
+                    continue
+                ax.errorbar([k[3] for k in ks], [1e3 * summ[k]["mean"] for k in ks],
+                            yerr=[1e3 * summ[k]["std_runs"] for k in ks], marker="o", capsize=3, label=m)
+            ax.set_xlabel("training demonstrations D")
+            ax.set_ylabel("score (mm)")
+            ax.set_title(t, fontsize=9)
+            ax.legend(fontsize=7)
+        fig.suptitle("training through the robot: tip MSE alone vs + L_config / L_exec (mean ± std over runs)")
+    elif exp == "fig3":
         fig, ax = plt.subplots(figsize=(7, 4.5))
         models = sorted({k[1] for k in summ})
         for m in models:
@@ -343,7 +494,7 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
     ``.md`` and ``<exp>_contexts.json``. Returns the summary."""
     if exp not in EXPERIMENTS:
         raise ValueError(f"experiment: expected one of {', '.join(EXPERIMENTS)}, got {exp!r}")
-    budget = QUICK if quick else FULL
+    budget = (ROBOT_QUICK if quick else ROBOT_FULL) if exp == "robot" else (QUICK if quick else FULL)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(cache) if cache else out / ".data"
@@ -355,7 +506,9 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
-        for r in _cells(exp, budget, cache, progress=False, figures=figures, pool=pool):
+        cells = _robot_cells(budget, cache, pool) if exp == "robot" else _cells(exp, budget, cache, progress=False,
+                                                                                   figures=figures, pool=pool)
+        for r in cells:
             rows.append(r)
             bar.update()
     bar.close()
@@ -367,7 +520,7 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
         shots = plot_execution(figures, out / f"{exp}_execution.png",
                                title="executed on the robot: demonstration, executed curve, backbones")
     cols = ["task", "model", "arch", "n_demos", "run", "dataset_seed", "init", "context_index", "score_m",
-            "max_ik_error_m"]
+            "max_ik_error_m"] + (["unreachable_share", "train_s", "best_epoch"] if exp == "robot" else [])
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
     w.writeheader()
@@ -377,20 +530,36 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
     write_text_atomic(out / f"{exp}_contexts.json", _contexts_json(rows))
     summ = _summary(rows)
     png = _plot(exp, summ, out / f"{exp}.png")
-    lines = [f"# {exp} ({'quick' if quick else 'full'})", "",
-             f"`tdcr experiments {exp}{' --quick' if quick else ''}` at commit {_commit()}, {wall:.0f} s wall time; "
-             f"{budget.seeds} dataset seeds, {budget.inits} network initialisation(s) per seed.", "",
+    head = [f"# {exp} ({'quick' if quick else 'full'})", "",
+            f"`tdcr experiments {exp}{' --quick' if quick else ''}` at commit {_commit()}, {wall:.0f} s wall time; "
+            f"{budget.seeds} dataset seeds, {budget.inits} network initialisation(s) per seed.", ""]
+    if exp == "robot":
+        cfg = {t: robot_settings(t) for t in ("eight", "double_sphere", "pleural")}
+        lines = head + [
+            "The trajectory network (2×128, standardized, Adam, full batch, "
+            f"{budget.project_epochs} epochs) on the tip MSE alone (`mlp_tip`) and with the robot terms of "
+            "`tdcr_torch/training/robot_loss.py` (`mlp_config`: + λ_q L_config, `mlp_exec`: + λ_exec L_exec, "
+            "`mlp_robot`: both), the λ's and IK settings of `configs/<task>/mlp_robot.yaml` (" +
+            "; ".join(f"{t}: λ_q = {c['lambda_config']:g}, λ_exec = {c['lambda_exec']:g}" for t, c in cfg.items()) +
+            "). Each run trains on the first 4/5 of its D demonstrations and keeps the epoch with the lowest "
+            "tip MSE on the last 1/5 (every 20 epochs): selection on validation data only, the same rule for "
+            "every variant. Scores: the authors' metrics; unreachable: executed IK error above "
+            f"{1e3 * UNREACHABLE_M:g} mm; Δ: the variant's run mean minus the tip-only run mean on the same "
+            "dataset seed and test contexts, mean ± std over the runs.", ""] + _robot_report(rows, summ) + [
+            "", f"![{exp}]({png.name})", ""]
+    else:
+        lines = head + [
              "| task | model | arch | D | mean (mm) | std over contexts (mm) | std of run means (mm) | runs |",
              "|---|---|---|---|---|---|---|---|"]
-    for k in sorted(summ, key=lambda k: (k[0], k[3], summ[k]["mean"])):
-        s = summ[k]
-        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {1e3 * s['mean']:.2f} | {1e3 * s['std_contexts']:.2f} | "
-                     f"{1e3 * s['std_runs']:.2f} | {s['runs']} |")
-    lines += ["", f"![{exp}]({png.name})", ""] + ([f"![{exp}: executed]({shots.name})", ""] if shots else []) + [
-              "Scores: the authors' metrics (`tdcr_torch/evaluation/metrics.py`); eight: Fréchet of the executed "
-              "tips' displacement to the training demonstrations' mean displacement in the reference frame; double "
-              "sphere and anatomy: Fréchet of the executed tips to the held-out demonstration's keyframes. The "
-              "original picked the best of ten training runs on the test set; here every run is reported."]
+        for k in sorted(summ, key=lambda k: (k[0], k[3], summ[k]["mean"])):
+            s = summ[k]
+            lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {1e3 * s['mean']:.2f} | {1e3 * s['std_contexts']:.2f} | "
+                         f"{1e3 * s['std_runs']:.2f} | {s['runs']} |")
+        lines += ["", f"![{exp}]({png.name})", ""] + ([f"![{exp}: executed]({shots.name})", ""] if shots else []) + [
+                  "Scores: the authors' metrics (`tdcr_torch/evaluation/metrics.py`); eight: Fréchet of the executed "
+                  "tips' displacement to the training demonstrations' mean displacement in the reference frame; double "
+                  "sphere and anatomy: Fréchet of the executed tips to the held-out demonstration's keyframes. The "
+                  "original picked the best of ten training runs on the test set; here every run is reported."]
     write_text_atomic(out / f"{exp}.md", "\n".join(lines) + "\n")
     return {"experiment": exp, "quick": quick, "seconds": wall, "rows": len(rows),
             "summary": {" / ".join(str(x) for x in k if x != ""): v for k, v in summ.items()}}
@@ -439,9 +608,11 @@ def write_claims(out: str | Path = "reports") -> Path:
              "(`tdcr_torch/evaluation/metrics.py`).", "",
              "- [Table I](table1.md): network architectures on the eight, D = 50",
              "- [Fig. 3](fig3.md): error against the number of demonstrations on the eight",
-             "- [Fig. 5](fig5.md): the double sphere and the anatomy", "", "## Claims", "",
+             "- [Fig. 5](fig5.md): the double sphere and the anatomy"] + (
+             ["- [Training through the robot](robot.md) (`tdcr experiments robot`, not one of the paper's): tip MSE "
+              "alone vs + L_config / L_exec"] if (out / "robot.md").exists() else []) + ["", "## Claims", "",
              "| the paper's claim | here | numbers |", "|---|---|---|"]
-    have = {n: (out / f"{n}.csv").exists() for n in EXPERIMENTS}
+    have = {n: (out / f"{n}.csv").exists() for n in PAPER}
     if have["fig3"]:
         f3 = _means(out / "fig3.csv")
         Dmax = max(k[3] for k in f3)

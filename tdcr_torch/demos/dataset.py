@@ -53,8 +53,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..robot.lie import wrap_angle
 from ..robot.spec import RobotSpec, robot_from_dict
-from ..tasks.base import Task, resample_polyline
+from ..tasks.base import Task, arc_length_samples, resample_polyline
 from ..utils.io import default_file_mode, write_json_atomic
 
 __all__ = ["FORMAT", "VERSION", "Demo", "DemoDataset", "DatasetWriter", "load_dataset"]
@@ -87,6 +88,22 @@ class Demo:
     def keyframes(self, m: int) -> Tensor:
         """``m`` tip waypoints equally spaced in arc length ``(m, 3)`` (the paper's keyframes)."""
         return resample_polyline(self.tip, m)
+
+    def keyframe_q(self, m: int, rotation: bool) -> Tensor:
+        """The recorded configurations at the keyframes ``(m, n_q)``: ``q`` sampled where
+        :meth:`keyframes` samples the tip (linear between samples; with ``rotation`` the last
+        entry ``β`` is interpolated the shorter way round and wrapped into ``[−π, π)``)."""
+        i, w = arc_length_samples(self.tip, m)
+        if len(self.q) == 1:
+            return self.q[:1].expand(m, -1).clone()
+        a, b = self.q[i - 1], self.q[i]
+        d = b - a
+        if rotation:
+            d[:, -1] = wrap_angle(d[:, -1])
+        out = a + w[:, None] * d
+        if rotation:
+            out[:, -1] = wrap_angle(out[:, -1])
+        return out
 
     def dense(self, m: int = 100) -> Tensor:
         """A dense arc-length resampling ``(m, 3)`` (pauses removed)."""

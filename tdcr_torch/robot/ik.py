@@ -42,7 +42,7 @@ from ..utils.threads import threads_for
 from .robot import TendonRobot
 from .sensitivity import tip_jacobian_sensitivity
 
-__all__ = ["implicit_sensitivity", "IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory", "execute_waypoints",
+__all__ = ["implicit_sensitivity", "implicit_ik", "IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory", "execute_waypoints",
            "ik_unrolled"]
 
 
@@ -115,25 +115,33 @@ def _lm_step(robot, q, J, err_vec, lam):
     return project_q(robot, q + dq)
 
 
-def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity"):
+def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start=None, final_jacobian=False):
     """Batched LM loop on flat tensors ``x (B, 3)``, ``q (B, n_q)``.
 
     Each trial point is evaluated by one FK; its Jacobian is formed only if some trial was
     accepted and its target is still active, so rejected steps and the final, converged step
     cost no Jacobian. ``jacobian="sensitivity"``: forward sensitivities from the trial's FK
     solution (:mod:`tdcr_torch.robot.sensitivity`, no graph); ``"autograd"``: the trial FK
-    records a graph and one vmapped backward gives the Jacobian.
+    records a graph and one vmapped backward gives the Jacobian. ``start``: the tip and Jacobian
+    at ``q``, if known. ``final_jacobian``: form the Jacobian at every accepted point (from the
+    trial's FK), so that ``J`` is the one at every returned ``q``.
+
+    Returns ``q, tip, err, iters``, the Jacobians ``J (B, 3, n_q)`` and ``fresh (B,)``: whether
+    ``J`` is the one at the returned ``q``.
     """
     sens = jacobian == "sensitivity"
     B = x.shape[0]
     lam = torch.full((B,), lam0, dtype=robot.dtype, device=robot.device)
     iters = torch.zeros(B, dtype=torch.long, device=robot.device)
-    if sens:
+    if start is not None:  # tip and Jacobian at q known (a warm start from an earlier solve)
+        tip, J = start[0].clone(), start[1].clone()
+    elif sens:
         tip, J = tip_jacobian_sensitivity(robot, q, n_nodes=n_nodes)
     else:
         tip, J = tip_jacobian(robot, q, n_nodes=n_nodes)
     err = torch.linalg.vector_norm(x - tip, dim=-1)
     active = err > tol
+    fresh = torch.ones(B, dtype=torch.bool, device=q.device)
     for _ in range(max_iter):
         if not bool(active.any()):
             break
@@ -157,13 +165,15 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity"):
         lam[idx] = torch.where(better, (lam[idx] / 3).clamp_min(1e-9), lam[idx] * 4)
         # Done: reached, or damping so large that no step helps any more (stalled at the boundary).
         active = (err > tol) & (lam < 1e8)
-        need = better & active[idx]
+        need = better if final_jacobian else better & active[idx]
+        fresh[acc] = False
+        fresh[idx[need]] = True
         if bool(need.any()):
             if sens:
                 J[idx[need]] = tip_jacobian_sensitivity(robot, q_try[need], n_nodes=n_nodes, fk=res.index(need))[1]
             else:
                 J[idx[need]] = _jac_from_graph(tip_g, qg)[need]
-    return q, tip, err, iters
+    return q, tip, err, iters, J, fresh
 
 
 def seed_table(robot: TendonRobot, n: int = 2048, seed: int = 0) -> tuple[Tensor, Tensor]:
@@ -199,7 +209,9 @@ def solve_ik(
     seed: int = 0,
     n_nodes: int | None = None,
     jacobian: str = "sensitivity",
-) -> IKResult:
+    return_jacobian: bool = False,
+    q0_tip_jacobian: tuple[Tensor, Tensor] | None = None,
+) -> IKResult | tuple[IKResult, Tensor]:
     """Bounded damped least squares on the tip position.
 
     Args:
@@ -218,9 +230,17 @@ def solve_ik(
         jacobian: ``"sensitivity"`` (default: forward sensitivities of the FK solution, no
             autograd graph, :mod:`tdcr_torch.robot.sensitivity`) or ``"autograd"`` (one vmapped
             backward through the FK graph: the exact derivative of the discrete FK).
+        return_jacobian: also return the tip Jacobian at the solutions ``(..., 3, n_q)`` (mostly
+            the one the solve formed anyway; the implicit IK gradient reuses it).
+        q0_tip_jacobian: the tip ``(..., 3)`` and Jacobian ``(..., 3, n_q)`` at ``q0`` when known
+            (from an earlier solve's ``tip`` and ``return_jacobian``; ``q0`` is then used as given,
+            not projected): the solve starts without evaluating them. A training loop that
+            re-solves slowly moving targets from their last solutions saves one FK and one
+            Jacobian per call.
 
     Returns:
         :class:`IKResult` with the batch shape of ``target``; ``iterations`` counts all starts.
+        With ``return_jacobian``: ``(IKResult, J)``.
     """
     if jacobian not in ("sensitivity", "autograd"):
         raise ValueError(f"jacobian must be 'sensitivity' or 'autograd', got {jacobian!r}")
@@ -231,10 +251,15 @@ def solve_ik(
     target = _check_target(robot, target)
     S = int(robot.spec.backbone.n_nodes if n_nodes is None else n_nodes)
     with threads_for(target[..., 0].numel() * (2 * S - 1)):  # small batches: one thread
-        return _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian)
+        res, J = _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian, return_jacobian,
+                           q0_tip_jacobian)
+    return (res, J.reshape(*target.shape[:-1], 3, robot.n_q)) if return_jacobian else res
 
 
-def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian) -> IKResult:
+def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian,
+              want_jacobian: bool = False, start=None) -> tuple[IKResult, Tensor | None]:
+    """:func:`solve_ik` on checked arguments; with ``want_jacobian`` also the tip Jacobian at the
+    solutions ``(B, 3, n_q)`` (flat batch), mostly the one the solve already formed."""
     batch = target.shape[:-1]
     x = target.reshape(-1, 3)
     B = x.shape[0]
@@ -244,8 +269,18 @@ def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, j
     else:
         q0 = robot.check_q(torch.as_tensor(q0, dtype=robot.dtype, device=robot.device), "q0")
         q = q0.expand(*batch, robot.n_q).reshape(B, robot.n_q).clone()
-    q = project_q(robot, q.detach())
-    q, tip, err, iters = _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian)
+    if start is not None:
+        if q0 is None:
+            raise ValueError("q0_tip_jacobian: needs the q0 they were evaluated at")
+        tip0 = _check_target(robot, start[0], "q0_tip_jacobian").reshape(B, 3)
+        J0 = torch.as_tensor(start[1], dtype=robot.dtype, device=robot.device)
+        if J0.shape[-2:] != (3, robot.n_q):
+            raise ValueError(f"q0_tip_jacobian: Jacobian of shape (..., 3, {robot.n_q}) expected, got {tuple(J0.shape)}")
+        start = (tip0, J0.expand(*batch, 3, robot.n_q).reshape(B, 3, robot.n_q))
+    else:
+        q = project_q(robot, q.detach())
+    q, tip, err, iters, J, fresh = _lm(robot, x, q.detach(), tol, max_iter, lam0, n_nodes, jacobian, start,
+                                       want_jacobian)
     gen = None
     for _ in range(restarts):
         bad = (err > tol).nonzero()[:, 0]
@@ -255,18 +290,24 @@ def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, j
             gen = torch.Generator(device="cpu").manual_seed(seed)
         u = torch.rand(bad.numel(), robot.n_q, generator=gen, dtype=robot.dtype).to(robot.device)
         qs = robot.q_lower + (robot.q_upper - robot.q_lower) * u
-        q2, tip2, err2, it2 = _lm(robot, x[bad], qs, tol, max_iter, lam0, n_nodes, jacobian)
+        q2, tip2, err2, it2, J2, fresh2 = _lm(robot, x[bad], qs, tol, max_iter, lam0, n_nodes, jacobian,
+                                              final_jacobian=want_jacobian)
         iters[bad] += it2
         better = err2 < err[bad]
         sel = bad[better]
         q[sel], tip[sel], err[sel] = q2[better], tip2[better], err2[better]
+        J[sel], fresh[sel] = J2[better], fresh2[better]
+    if want_jacobian and not bool(fresh.all()):
+        stale = (~fresh).nonzero()[:, 0]
+        J[stale] = (tip_jacobian_sensitivity(robot, q[stale], n_nodes=n_nodes) if jacobian == "sensitivity"
+                    else tip_jacobian(robot, q[stale], n_nodes=n_nodes))[1]
     return IKResult(
         q=q.reshape(*batch, robot.n_q),
         tip=tip.reshape(*batch, 3),
         error=err.reshape(batch),
         iterations=iters.reshape(batch),
         converged=(err <= tol).reshape(batch),
-    )
+    ), (J if want_jacobian else None)
 
 
 def solve_ik_trajectory(
@@ -317,17 +358,22 @@ def implicit_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | None =
     the implicit function theorem, from the forward-sensitivity Jacobian (no autograd graph).
 
     The robots are redundant (n_q > 3), so the change of ``q`` is the minimum-norm one in the
-    metric of each variable's range ``D = diag(q_upper − q_lower)`` (2π for ``β``): ``dq = D_f
+    metric of each variable's range ``D = diag(robot.q_span)`` (2π for ``β``): ``dq = D_f
     (J D_f)ᵀ (J D_f (J D_f)ᵀ)⁻¹ dx``, ``D_f`` zero for the variables on a bound. That is the
     direction ``solve_ik``'s range-scaled steps follow, and the solve is the 3×3 one in tip space,
     accurate in float32 (the ``n_q × n_q`` normal equations ``JᵀJ`` are not: their null space is
     below float32 resolution). A variable on a bound (a slack tendon at ``τ = 0``, a tendon at
     ``τ_max``, insertion at an end) gets zero sensitivity; ``β`` never sits on a bound. A ridge of
     1e-12 (float64) or 1e-7 (float32) of the trace on the 3×3 system keeps a singular pose finite."""
-    _, J = tip_jacobian_sensitivity(robot, q.detach(), n_nodes=n_nodes)
-    span = (robot.q_upper - robot.q_lower).to(J)
-    if robot.spec.rotation:
-        span = torch.cat((span[:-1], torch.full((1,), 2 * math.pi, dtype=J.dtype, device=J.device)))
+    return _implicit(robot, q, n_nodes)[0]
+
+
+def _implicit(robot: TendonRobot, q: Tensor, n_nodes: int | None, J: Tensor | None = None):
+    """:func:`implicit_sensitivity` from the Jacobian ``J (B, 3, n_q)`` at ``q`` (computed when
+    not given), and that Jacobian."""
+    if J is None:
+        J = tip_jacobian_sensitivity(robot, q.detach(), n_nodes=n_nodes)[1]
+    span = robot.q_span.to(J)
     lo, hi = robot.q_lower, robot.q_upper
     free = ~((q <= lo) | (q >= hi))
     if robot.spec.rotation:
@@ -335,10 +381,30 @@ def implicit_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | None =
     Df = span * free.to(J.dtype)  # (B, n_q)
     JD = J * Df[:, None, :]  # (B, 3, n_q)
     M = JD @ JD.mT  # (B, 3, 3)
-    tr = torch.diagonal(M, dim1=-2, dim2=-1).sum(-1).clamp_min(torch.finfo(J.dtype).tiny)
+    tr = torch.diagonal(M, dim1=-2, dim2=-1).sum(-1)
     ridge = 1e-12 if J.dtype == torch.float64 else 1e-7
-    M = M + (ridge * tr)[:, None, None] * torch.eye(3, dtype=J.dtype, device=J.device)
-    return Df[:, :, None] * (JD.mT @ torch.linalg.inv(M))
+    eye = torch.eye(3, dtype=J.dtype, device=J.device)
+    # every variable on a bound (JD = 0): no sensitivity at all (any invertible M gives 0)
+    M = torch.where((tr > 0)[:, None, None], M + (ridge * tr)[:, None, None] * eye, eye)
+    return Df[:, :, None] * (JD.mT @ torch.linalg.inv(M)), J
+
+
+def implicit_ik(robot: TendonRobot, target: Tensor, q0: Tensor | None = None, *, n_nodes: int | None = None,
+                **solve_kwargs) -> tuple[Tensor, Tensor, Tensor]:
+    """IK whose solution is differentiable in the target by the implicit function theorem
+    (:func:`implicit_sensitivity`), with the executed tip. ``target (B, 3)``, ``q0 (B, n_q)``.
+
+    Returns ``q (B, n_q)`` and ``tip = FK(q) (B, 3)``, both carrying gradients to ``target``
+    (``tip``'s by ``J dq``, exact to first order), and the tip Jacobian at the solution
+    ``J (B, 3, n_q)`` (no graph). ``solve_kwargs`` go to :func:`solve_ik` (``tol``,
+    ``max_iter``, ``restarts``, ``q0_tip_jacobian`` ...). The Jacobian the solve formed is
+    reused, so the gradient costs one 3×3 solve per target on top of the solve."""
+    with torch.no_grad():
+        sol, J = solve_ik(robot, target.detach(), None if q0 is None else q0.detach(), n_nodes=n_nodes,
+                          return_jacobian=True, **solve_kwargs)
+        dqdx, J = _implicit(robot, sol.q, n_nodes, J)
+    dq = (dqdx @ (target - target.detach())[..., None])[..., 0]
+    return sol.q + dq, sol.tip + (J @ dq[..., None])[..., 0], J
 
 
 def ik_unrolled(
@@ -351,12 +417,25 @@ def ik_unrolled(
     backward_mode: str = "unroll",
     n_nodes: int | None = None,
     solve_kwargs: dict | None = None,
-) -> Tensor:
+    with_tip: bool = False,
+) -> Tensor | tuple[Tensor, Tensor]:
     """Differentiable IK. ``target (B, 3)``, ``q0 (B, n_q)`` -> ``q (B, n_q)``.
 
     ``backward_mode`` is ``"unroll"``, ``"truncated"`` or ``"implicit"`` (see the module
     docstring). ``steps`` is the number of recorded damped Gauss–Newton steps (fixed damping
-    ``damping`` relative to ``diag(JᵀJ)``, so the map is smooth in its inputs).
+    ``damping`` relative to ``diag(JᵀJ)``, so the map is smooth in its inputs). ``solve_kwargs``
+    go to the :func:`solve_ik` of ``"truncated"``/``"implicit"``.
+
+    ``with_tip``: also return the executed tip ``FK(q) (B, 3)``, differentiable. In ``"implicit"``
+    mode it is the FK at the solution with the derivative ``J dq`` from the same sensitivity
+    Jacobian (exact to first order, no FK graph: ``J dq/dx = J D_f (J D_f)⁺``, the identity for a
+    reachable target, the projection onto the directions the free variables can move for one on
+    a bound); otherwise one FK with a graph (``grad_mode="unroll"``).
+
+    Cost (paper_plane, float64, 288 targets, 2-core CPU, issue 12's measurements): ``"implicit"``
+    forward+backward about 1.3× a warm-started :func:`solve_ik`; ``"unroll"`` with K = 5 23 s and
+    1.5 GB, K = 10 30 s and 3 GB (second derivatives through the unrolled strain solve): for tests
+    and small batches.
     """
     if backward_mode not in ("unroll", "truncated", "implicit"):
         raise ValueError(f"backward_mode must be 'unroll', 'truncated' or 'implicit', got {backward_mode!r}")
@@ -364,14 +443,17 @@ def ik_unrolled(
         raise ValueError(f"target: expected shape (B, 3), got {tuple(target.shape)}")
     B = target.shape[0]
     q = robot.home((B,)) if q0 is None else q0
-    if backward_mode in ("truncated", "implicit"):
+    if backward_mode == "implicit":
+        q, tip, _ = implicit_ik(robot, target, q, n_nodes=n_nodes, **(solve_kwargs or {}))
+        return (q, tip) if with_tip else q
+    if backward_mode == "truncated":
         with torch.no_grad():
             sol = solve_ik(robot, target.detach(), q.detach(), n_nodes=n_nodes, **(solve_kwargs or {}))
         q = sol.q
-    if backward_mode == "implicit":
-        return q + (implicit_sensitivity(robot, q, n_nodes=n_nodes) @ (target - target.detach())[..., None])[..., 0]
     lam = torch.full((B,), damping, dtype=robot.dtype, device=robot.device)
     for _ in range(steps):
         tip, J = tip_jacobian(robot, q, create_graph=True, n_nodes=n_nodes, grad_mode="unroll")
         q = _lm_step(robot, q, J, target - tip, lam)
-    return q
+    if not with_tip:
+        return q
+    return q, robot.fk(q, n_nodes=n_nodes, grad_mode="unroll", check_bounds=False).tip

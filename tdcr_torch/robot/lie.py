@@ -6,10 +6,18 @@ Twists are ``ξ = (v, u)``: linear part first, angular part second, matching the
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
-__all__ = ["hat", "rot_z", "so3_exp", "se3_exp", "twist_bracket", "magnus4_simpson", "compose_chain"]
+__all__ = ["wrap_angle", "hat", "rot_z", "so3_exp", "se3_exp", "twist_bracket", "magnus4_simpson", "compose_chain"]
+
+
+def wrap_angle(a: Tensor) -> Tensor:
+    """Angles ``a`` (rad, any shape) wrapped into ``[−π, π)``: the one wrap every configuration
+    difference, interpolation and projection of ``β`` uses."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
 def hat(w: Tensor) -> Tensor:

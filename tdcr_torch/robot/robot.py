@@ -32,7 +32,7 @@ import numpy as np
 from ..utils.threads import threads_for
 from .collocation import clenshaw_curtis_weights, interp_matrix, lobatto_points
 from . import kernels, native
-from .lie import compose_chain, magnus4_simpson, rot_z, se3_exp
+from .lie import compose_chain, magnus4_simpson, rot_z, se3_exp, wrap_angle
 from .routing import poly_coeffs, routing
 from .spec import RobotSpec, load_robot
 from .statics import solve_strains
@@ -177,6 +177,16 @@ class TendonRobot(nn.Module):
             q[..., self.n_tendons] = self.spec.insertion_range[1]
         return q
 
+    @property
+    def q_span(self) -> Tensor:
+        """The range of each configuration variable ``(n_q,)``: ``τ_max`` for the tensions, the
+        insertion range, ``2π`` for ``β``. The one scale for configuration-space metrics (the
+        implicit IK's minimum-norm metric, the configuration loss)."""
+        span = self.q_upper - self.q_lower
+        if self.spec.rotation:
+            span = torch.cat((span[:-1], torch.full((1,), 2 * math.pi, dtype=span.dtype, device=span.device)))
+        return span
+
     def q_difference(self, a: Tensor, b: Tensor) -> Tensor:
         """``a − b`` for configurations ``(..., n_q)``, with the rotation ``β`` (when enabled)
         taken the shorter way round, in ``[−π, π)``: the one configuration difference every
@@ -184,14 +194,14 @@ class TendonRobot(nn.Module):
         from 3.14 to −3.13, a raw difference of 6.27 rad for a 0.01 rad turn)."""
         d = a - b
         if self.spec.rotation:
-            d = torch.cat((d[..., :-1], torch.remainder(d[..., -1:] + math.pi, 2 * math.pi) - math.pi), -1)
+            d = torch.cat((d[..., :-1], wrap_angle(d[..., -1:])), -1)
         return d
 
     def wrap_q(self, q: Tensor) -> Tensor:
         """``q`` with ``β`` (when enabled) wrapped into ``[−π, π)``."""
         if not self.spec.rotation:
             return q
-        return torch.cat((q[..., :-1], torch.remainder(q[..., -1:] + math.pi, 2 * math.pi) - math.pi), -1)
+        return torch.cat((q[..., :-1], wrap_angle(q[..., -1:])), -1)
 
     def split_q(self, q: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """``q (..., n_q)`` -> tensions ``(..., N)``, insertion ``(...)`` or None, rotation or None."""

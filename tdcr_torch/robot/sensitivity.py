@@ -72,25 +72,30 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
         B, S = res.positions.shape[:2]
         x = torch.cat((res.v, res.u), -1)  # (B, S, 6) at the nodes
         if robot.uses_native:  # routing and tangents in C, in the kernel layout
-            parts = native.routing_soa(robot.theta_c, robot.dist_c, res.sigma.contiguous())
+            sig = res.sigma if ell is not None else res.sigma[:1]  # without insertion: one routing for all
+            parts = native.routing_soa(robot.theta_c, robot.dist_c, sig.contiguous())
             dx = native.strain_tangents(x.permute(2, 0, 1).contiguous(), tau.T.contiguous(), *parts,
-                                        robot.kse, robot.kbt).permute(2, 3, 0, 1)  # (B, S, N, 6)
+                                        robot.kse, robot.kbt)  # (N, 6, B, S)
         elif robot.fused:
             r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
             dx = kernels.compiled("strain_tangents")(
                 x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd),
-                robot.kse, robot.kbt).permute(2, 3, 0, 1)  # (N, 6, B, S) -> (B, S, N, 6)
+                robot.kse, robot.kbt)  # (N, 6, B, S)
         else:
             r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
-            dx = strain_tangents(x, tau, r, rd, robot.kse, robot.kbt).transpose(-1, -2)  # (B, S, N, 6)
+            dx = strain_tangents(x, tau, r, rd, robot.kse, robot.kbt).permute(3, 2, 0, 1)  # (N, 6, B, S)
+        # R δv + (R δu) × (p_tip − p) = R (δv + δu × d̃), d̃ = Rᵀ (p_tip − p) the lever arm in the
+        # body frame: the cross product on (N, B, S) component planes, one rotation per node
         R = res.rotations  # (B, S, 3, 3)
-        a = torch.einsum("bsij,bsnj->bsni", R, dx[..., :3])
-        w = torch.einsum("bsij,bsnj->bsni", R, dx[..., 3:])
-        d = (res.tip[:, None] - res.positions)[:, :, None]  # (B, S, 1, 3)
-        integrand = a + torch.linalg.cross(w, d.expand_as(w))
+        d = (R.mT @ (res.tip[:, None] - res.positions)[..., None])[..., 0].permute(2, 0, 1)  # (3, B, S)
+        a, b = dx[:, :3], dx[:, 3:]  # (N, 3, B, S)
+        c = torch.stack((a[:, 0] + b[:, 1] * d[2] - b[:, 2] * d[1],
+                         a[:, 1] + b[:, 2] * d[0] - b[:, 0] * d[2],
+                         a[:, 2] + b[:, 0] * d[1] - b[:, 1] * d[0]), 1)  # (N, 3, B, S)
         h = res.s[:, 1] - res.s[:, 0]  # (B,)
         ws = _simpson_weights(S, x.dtype, x.device)
-        cols = [torch.einsum("s,bsnk->bkn", ws, integrand) * h[:, None, None]]  # (B, 3, N)
+        Rw = (R * (ws * h[:, None])[..., None, None]).permute(0, 2, 1, 3).reshape(B, 3, 3 * S)  # [i, (s, j)]
+        cols = [Rw @ c.permute(2, 3, 1, 0).reshape(B, 3 * S, -1)]  # Σ_s Σ_j R_ij w_s h c_j -> (B, 3, N)
         tip = res.tip
         if ell is not None:
             R0 = R[:, 0]

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from .geometry import Surface
 
-__all__ = ["ContextField", "Protocol", "Task", "resample_polyline", "polyline_length",
+__all__ = ["ContextField", "Protocol", "Task", "resample_polyline", "arc_length_samples", "polyline_length",
            "point_and_pair_fields", "sample_point_and_pair"]
 
 
@@ -69,21 +69,37 @@ def polyline_length(p: Tensor) -> Tensor:
     return torch.linalg.vector_norm(p[..., 1:, :] - p[..., :-1, :], dim=-1).sum(-1)
 
 
-def resample_polyline(p: Tensor, m: int) -> Tensor:
-    """``m`` points equally spaced in arc length along a polyline ``(P, 3)`` (first and last
-    points kept) -> ``(m, 3)``. Repeated points (pauses) are handled: they add no length."""
+def arc_length_samples(p: Tensor, m: int) -> tuple[Tensor, Tensor]:
+    """Where ``m`` points equally spaced in arc length fall on a polyline ``(P, 3)``: segment end
+    indices ``i (m,)`` (into ``p``, ``1 ≤ i < P``) and weights ``w (m,)``, the point being
+    ``p[i−1] + w (p[i] − p[i−1])``; the first and last points are ``p[0]`` and ``p[−1]`` exactly.
+    Repeated points (pauses) add no length. Any quantity recorded with the polyline (the
+    configurations of a demonstration) is sampled at the same places with ``i, w``."""
     if p.ndim != 2 or p.shape[-1] != 3 or p.shape[0] < 1:
         raise ValueError(f"polyline: expected shape (P, 3), got {tuple(p.shape)}")
     if m < 1:
         raise ValueError(f"m: must be >= 1, got {m}")
+    if p.shape[0] == 1:
+        return torch.zeros(m, dtype=torch.long), torch.zeros(m, dtype=p.dtype)
     seg = torch.linalg.vector_norm(p[1:] - p[:-1], dim=-1)
     s = torch.cat((torch.zeros(1, dtype=p.dtype), torch.cumsum(seg, 0)))
-    if p.shape[0] == 1 or float(s[-1]) == 0.0:
-        return p[:1].expand(m, 3).clone()
+    if float(s[-1]) == 0.0:
+        return torch.ones(m, dtype=torch.long), torch.zeros(m, dtype=p.dtype)
     t = torch.linspace(0, float(s[-1]), m, dtype=p.dtype)
     i = torch.searchsorted(s, t, right=True).clamp(1, len(s) - 1)
     s0, s1 = s[i - 1], s[i]
-    w = torch.where(s1 > s0, (t - s0) / (s1 - s0).clamp_min(1e-300), torch.zeros_like(t))
+    w = torch.where(s1 > s0, (t - s0) / (s1 - s0).clamp_min(1e-300), torch.zeros_like(t)).clamp(0, 1)
+    i[0], w[0] = 1, 0.0
+    i[-1], w[-1] = len(s) - 1, 1.0
+    return i, w
+
+
+def resample_polyline(p: Tensor, m: int) -> Tensor:
+    """``m`` points equally spaced in arc length along a polyline ``(P, 3)`` (first and last
+    points kept) -> ``(m, 3)``. Repeated points (pauses) are handled: they add no length."""
+    i, w = arc_length_samples(p, m)
+    if p.shape[0] == 1:
+        return p[:1].expand(m, 3).clone()
     out = p[i - 1] + w[:, None] * (p[i] - p[i - 1])
     out[0], out[-1] = p[0], p[-1]
     return out

@@ -4,6 +4,12 @@ Splits: ``val_fraction`` of the dataset's *training* demonstrations (a seeded pe
 validation split used for selection; the dataset's ``test`` demonstrations are only used by
 ``tdcr test``. Keyframes: each demonstration's tip path resampled to ``M`` waypoints by arc length
 (default: the task protocol's M, the paper's 9 for the eight and the anatomy, 5 for the spheres).
+
+Batches are ``(κ (B, k), keyframes (B, M, 3), keyframe configurations (B, M, n_q), index (B,))``:
+the recorded configurations sampled where the keyframes are (``Demo.keyframe_q``; the
+configuration-space loss compares with them) and each demonstration's position in its split
+(the training loss keeps its IK warm starts by it). ``train_data``/``val_data``/``test_data`` stay
+the ``(κ, keyframes)`` pairs; ``train_q``/``val_q``/``test_q`` hold the configurations.
 """
 
 from __future__ import annotations
@@ -62,18 +68,22 @@ class DemoDataModule(pl.LightningDataModule):
         n_val = min(max(n_val, 1 if self.val_fraction > 0 else 0), len(train) - 1)
         val_idx, tr_idx = perm[:n_val], perm[n_val:]
 
+        rotation = bool(ds.robot_spec().rotation)
+        n_q = int(ds.header["n_q"])
+
         def pack(demos):
             if not demos:
                 return (torch.zeros(0, len(ds.context_names), dtype=torch.float64),
-                        torch.zeros(0, M, 3, dtype=torch.float64))
-            return torch.stack([d.context for d in demos]), torch.stack([d.keyframes(M) for d in demos])
+                        torch.zeros(0, M, 3, dtype=torch.float64)), torch.zeros(0, M, n_q, dtype=torch.float64)
+            return ((torch.stack([d.context for d in demos]), torch.stack([d.keyframes(M) for d in demos])),
+                    torch.stack([d.keyframe_q(M, rotation) for d in demos]))
 
         self.train_demos = [train[i] for i in tr_idx]
         self.val_demos = [train[i] for i in val_idx]
         self.test_demos = ds.split("test")
-        self.train_data = pack(self.train_demos)
-        self.val_data = pack(self.val_demos)
-        self.test_data = pack(self.test_demos)
+        self.train_data, self.train_q = pack(self.train_demos)
+        self.val_data, self.val_q = pack(self.val_demos)
+        self.test_data, self.test_q = pack(self.test_demos)
         self.context_dim = self.train_data[0].shape[1]
         X = self.train_data[0]
         self.task_info = TaskInfo(task=ds.task_name, task_config=self.task_config, robot=ds.header["robot"],
@@ -85,22 +95,23 @@ class DemoDataModule(pl.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         self.prepare()
 
-    def _loader(self, data, shuffle=False):
+    def _loader(self, data, q, shuffle=False):
         n = len(data[0])
         bs = n if self.batch_size in (0, None) else min(self.batch_size, max(n, 1))
         g = torch.Generator().manual_seed(self.seed)
-        return DataLoader(TensorDataset(*data), batch_size=max(bs, 1), shuffle=shuffle, generator=g)
+        return DataLoader(TensorDataset(*data, q, torch.arange(n)), batch_size=max(bs, 1), shuffle=shuffle,
+                          generator=g)
 
     def train_dataloader(self):
-        return self._loader(self.train_data, shuffle=self.batch_size not in (0, None))
+        return self._loader(self.train_data, self.train_q, shuffle=self.batch_size not in (0, None))
 
     def val_dataloader(self):
-        return self._loader(self.val_data)
+        return self._loader(self.val_data, self.val_q)
 
     def test_dataloader(self):
         if len(self.test_data[0]) == 0:
             raise ValueError(f"{self.data_dir}: has no test demonstrations (generate with --split test or --protocol)")
-        return self._loader(self.test_data)
+        return self._loader(self.test_data, self.test_q)
 
     @property
     def predict_split(self) -> str:
@@ -108,4 +119,5 @@ class DemoDataModule(pl.LightningDataModule):
         return "test" if len(self.test_data[0]) else "val"
 
     def predict_dataloader(self):
-        return self._loader(self.test_data if self.predict_split == "test" else self.val_data)
+        test = self.predict_split == "test"
+        return self._loader(self.test_data if test else self.val_data, self.test_q if test else self.val_q)

@@ -12,15 +12,19 @@ training logic.
   training loss. Under a distributed strategy every process solves the same system on the same
   full training split (nothing to synchronize), and the model is not wrapped for gradient
   all-reduce (it has no parameter that takes a gradient).
-* **The trajectory network** trains with Adam on the MSE of the paper's eq. 4 (manual
-  optimization, so the executed-curve evaluation may run IK inside the loop).
+* **The trajectory network** trains with Adam on the MSE of the paper's eq. 4, plus, when
+  ``lambda_config`` or ``lambda_exec`` is set, the configuration-space and execution losses
+  through the differentiable IK (:mod:`tdcr_torch.training.robot_loss`; ``configs/<task>/
+  mlp_robot.yaml``). Manual optimization, so the IK may run inside the step.
 
 Checkpoints are written by :class:`~tdcr_torch.training.checkpoint.TdcrCheckpoint` (``best.ckpt`` on
 ``val/frechet``, ``last.ckpt`` every epoch). Each carries ``checkpoint["tdcr"]``: the model kind,
 its hyperparameters and the :class:`~tdcr_torch.models.record.TaskInfo`, all plain types, so
 :func:`tdcr_torch.planning.load_planner` restores it with ``torch.load(weights_only=True)``.
 
-Logged (TensorBoard): ``train/loss``; ``val/loss``, ``val/frechet`` (predicted waypoints vs
+Logged (TensorBoard): ``train/loss`` (the whole objective) and, with the robot terms on,
+``train/tip_mse``, ``train/config``, ``train/exec``, ``train/unreachable`` (share of waypoints
+the IK misses by more than ``ik.unreachable_tol``) and ``train/ik_error``; ``val/loss``, ``val/frechet`` (predicted waypoints vs
 demonstrated keyframes, discrete Fréchet, m); every ``executed_every_n_epochs`` and in the last
 epoch ``val/executed_frechet`` and ``val/ik_error`` (the waypoints executed on the robot by
 warm-started IK, m); at test the same under ``test/``; the figure ``val/curves``; the
@@ -50,11 +54,17 @@ class TrajectoryLearner(pl.LightningModule):
         executed_every_n_epochs: evaluate executed curves (IK on the robot) every N epochs
             (0: only in the last epoch of fitting; always at test).
         validate_executed: ``False`` skips executed curves during fitting altogether (sweeps).
+        lambda_config, lambda_exec: weights of the configuration-space and execution losses
+            (:mod:`tdcr_torch.training.robot_loss`; 0 = the tip MSE alone). Networks only.
+        ik: the differentiable IK's settings for those losses (``mode``, ``warm_start``, ``tol``,
+            ``max_iter``, ``steps``, ``every_n_steps``, ``unreachable_tol``; see
+            :class:`~tdcr_torch.training.robot_loss.IKSettings`).
         context_dim, n_waypoints, task_info: set from the data module (linked by the CLI).
     """
 
     def __init__(self, model: TrajectoryModel | Callable[[int, int], TrajectoryModel], lr: float = 1e-3,
                  weight_decay: float = 0.0, executed_every_n_epochs: int = 0, validate_executed: bool = True,
+                 lambda_config: float = 0.0, lambda_exec: float = 0.0, ik: dict | None = None,
                  context_dim: int | None = None, n_waypoints: int | None = None,
                  task_info: TaskInfo | dict | None = None):
         super().__init__()
@@ -67,7 +77,18 @@ class TrajectoryLearner(pl.LightningModule):
         if not lr > 0 or not weight_decay >= 0 or executed_every_n_epochs < 0:
             raise ValueError(f"lr > 0, weight_decay >= 0 and executed_every_n_epochs >= 0 required, got {lr}, "
                              f"{weight_decay}, {executed_every_n_epochs}")
+        from .robot_loss import IKSettings
+
+        for name, v in (("lambda_config", lambda_config), ("lambda_exec", lambda_exec)):
+            if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
+                raise ValueError(f"{name}: must be a number >= 0, got {v!r}")
+        if (lambda_config or lambda_exec) and model.closed_form:
+            raise ValueError(f"lambda_config, lambda_exec: the robot losses train networks; {type(model).__name__} "
+                             "is solved in closed form")
+        self._ik = IKSettings.from_dict(ik, "ik")
         self.model = model
+        self._objective = None
+        self._term_sums: dict = {}
         self.task_info = None if task_info is None else TaskInfo.from_dict(task_info, "task_info")
         self.save_hyperparameters(ignore=["model", "task_info"])
         self.hparams.update(context_dim=model.context_dim, n_waypoints=model.n_waypoints)
@@ -118,11 +139,23 @@ class TrajectoryLearner(pl.LightningModule):
 
     def on_fit_start(self) -> None:
         """The one place where a closed-form model is solved (or a network's scaling is set)."""
-        X, T = self.trainer.datamodule.train_data
+        dm = self.trainer.datamodule
+        X, T = dm.train_data
         if self.closed_form:
             self.model.fit(X.to(self.device), T.to(self.device))
         else:
             self.model.set_scaling(X.to(self.device), T.to(self.device))
+            self._objective = self.objective(getattr(dm, "train_q", None))
+
+    def objective(self, train_q=None):
+        """The training objective (:class:`~tdcr_torch.training.robot_loss.RobotObjective`; the
+        robot is built only when a robot term is on)."""
+        from .robot_loss import RobotObjective
+
+        h = self.hparams
+        on = h.lambda_config > 0 or h.lambda_exec > 0
+        return RobotObjective(self.robot() if on else None, h.lambda_config, h.lambda_exec, self._ik,
+                              train_q if on else None)
 
     def configure_optimizers(self):
         params = [p for p in self.parameters() if p.requires_grad]
@@ -131,22 +164,49 @@ class TrajectoryLearner(pl.LightningModule):
         return torch.optim.Adam(params, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
 
     def training_step(self, batch, batch_idx):
-        X, T = batch
+        X, T = batch[0], batch[1]
+        terms = {}
         if self.closed_form:
             with torch.no_grad():
                 loss = self._loss(self.model(X), T)
         else:
+            if self._objective is None:
+                self._objective = self.objective()
             opt = self.optimizers()
             opt.zero_grad()
-            loss = self._loss(self.model(X), T)
+            Q, idx = (batch[2], batch[3]) if len(batch) > 3 else (None, None)
+            terms = self._objective(self.model(X), T, Q, idx)
+            loss = terms.pop("loss")
             self.manual_backward(loss)
             opt.step()
         self.log("train/loss", loss.float(), prog_bar=True, on_epoch=True, on_step=False, batch_size=len(X),
                  sync_dist=True)
+        if terms and self._objective.active:  # summed here, logged once per epoch (on_train_epoch_end)
+            n = len(X)
+            for k, v in terms.items():
+                s, c = self._term_sums.get(k, (0.0, 0))
+                self._term_sums[k] = (s + v.detach().double().cpu() * n, c + n)
         return loss
 
+    def on_train_epoch_start(self) -> None:
+        self._term_sums = {}
+
+    def on_train_epoch_end(self) -> None:
+        """The robot terms' epoch means, reduced over processes as one tensor and written in one
+        logger call (Lightning's ``self.log`` costs ~0.3 ms per key and step on this CPU, which
+        for six terms was a sixth of a training step)."""
+        sums = getattr(self, "_term_sums", None)
+        if not sums or self.logger is None:
+            return
+        keys = sorted(sums)
+        v = torch.stack([torch.stack((sums[k][0].reshape(()), torch.tensor(float(sums[k][1]), dtype=torch.float64)))
+                         for k in keys]).to(self.device)
+        v = self.trainer.strategy.reduce(v, reduce_op="sum")
+        means = (v[:, 0] / v[:, 1].clamp_min(1)).tolist()
+        self.logger.log_metrics({f"train/{k}": m for k, m in zip(keys, means)}, step=self.global_step)
+
     def _eval(self, batch, prefix: str, executed: bool):
-        X, T = batch
+        X, T = batch[0], batch[1]
         pred = self.model(X)
         n = len(X)
         self.log(f"{prefix}/loss", self._loss(pred, T).float(), prog_bar=True, batch_size=n, sync_dist=True)
