@@ -4,12 +4,14 @@
     python scripts/bench_kinematics.py [--robot paper_plane] [--out bench.json] [--quick] [--compile] [--inductor] [--repeat K]
 
 FK: configurations per second at B = 1, 64, 4096 in float64 and float32 (random tensions in the
-bounds, the robot's default discretization). IK: milliseconds per target for one target from
-rest, and for 1000 targets solved as one batch (targets are FK of random configurations, so all
-are reachable). Times are medians of repeated runs after a warm-up. ``--compile`` adds the same
-FK rows and the 1000-target IK with ``TendonRobot(compile=True)`` (the C kernels on the CPU), and
-the one-off build time of the first calls; ``--inductor`` adds FK rows with
-``compile="inductor"`` (TorchInductor kernels). Each FK row names its ``backend``.
+bounds, the robot's default discretization). FK forward + backward (``fk_grad``: the gradient of
+the tip and the positions with respect to q) at B = 288 and 4096, float64, and its ratio to a
+forward-only FK of the same batch. IK: milliseconds per target for one target from rest, and for
+1000 targets solved as one batch (targets are FK of random configurations, so all are reachable).
+Times are medians of repeated runs after a warm-up. ``--compile`` adds the same FK rows and the
+1000-target IK with ``TendonRobot(backend="c")`` (the C kernels as torch operators), and the
+one-off build time of the first calls; ``--inductor`` adds FK rows with ``backend="inductor"``
+(TorchInductor kernels). Each FK row names its ``backend``.
 """
 
 from __future__ import annotations
@@ -53,9 +55,9 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="also write the JSON here")
     ap.add_argument("--quick", action="store_true", help="fewer repetitions and IK targets")
     ap.add_argument("--compile", action="store_true",
-                    help="also time TendonRobot(compile=True) (C kernels on the CPU; needs a C compiler)")
+                    help="also time TendonRobot(backend='c') (C kernels on the CPU; needs a C compiler)")
     ap.add_argument("--inductor", action="store_true",
-                    help="also time TendonRobot(compile='inductor') (TorchInductor kernels; needs a C++ compiler)")
+                    help="also time TendonRobot(backend='inductor') (TorchInductor kernels; needs a C++ compiler)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="repeat the whole measurement K times in one process and report per-entry medians "
                          "(the runs are kept under 'runs'; compilation time is the first run's)")
@@ -101,13 +103,13 @@ def _measure(args, spec) -> dict:
         "fk": [],
         "ik": {},
     }
-    modes = [False] + ([True] if args.compile else []) + (["inductor"] if args.inductor else [])
+    modes = ["eager"] + (["c"] if args.compile else []) + (["inductor"] if args.inductor else [])
     result["compile_first_call_s"] = {}
-    for compiled in modes:
+    result["fk_grad"] = []
+    for backend in modes:
         for dtype in (torch.float64, torch.float32):
-            robot = TendonRobot(spec, dtype=dtype, compile=compiled)
-            backend = "eager" if not compiled else "native" if robot.uses_native else "inductor"
-            if compiled:  # one-off build (C kernels) or compilation (TorchInductor, warm or cold cache)
+            robot = TendonRobot(spec, dtype=dtype, backend=backend)
+            if backend != "eager":  # one-off build (C kernels) or compilation (TorchInductor, warm or cold cache)
                 t = time.perf_counter()
                 with torch.no_grad():
                     robot.fk(_random_q(robot, 2, seed=0))
@@ -118,10 +120,27 @@ def _measure(args, spec) -> dict:
                 reps = 3 if args.quick else (50 if B == 1 else 20 if B == 64 else 5)
                 with torch.no_grad():
                     dt = _time(lambda: robot.fk(q), reps)
-                result["fk"].append({"dtype": str(dtype).replace("torch.", ""), "compiled": bool(compiled),
+                result["fk"].append({"dtype": str(dtype).replace("torch.", ""), "compiled": backend != "eager",
                                      "backend": backend, "batch": B,
                                      "ms_per_call": 1e3 * dt, "fk_per_second": B / dt})
-    robot = TendonRobot(spec, compile=False)  # the eager rows
+            if dtype != torch.float64:
+                continue
+            for B in (288, 4096):  # forward + backward vs forward only, same batch
+                q = _random_q(robot, B, seed=B)
+                reps = 3 if args.quick else (10 if B == 288 else 3)
+
+                def fwd_bwd():
+                    qg = q.clone().requires_grad_(True)
+                    res = robot.fk(qg)
+                    (res.tip.sum() + res.positions.sum()).backward()
+
+                with torch.no_grad():
+                    t_f = _time(lambda: robot.fk(q), reps)
+                t_fb = _time(fwd_bwd, reps)
+                result["fk_grad"].append({"backend": backend, "dtype": "float64", "batch": B,
+                                          "forward_ms": 1e3 * t_f, "forward_backward_ms": 1e3 * t_fb,
+                                          "ratio": t_fb / t_f})
+    robot = TendonRobot(spec, backend="eager")  # the eager rows
     q = _random_q(robot, 1, seed=7)
     tgt = robot.fk(q).tip
     reps = 3 if args.quick else 10
@@ -140,12 +159,12 @@ def _measure(args, spec) -> dict:
     rb = solve_ik(robot, tgts)
     tb = time.perf_counter() - t
     if args.compile:  # the same 1000 targets with the compiled FK inside the LM loop
-        rc = TendonRobot(spec, compile=True)
+        rc = TendonRobot(spec, backend="c")
         seed_table(rc)
         solve_ik(rc, tgts[:8])
         t = time.perf_counter()
         rbc = solve_ik(rc, tgts)
-        result["ik_compiled"] = {"backend": "native" if rc.uses_native else "inductor",
+        result["ik_compiled"] = {"backend": rc.backend,
                                  "batch_total_s": time.perf_counter() - t,
                                  "batch_converged_fraction": float(rbc.converged.double().mean()),
                                  "single_cold_start_ms": 1e3 * _time(lambda: solve_ik(rc, tgt), reps)}

@@ -62,23 +62,36 @@ def main() -> None:
         runs = d.get("runs") or [d]
         first = True
         for dtype in ("float64", "float32"):
-            for backend in ("eager", "native"):
+            for backend in ("eager", "c"):
                 cells = [_fk_cell(runs, dtype, backend, b) for b in (1, 64, 4096)]
                 print(f"| {LABEL[robot] if first else robot} | {dtype} | {backend} | " + " | ".join(cells) + " |")
                 first = False
         med = lambda f: statistics.median(f(r) for r in runs)  # noqa: E731
         rng = lambda f: f"{min(f(r) for r in runs):.3g}–{max(f(r) for r in runs):.3g}"  # noqa: E731
         ik.append((robot, f"one target, cold start: {med(lambda r: r['ik']['single_cold_start_ms']):.3g} ms eager "
-                          f"({rng(lambda r: r['ik']['single_cold_start_ms'])}), native "
+                          f"({rng(lambda r: r['ik']['single_cold_start_ms'])}), c "
                           f"{med(lambda r: r['ik_compiled']['single_cold_start_ms']):.3g} ms "
                           f"({rng(lambda r: r['ik_compiled']['single_cold_start_ms'])}); 1000 targets: "
-                          f"{med(lambda r: r['ik']['batch_total_s']):.3g} s eager, native "
+                          f"{med(lambda r: r['ik']['batch_total_s']):.3g} s eager, c "
                           f"{med(lambda r: r['ik_compiled']['batch_total_s']):.3g} s "
                           f"({rng(lambda r: r['ik_compiled']['batch_total_s'])}), converged "
                           f"{100 * min(r['ik_compiled']['batch_converged_fraction'] for r in runs):.1f} %"))
     print()
     for robot, line in ik:
         print(f"- {robot} IK: {line}")
+    print()
+    print("| robot | backend | B | FK forward | FK forward + backward | ratio (target ≤ 3×) |\n|---|---|---|---|---|---|")
+    for robot in ("paper_plane", "paper_pleural"):
+        d = json.loads((ROOT / "docs" / "bench" / f"kinematics_{robot}.json").read_text())
+        runs = d.get("runs") or [d]
+        for row in runs[0].get("fk_grad", []):
+            vs = [next(r for r in run["fk_grad"] if r["backend"] == row["backend"] and r["batch"] == row["batch"])
+                  for run in runs]
+            ratio = [v["ratio"] for v in vs]
+            print(f"| {robot} | {row['backend']} | {row['batch']} | "
+                  f"{statistics.median(v['forward_ms'] for v in vs):.3g} ms | "
+                  f"{statistics.median(v['forward_backward_ms'] for v in vs):.3g} ms | "
+                  f"{statistics.median(ratio):.2f}× (runs {min(ratio):.2f}–{max(ratio):.2f}) |")
     print()
     demos_table()
 

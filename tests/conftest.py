@@ -54,15 +54,16 @@ def random_q(robot, n, seed=0, frac=1.0):
     return q
 
 
-def assert_fused_fk_matches_eager(robot_file: str, dtype, tol: float, compile) -> TendonRobot:
-    """A robot with fused kernels (``compile``) gives the eager FK's results: every output field
+def assert_fused_fk_matches_eager(robot_file: str, dtype, tol: float, backend) -> TendonRobot:
+    """A robot with fused kernels (``backend``) gives the eager FK's results: every output field
     to ``tol`` relative to max(1, |x|) at B = 1 and 37, all converged; the IK's sensitivity
-    Jacobian and the FK gradient (from the eager path) to ``1e3 tol``. Returns the fused robot."""
+    Jacobian and the gradient of a random linear functional of every differentiable output
+    (tip, positions, rotations, strains, lengths) to ``1e3 tol``. Returns the fused robot."""
     from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
 
     path = ROOT / "configs/robots" / f"{robot_file}.yaml"
-    eager = TendonRobot(path, dtype=dtype, compile=False)
-    fast = TendonRobot(path, dtype=dtype, compile=compile)
+    eager = TendonRobot(path, dtype=dtype, backend="eager")
+    fast = TendonRobot(path, dtype=dtype, backend=backend)
     for B in (1, 37):
         q = random_q(eager, B, seed=B)
         with torch.no_grad():
@@ -77,9 +78,17 @@ def assert_fused_fk_matches_eager(robot_file: str, dtype, tol: float, compile) -
     _, Jb = tip_jacobian_sensitivity(fast, q)
     assert (Ja - Jb).abs().max() <= 1e3 * tol * float(Ja.abs().max())
     q.requires_grad_(True)
-    (ga,) = torch.autograd.grad(eager.fk(q).tip.sum(), q)
-    (gb,) = torch.autograd.grad(fast.fk(q).tip.sum(), q)
-    assert (ga - gb).abs().max() <= 1e3 * tol * float(ga.abs().max())
+    fields = ("tip", "positions", "rotations", "v", "u", "tendon_lengths", "backbone_length")
+    ra = eager.fk(q)
+    g = torch.Generator().manual_seed(3)
+    w = {f: torch.randn(getattr(ra, f).shape, generator=g, dtype=torch.float64).to(dtype) for f in fields}
+
+    def functional(res):
+        return sum((getattr(res, f) * w[f]).sum() for f in fields)
+
+    (ga,) = torch.autograd.grad(functional(ra), q)
+    (gb,) = torch.autograd.grad(functional(fast.fk(q)), q)
+    assert (ga - gb).abs().max() <= 1e3 * tol * float(ga.abs().max()), (ga, gb)
     return fast
 
 

@@ -66,9 +66,8 @@ def test_compose_chain_scan_equals_loop(B):
     assert (Ra - Rb).abs().max() < 1e-13 and (pa - pb).abs().max() < 1e-13
 
 
-def test_dense_and_componentwise_strain_equations_agree(plane, pleural):
-    """The few-op dense residual/Jacobian (small batches) equals the component-wise one, and its
-    Jacobian equals autograd's."""
+def test_strain_jacobian_is_the_residuals_derivative(plane, pleural):
+    """The analytic Jacobian of the strain residual equals autograd's derivative of the residual."""
     from tdcr_torch.robot import statics
 
     for rob in (plane, pleural):
@@ -78,17 +77,15 @@ def test_dense_and_componentwise_strain_equations_agree(plane, pleural):
         g = torch.Generator().manual_seed(1)
         x = statics.linear_strain_guess(tau, r, rob.kse, rob.kbt)
         x = x + 0.05 * torch.randn(x.shape, generator=g, dtype=torch.float64)
-        F1, J1, n1 = statics._residual_and_jacobian(x, tau, r, rd, rob.kse, rob.kbt)
-        F2, J2, n2 = statics._residual_and_jacobian_dense(x, tau, r, rd, rob.kse, rob.kbt)
-        assert (F1 - F2).abs().max() < 1e-10 and (J1 - J2).abs().max() < 1e-10 * J1.abs().max()
+        _, J1, _ = statics._residual_and_jacobian(x, tau, r, rd, rob.kse, rob.kbt)
         xs = x[0, :4].clone()
         Ja = torch.autograd.functional.jacobian(
-            lambda z: statics._residual_and_jacobian_dense(z, tau[0], r[0, :4] if r.shape[0] > 1 else r[0, :4],
-                                                           rd[0, :4] if rd.shape[0] > 1 else rd[0, :4],
-                                                           rob.kse, rob.kbt, jacobian=False)[0], xs)
+            lambda z: statics._residual_and_jacobian(z, tau[0], r[0, :4] if r.shape[0] > 1 else r[0, :4],
+                                                     rd[0, :4] if rd.shape[0] > 1 else rd[0, :4],
+                                                     rob.kse, rob.kbt, jacobian=False)[0], xs)
         Ja = torch.stack([Ja[p, :, p, :] for p in range(4)])
-        assert (Ja - J2[0, :4]).abs().max() < 1e-9 * J2.abs().max()
-        # FK of one configuration (dense path) equals the same row in a large batch (component-wise)
+        assert (Ja - J1[0, :4]).abs().max() < 1e-9 * J1.abs().max()
+        # FK of one configuration equals the same row in a large batch
         a = rob.fk(q[:1]).positions
         b = rob.fk(q[:1].expand(64, -1).contiguous()).positions
         assert (a - b[:1]).abs().max() < 1e-12

@@ -1,6 +1,6 @@
 """Fused FK kernels (tdcr_torch.robot.kernels): eager values against the reference forms, and the
-TorchInductor-compiled FK (TendonRobot(compile="inductor")) against the eager FK. The C kernels
-(compile=True on the CPU) are tested in test_native.py."""
+TorchInductor-compiled FK (TendonRobot(backend="inductor")) against the eager FK. The C kernels
+(backend="c" on the CPU) are tested in test_native.py."""
 
 import pytest
 import torch
@@ -66,9 +66,9 @@ needs_compiler = pytest.mark.skipif(not kernels.compile_available(), reason="no 
     ("paper_plane", torch.float32, 2e-6),
 ])
 def test_compiled_fk_equals_eager_fk(robot_file, dtype, tol):
-    """compile="inductor" (TorchInductor kernels for the gradient-free parts) gives the eager FK's
+    """backend="inductor" (TorchInductor kernels for the gradient-free parts) gives the eager FK's
     results: every output field, float64 to 1e-13 (m, 1/m), float32 to 2e-6; gradients (which
-    always come from the eager path) agree too."""
-    fast = assert_fused_fk_matches_eager(robot_file, dtype, tol, compile="inductor")
-    assert not fast.uses_native
+    come from the eager path with this backend) agree too."""
+    fast = assert_fused_fk_matches_eager(robot_file, dtype, tol, backend="inductor")
+    assert fast.backend == "inductor"
 

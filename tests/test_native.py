@@ -1,4 +1,4 @@
-"""C kernels (tdcr_torch.robot.native, used by TendonRobot(compile=True) on the CPU) against the
+"""C kernels (tdcr_torch.robot.native, used by TendonRobot(backend="c") on the CPU) against the
 torch references: each kernel alone, then the whole FK and the IK's sensitivity Jacobian."""
 
 import math
@@ -148,19 +148,20 @@ def test_native_exp_series_switch_is_continuous():
     ("paper_pleural", torch.float32, 2e-6),
 ])
 def test_native_fk_equals_eager_fk(robot_file, dtype, tol):
-    """compile=True on the CPU (the C kernels) gives the eager FK's results: every output field,
+    """backend="c" on the CPU (the C kernels) gives the eager FK's results: every output field,
     float64 to 1e-13 (m, 1/m, relative to max(1, |x|)), float32 to 2e-6; the IK's sensitivity
-    Jacobian agrees too; gradients come from the eager path."""
-    fast = assert_fused_fk_matches_eager(robot_file, dtype, tol, compile=True)
-    assert fast.uses_native
+    Jacobian agrees too, and so do the gradients of every output through the operators'
+    backward passes (tdcr_torch.robot.ops)."""
+    fast = assert_fused_fk_matches_eager(robot_file, dtype, tol, backend="c")
+    assert fast.backend == "c"
 
 
 def test_default_robot_uses_native_kernels():
-    """compile="auto" (the default) takes the C kernels on the CPU; compile=False is eager."""
+    """backend="auto" (the default) takes the C kernels on the CPU; backend="eager" is eager."""
     path = ROOT / "configs/robots/paper_plane.yaml"
-    auto, eager = TendonRobot(path), TendonRobot(path, compile=False)
-    assert auto.compile_mode == "auto" and auto.fused and auto.uses_native
-    assert not eager.fused and not eager.uses_native
+    auto, eager = TendonRobot(path), TendonRobot(path, backend="eager")
+    assert auto.backend_request == "auto" and auto.backend == "c"
+    assert eager.backend == "eager"
     q = random_q(eager, 16, seed=11)
     with torch.no_grad():
         assert (auto.fk(q).positions - eager.fk(q).positions).abs().max() < 1e-15
@@ -185,5 +186,5 @@ def test_native_bad_input_named():
                            torch.ones(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64))
     with pytest.raises(ValueError, match="float32/float64 CPU"):
         native.tendon_speeds(x.float(), *[torch.zeros(2, 1, 3, dtype=torch.float64)] * 4)
-    with pytest.raises(ValueError, match="compile: expected"):
-        TendonRobot(ROOT / "configs/robots/paper_plane.yaml", compile="fast")
+    with pytest.raises(ValueError, match="backend: expected"):
+        TendonRobot(ROOT / "configs/robots/paper_plane.yaml", backend="fast")

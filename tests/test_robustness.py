@@ -285,9 +285,9 @@ def test_wheel_install_loads_shipped_files(tmp_path):
     code = ("import tdcr_torch, pathlib; from tdcr_torch.robot import TendonRobot; from tdcr_torch.tasks import "
             "load_task; from tdcr_torch.utils.resources import shipped_config; "
             f"assert pathlib.Path(tdcr_torch.__file__).is_relative_to({str(target)!r}), tdcr_torch.__file__; "
-            "r = TendonRobot('paper_plane', compile=False); t = load_task('eight'); p = load_task('pleural'); "
+            "r = TendonRobot('paper_plane', backend='eager'); t = load_task('eight'); p = load_task('pleural'); "
             "c = shipped_config('eight/mlp'); assert c and c.is_file(); "
-            "assert TendonRobot('paper_pleural', compile=False).n_q == 5; print('ok', r.n_q, t.name)")
+            "assert TendonRobot('paper_pleural', backend='eager').n_q == 5; print('ok', r.n_q, t.name)")
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=elsewhere,

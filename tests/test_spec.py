@@ -13,7 +13,7 @@ def _helix_revolutions(spec, i, n=2001):
     (tendon position ``D(s)·[sin θ(s), cos θ(s), 0]``, angle unwrapped along a fine grid)."""
     from tdcr_torch.robot.routing import routing
 
-    robot = TendonRobot(spec, compile=False)
+    robot = TendonRobot(spec, backend="eager")
     s = torch.linspace(0, spec.backbone.length, n, dtype=torch.float64)[None]
     r, _ = routing(robot.theta_c, robot.dist_c, s)  # (1, n, N, 3)
     ang = torch.atan2(r[0, :, i, 0], r[0, :, i, 1])

@@ -6,6 +6,8 @@
   :mod:`tdcr_torch.robot.statics`): residual, 6×6 Jacobian and its ``LDLᵀ`` solve per point in
   registers, vectorized along the points, each configuration iterating to its own tolerance;
 * :func:`strain_tangents` — ``∂x/∂τ`` at the solution (the IK's sensitivity Jacobian);
+* :func:`strain_adjoint` — the solve's backward (implicit function theorem: ``λ = J⁻¹ x̄``, then
+  the tensions' and the routing's cotangents);
 * :func:`routing_soa` — tendon routing and its derivative (per-configuration with insertion);
 * :func:`tendon_speeds` — the integrands of the tendon and backbone lengths;
 * :func:`pose_chain` — fourth-order Magnus step, exact SE(3) exponential and composition along
@@ -36,7 +38,9 @@ from torch import Tensor
 
 from ..utils import cbuild
 
-__all__ = ["available", "newton_solve", "newton_step", "strain_tangents", "tendon_speeds", "routing_soa", "pose_chain"]
+__all__ = ["available", "newton_solve", "newton_step", "strain_tangents", "strain_adjoint", "tendon_speeds",
+           "tendon_speeds_backward", "routing_backward",
+           "routing_soa", "pose_chain", "pose_chain_backward"]
 
 _CSRC = Path(__file__).with_name("csrc")
 _TYPES = {torch.float64: "double", torch.float32: "float"}
@@ -47,9 +51,18 @@ _SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
     "strain_tangents": [_I64, _I64, _P, _P, _P, _P, _P, _P, _I64, _P, _P, _P, ctypes.c_int],
     "tendon_speeds": [_I64, _I64, _P, _P, _P, _P, _P, _I64, _P, _P, ctypes.c_int],
     "routing": [_I64, _I64, _I64, _I64, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
+    "strain_adjoint": [_I64, _I64, _P, _P, _P, _P, _P, _P, _I64, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int,
+                       ctypes.c_int],
+    "routing_backward": [_I64, _I64, _I64, _I64, _P, _P, _P, _P, _P, ctypes.c_int],
+    "tendon_speeds_backward": [_I64, _I64, _P, _P, _P, _P, _P, _I64, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int,
+                               ctypes.c_int],
+    "pose_chain_backward": [_I64, _I64, _P, _I64, _I64, _P, _I64, _I64, _P, _I64, _P, _P, _P, _P, _P, _P, _P, _P,
+                            ctypes.c_int],
 }
 _SOURCES = {"pose_chain": "pose_chain.c", "newton_solve": "strain_local.c", "strain_tangents": "strain_local.c",
-            "tendon_speeds": "strain_local.c", "routing": "routing.c"}
+            "tendon_speeds": "strain_local.c", "routing": "routing.c", "strain_adjoint": "strain_local.c",
+            "pose_chain_backward": "pose_chain.c", "tendon_speeds_backward": "strain_local.c",
+            "routing_backward": "routing.c"}
 
 
 @functools.lru_cache(maxsize=None)
@@ -151,6 +164,57 @@ def strain_tangents(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor,
     return out
 
 
+def strain_adjoint(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor, kse: Tensor,
+                   kbt: Tensor, gx: Tensor, want_routing: bool) -> tuple[Tensor, list[Tensor]]:
+    """Backward of :func:`newton_solve` at a solution ``x (6, B, P)`` for the cotangent
+    ``gx (6, B, P)``: per point ``(N, B, P)``, the tensions' cotangents and (with
+    ``want_routing``, else empty tensors) those of ``rx, ry, rdx, rdy`` (see ``csrc/strain_local.c``)."""
+    _check_cpu("strain_adjoint", x, tau, rx, ry, rdx, rdy, kse, kbt, gx)
+    _, B, P = x.shape
+    N = tau.shape[0]
+    parts, rb = _routing_args("strain_adjoint", N, B, P, (rx, ry, rdx, rdy))
+    x, gx = x.contiguous(), gx.contiguous()
+    tau, kse, kbt = tau.reshape(N, B).contiguous(), kse.contiguous(), kbt.contiguous()
+    gtau = torch.empty(N, B, P, dtype=x.dtype)
+    gr = [torch.empty(N, B, P, dtype=x.dtype) if want_routing else torch.empty(0, dtype=x.dtype) for _ in range(4)]
+    _lib("strain_adjoint", _TYPES[x.dtype], N)(B, P, x.data_ptr(), tau.data_ptr(), *(c.data_ptr() for c in parts), rb,
+                                                kse.data_ptr(), kbt.data_ptr(), gx.data_ptr(), gtau.data_ptr(),
+                                                *(g.data_ptr() for g in gr), int(bool(want_routing)),
+                                                torch.get_num_threads())
+    return gtau, gr
+
+
+def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: Tensor, gR: Tensor,
+                        gp: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Backward of :func:`pose_chain` (see ``csrc/pose_chain.c``): from its inputs, its outputs
+    ``Rs (B, K+1, 3, 3)``, ``ps (B, K+1, 3)`` and their cotangents ``gR``, ``gp``, the cotangents
+    of ``nodes (6, K+1, B)``, ``mids (6, K, B)`` (contiguous), ``h`` (shaped like ``h``) and
+    ``R0 (B, 3, 3)``."""
+    _check_cpu("pose_chain_backward", nodes, mids, h, Rs, ps, gR, gp)
+    _, S, B = nodes.shape
+    K = S - 1
+    if (tuple(mids.shape) != (6, K, B) or tuple(Rs.shape) != (B, S, 3, 3) or tuple(ps.shape) != (B, S, 3)
+            or gR.shape != Rs.shape or gp.shape != ps.shape or h.numel() not in (1, B)):
+        raise ValueError(f"native pose_chain_backward: shapes nodes {tuple(nodes.shape)}, mids {tuple(mids.shape)}, "
+                         f"h {tuple(h.shape)}, Rs {tuple(Rs.shape)}, ps {tuple(ps.shape)} do not match")
+    if nodes.stride(2) != 1 and B > 1:
+        nodes = nodes.contiguous()
+    if mids.stride(2) != 1 and B > 1:
+        mids = mids.contiguous()
+    hf = h.reshape(-1).contiguous()
+    Rs, ps, gR, gp = (t.contiguous() for t in (Rs, ps, gR, gp))
+    dt = nodes.dtype
+    g_nodes, g_mids = torch.empty(6, S, B, dtype=dt), torch.empty(6, K, B, dtype=dt)
+    gh, gR0 = torch.empty(B, dtype=dt), torch.empty(B, 3, 3, dtype=dt)
+    _lib("pose_chain_backward", _TYPES[dt])(B, K, nodes.data_ptr(), nodes.stride(0), nodes.stride(1), mids.data_ptr(),
+                                            mids.stride(0), mids.stride(1), hf.data_ptr(), 1 if hf.numel() > 1 else 0,
+                                            Rs.data_ptr(), ps.data_ptr(), gR.data_ptr(), gp.data_ptr(),
+                                            g_nodes.data_ptr(), g_mids.data_ptr(), gh.data_ptr(), gR0.data_ptr(),
+                                            torch.get_num_threads())
+    gh = gh.sum().reshape(h.shape) if h.numel() == 1 else gh.reshape(h.shape)
+    return g_nodes, g_mids, gh, gR0
+
+
 def tendon_speeds(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor) -> tuple[Tensor, Tensor]:
     """:func:`tdcr_torch.robot.kernels.tendon_speeds` in C: ``|ṗ_i| (N, B, P)`` and
     ``|v| (B, P)`` from strains ``x (6, B, P)``."""
@@ -164,6 +228,24 @@ def tendon_speeds(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor) -
     _lib("tendon_speeds", _TYPES[x.dtype], N)(B, P, x.data_ptr(), *(c.data_ptr() for c in parts), rb,
                                                na.data_ptr(), nv.data_ptr(), torch.get_num_threads())
     return na, nv
+
+
+def tendon_speeds_backward(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor, gna: Tensor, gnv: Tensor,
+                           want_routing: bool) -> tuple[Tensor, list[Tensor]]:
+    """Backward of :func:`tendon_speeds`: the strains' cotangent ``(6, B, P)`` and, with
+    ``want_routing`` (else empty tensors), the routing components' per point ``(N, B, P)``."""
+    _check_cpu("tendon_speeds_backward", x, rx, ry, rdx, rdy, gna, gnv)
+    _, B, P = x.shape
+    N = rx.shape[0]
+    parts, rb = _routing_args("tendon_speeds_backward", N, B, P, (rx, ry, rdx, rdy))
+    x, gna, gnv = x.contiguous(), gna.contiguous(), gnv.contiguous()
+    gx = torch.empty(6, B, P, dtype=x.dtype)
+    gr = [torch.empty(N, B, P, dtype=x.dtype) if want_routing else torch.empty(0, dtype=x.dtype) for _ in range(4)]
+    _lib("tendon_speeds_backward", _TYPES[x.dtype], N)(B, P, x.data_ptr(), *(c.data_ptr() for c in parts), rb,
+                                                        gna.data_ptr(), gnv.data_ptr(), gx.data_ptr(),
+                                                        *(g.data_ptr() for g in gr), int(bool(want_routing)),
+                                                        torch.get_num_threads())
+    return gx, gr
 
 
 def routing_soa(theta_c: Tensor, dist_c: Tensor, s: Tensor) -> list[Tensor]:
@@ -185,6 +267,24 @@ def routing_soa(theta_c: Tensor, dist_c: Tensor, s: Tensor) -> list[Tensor]:
     _lib("routing", _TYPES[s.dtype])(B, P, N, KC, s.data_ptr(), theta_c.data_ptr(), dist_c.data_ptr(),
                                      *(out[i].data_ptr() for i in range(4)), torch.get_num_threads())
     return list(out.unbind(0))
+
+
+def routing_backward(theta_c: Tensor, dist_c: Tensor, s: Tensor, g: Tensor) -> Tensor:
+    """Backward of :func:`routing_soa` with respect to ``s (B, P)``, from the cotangent
+    ``g (4, N, B, P)`` of its stacked outputs (see ``csrc/routing.c``). Returns ``(B, P)``."""
+    _check_cpu("routing_backward", s, theta_c, dist_c, g)
+    B, P = s.shape
+    N = theta_c.shape[0]
+    KC = max(theta_c.shape[1], dist_c.shape[1])
+    theta_c = torch.nn.functional.pad(theta_c, (0, KC - theta_c.shape[1])).contiguous()
+    dist_c = torch.nn.functional.pad(dist_c, (0, KC - dist_c.shape[1])).contiguous()
+    s, g = s.contiguous(), g.contiguous()
+    if tuple(g.shape) != (4, N, B, P):
+        raise ValueError(f"native routing_backward: g {tuple(g.shape)} is not (4, {N}, {B}, {P})")
+    gs = torch.empty(B, P, dtype=s.dtype)
+    _lib("routing_backward", _TYPES[s.dtype])(B, P, N, KC, s.data_ptr(), theta_c.data_ptr(), dist_c.data_ptr(),
+                                              g.data_ptr(), gs.data_ptr(), torch.get_num_threads())
+    return gs
 
 
 def pose_chain(nodes: Tensor, mids: Tensor, h: Tensor, R0: Tensor) -> tuple[Tensor, Tensor]:

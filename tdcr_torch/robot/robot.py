@@ -9,10 +9,13 @@ node grid (:func:`tdcr_torch.robot.lie.magnus4_simpson`). Constant strains (a st
 integrated exactly. The full Rucker ODE reference path, which also takes tip loads, is
 :func:`tdcr_torch.robot.cosserat_ode.fk_ode`.
 
-Without an autograd graph the solve and the pose integration run as fused kernels by default
-(C on the CPU, :mod:`tdcr_torch.robot.native`; see ``TendonRobot``'s ``compile``); with one, or
-with ``compile=False``, as the eager torch ops above (the reference, and the source of all
-gradients).
+Backends (``TendonRobot(backend=...)``, one switch): ``"c"``, the CPU default, runs the strain
+solve and the pose chain as the C kernels registered as differentiable torch operators
+(:mod:`tdcr_torch.robot.ops`: implicit-function-theorem and adjoint-sweep backward passes, fake
+implementations for ``torch.compile``), with or without a graph; ``"inductor"`` runs the
+gradient-free parts as TorchInductor kernels (:mod:`tdcr_torch.robot.kernels`, any device);
+``"eager"`` is plain torch ops, the reference, and the path for second derivatives
+(``grad_mode="unroll"`` uses it whatever the backend).
 
 Frames and units: base frame at the origin with the backbone along +z (rotated about z by ``β``
 when rotation is enabled); metres, newtons, radians.
@@ -37,7 +40,9 @@ from .routing import poly_coeffs, routing
 from .spec import RobotSpec, load_robot
 from .statics import solve_strains
 
-__all__ = ["FKResult", "TendonRobot"]
+__all__ = ["FKResult", "TendonRobot", "BACKENDS"]
+
+BACKENDS = ("auto", "c", "inductor", "eager")
 
 
 @dataclass
@@ -97,38 +102,36 @@ class TendonRobot(nn.Module):
 
     def __init__(
         self, spec: RobotSpec | str, dtype: torch.dtype = torch.float64, device=None, n_colloc: int | None = None,
-        compile: bool | str = "auto",
+        backend: str = "auto",
     ):
         """``n_colloc`` overrides the spec's ``backbone.n_colloc`` (strain-solve points).
 
-        ``compile`` chooses fused kernels for the gradient-free parts of FK (the Newton
-        iterations, the routing, the pose integration and the length integrands when no gradient
-        is recorded) and for the IK's strain sensitivities; gradients always come from the eager
-        path, and results agree with it to 1e-13 (float64).
+        ``backend`` chooses how FK runs (results agree to 1e-13 in float64; tests check every
+        output field and the gradients):
 
-        * ``"auto"`` (default): the C kernels of :mod:`tdcr_torch.robot.native` on the CPU when
-          they build (system C compiler, about 1.3 s per dtype on first use, then cached on
-          disk), eager torch otherwise (no C compiler, or the robot on another device).
-        * ``True``: the C kernels on the CPU (if they cannot be built: a warning and
-          TorchInductor's), TorchInductor's on other devices.
-        * ``"inductor"``: always the ``torch.compile``'d kernels of :mod:`tdcr_torch.robot.kernels`
-          (first calls compile: about 40–60 s per dtype with an empty TorchInductor cache, 4–8 s
-          with a warm one, on a 2-core CPU).
-        * ``False``: eager torch only (the reference path)."""
+        * ``"auto"`` (default): ``"c"`` on the CPU when the C kernels build (system C compiler,
+          about 1.3 s per dtype on first use, then cached on disk), ``"eager"`` otherwise (no C
+          compiler, or the robot on another device).
+        * ``"c"``: the C kernels as torch operators (:mod:`tdcr_torch.robot.ops`), forward and
+          backward (first derivatives; ``grad_mode="unroll"`` falls back to eager). CPU only.
+        * ``"inductor"``: ``torch.compile``'d kernels (:mod:`tdcr_torch.robot.kernels`) for the
+          gradient-free parts, eager with a graph (first calls compile: about 40–60 s per dtype
+          with an empty TorchInductor cache, 4–8 s with a warm one, on a 2-core CPU).
+        * ``"eager"``: torch ops only (the reference path)."""
         super().__init__()
-        if compile not in (False, True, "auto", "inductor"):
-            raise ValueError(f"compile: expected False, True, 'auto' or 'inductor', got {compile!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend: expected one of {', '.join(repr(b) for b in BACKENDS)}, got {backend!r}")
         if not isinstance(spec, RobotSpec):
             spec = load_robot(spec)
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         dev_type = torch.device(device or "cpu").type
-        if compile is True or compile == "inductor":
-            native_ok = compile is True and dev_type == "cpu" and native.available(dtype, spec.n_tendons)
-            if not native_ok and not kernels.compile_available(dev_type):
-                raise ValueError("compile: needs a C compiler (cc/gcc/clang) for the native CPU kernels, or "
-                                 "g++/clang++ (CPU) / triton (CUDA) for TorchInductor's; use compile=False")
-        self.compile_mode = compile
+        if backend == "c" and not (dev_type == "cpu" and native.available(dtype, spec.n_tendons)):
+            raise ValueError("backend: 'c' needs the robot on the CPU and a C compiler (cc/gcc/clang) for the native "
+                             "kernels; use backend='auto', 'inductor' or 'eager'")
+        if backend == "inductor" and not kernels.compile_available(dev_type):
+            raise ValueError("backend: 'inductor' needs g++/clang++ (CPU) or triton (CUDA); use backend='eager'")
+        self.backend_request = backend
         self.spec = spec
         bb = spec.backbone
         kw = dict(dtype=dtype, device=device)
@@ -320,7 +323,7 @@ class TendonRobot(nn.Module):
         batch = q.shape[:-1]
         qf = q.reshape(-1, self.n_q)
         if chunk_size is None:  # fused kernels keep no large intermediates: bigger chunks
-            chunk_size = max(1, (2**20 if self.fused else 16384) // (2 * S - 1))
+            chunk_size = max(1, (2**20 if self.backend != "eager" else 16384) // (2 * S - 1))
         with threads_for(qf.shape[0] * (2 * S - 1)):  # small batches: one thread (utils/threads.py)
             parts = [self._fk_flat(c, S, nc, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
         out = {}
@@ -334,25 +337,33 @@ class TendonRobot(nn.Module):
         out["converged"] = out["residual"] <= tol_eff * 10
         return FKResult(**out)
 
+    @property
+    def backend(self) -> str:
+        """The backend FK uses on the robot's current device: ``"c"``, ``"inductor"`` or
+        ``"eager"`` (``"auto"`` resolved; see the constructor)."""
+        if self.backend_request != "auto":
+            return self.backend_request
+        return "c" if self.device.type == "cpu" and native.available(self.dtype, self.n_tendons) else "eager"
+
     def _fk_flat(self, q: Tensor, S: int, n_colloc: int, grad_mode: str, tol, max_iter) -> dict:
         B = q.shape[0]
         tau, ell, beta = self.split_q(q)
-        fused = self.fused
-        use_c = fused and self.uses_native  # the C kernels (else TorchInductor's, or eager)
-        # C kernels, no graph, per-configuration routing: built by the C kernel in its layout
-        native_routing = ell is not None and use_c and not (torch.is_grad_enabled() and q.requires_grad)
-        h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc, with_routing=not native_routing)
-        if native_routing:
-            parts = native.routing_soa(self.theta_c, self.dist_c, sigma)
-        else:
-            parts = kernels.routing_soa(r, rd)  # kernel layout, shared by the solve and the lengths
+        backend = self.backend
+        graph = torch.is_grad_enabled() and q.requires_grad
+        if tol is None:
+            tol = 1e-12 if q.dtype == torch.float64 else 1e-5
+        if backend == "c" and not (graph and grad_mode == "unroll"):
+            return self._fk_ops(tau, ell, beta, S, n_colloc, tol, max_iter, graph)
+        fused = backend == "inductor" and not graph
+        h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc)
+        parts = kernels.routing_soa(r, rd)  # kernel layout, shared by the solve and the lengths
         sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode,
-                            step_fn=kernels.compiled("newton_step") if fused and not use_c else None,
-                            solve_fn=native.newton_solve if use_c else None, routing_parts=parts)
+                            step_fn=kernels.compiled("newton_step") if fused else None, routing_parts=parts)
         Xc = sol.x  # (B, P, 6) at the solve points
         hb = h.expand(B)[:, None]
-        if fused and not (torch.is_grad_enabled() and (Xc.requires_grad or q.requires_grad)):
-            return self._fk_fused_tail(sol, s_pts, sigma, parts, M, w, hb, beta, S, use_c)
+        if fused:
+            return self._fk_tail(sol.x.permute(2, 0, 1), sol.step, sol.iterations, s_pts, sigma, parts, M, w, h,
+                                 beta, S, "inductor")
         X = Xc if M is None else M @ Xc  # (B, 2S-1, 6) on the integration grid
         Rj, tj = se3_exp(*magnus4_simpson(X[:, 0:-1:2], X[:, 1::2], X[:, 2::2], hb))  # (B, S-1, 3, 3), (B, S-1, 3)
         if beta is None:
@@ -377,39 +388,48 @@ class TendonRobot(nn.Module):
             iterations=sol.iterations,
         )
 
-    @property
-    def uses_native(self) -> bool:
-        """Whether the fused kernels are the C ones (:mod:`tdcr_torch.robot.native`: ``compile``
-        ``True`` or ``"auto"``, the robot on the CPU, and they build here)."""
-        return (self.compile_mode in (True, "auto") and self.device.type == "cpu"
-                and native.available(self.dtype, self.n_tendons))
+    def _fk_ops(self, tau, ell, beta, S: int, n_colloc: int, tol: float, max_iter: int, graph: bool) -> dict:
+        """FK through the operators of :mod:`tdcr_torch.robot.ops` (the ``"c"`` backend), with or
+        without an autograd graph (the routing of a robot with insertion depends on ``ℓ`` through
+        ``tdcr::routing``; without insertion it is fixed and built once)."""
+        from . import ops  # noqa: F401  (registers torch.ops.tdcr)
 
-    @property
-    def fused(self) -> bool:
-        """Whether FK uses fused kernels (C or TorchInductor, see ``compile``) for its
-        gradient-free parts, on the robot's current device."""
-        if self.compile_mode == "auto":
-            return self.uses_native
-        return bool(self.compile_mode)
+        h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc, with_routing=ell is None)
+        if ell is None:
+            parts = self._fixed_parts(r, rd, S, n_colloc)
+        else:
+            parts = list(torch.ops.tdcr.routing(self.theta_c, self.dist_c, sigma).unbind(0))
+        x, step, iters = torch.ops.tdcr.strain_solve(tau, *parts, self.kse, self.kbt, None, float(tol), int(max_iter))
+        return self._fk_tail(x, step, int(iters.max()) if iters.numel() else 0, s_pts, sigma, parts, M, w, h, beta,
+                             S, "c", graph)
 
-    def _fk_fused_tail(self, sol, s_pts, sigma, parts, M, w, hb, beta, S: int, use_c: bool) -> dict:
-        """Gradient-free remainder of :meth:`_fk_flat` with compiled kernels (same outputs)."""
-        Xc = sol.x
-        B = Xc.shape[0]
-        xs = Xc.permute(2, 0, 1)  # (6, B, P)
-        P = xs.shape[-1]
+    def _fixed_parts(self, r, rd, S: int, n_colloc: int) -> list[Tensor]:
+        """The routing components of a robot without insertion (the same for every
+        configuration) in the kernel layout, built once per grid."""
+        key = ("parts", S, n_colloc, self.dtype, self.device)
+        if key not in self._grid_cache:
+            self._grid_cache[key] = kernels.routing_soa(r, rd)
+        return self._grid_cache[key]
+
+    def _fk_tail(self, xs, step, iterations, s_pts, sigma, parts, M, w, h, beta, S: int, backend: str,
+                 graph: bool = False) -> dict:
+        """Poses and lengths from the solved strains ``xs (6, B, P)`` with the fused kernels: the
+        pose-chain and length operators (``backend="c"``, differentiable) or TorchInductor's
+        (no graph)."""
+        B, P = xs.shape[1], xs.shape[2]
         if M is None:  # (6, P, B) batch last, one copy; nodes and midpoints are strided views
             xt = xs.transpose(1, 2).contiguous()
             nodes, mids = xt[:, ::2], xt[:, 1::2]
         else:  # (6, K, B) batch last for the segment kernel: (Mn @ Xc) per strain component
             Mn, Mm = self._node_mid_maps(M)
-            xt = Xc.permute(1, 2, 0).reshape(P, 6 * B)
-            nodes = (Mn @ xt).reshape(S, 6, B).transpose(0, 1)
-            mids = (Mm @ xt).reshape(S - 1, 6, B).transpose(0, 1)  # strided views: read in place by the kernel
-        R0 = torch.eye(3, dtype=Xc.dtype, device=Xc.device).expand(B, 3, 3) if beta is None else rot_z(beta)
-        if use_c:
-            Rs, ps = native.pose_chain(nodes, mids, hb[:, 0], R0)
-            na, nv = native.tendon_speeds(xs, *parts)
+            xb = xs.permute(2, 0, 1).reshape(P, 6 * B)
+            nodes = (Mn @ xb).reshape(S, 6, B).transpose(0, 1)
+            mids = (Mm @ xb).reshape(S - 1, 6, B).transpose(0, 1)  # strided views: read in place by the kernel
+        R0 = torch.eye(3, dtype=xs.dtype, device=xs.device).expand(B, 3, 3) if beta is None else rot_z(beta)
+        hb = h.expand(B)[:, None]
+        if backend == "c":
+            Rs, ps = torch.ops.tdcr.pose_chain(nodes, mids, h, R0)
+            na, nv = torch.ops.tdcr.tendon_speeds(xs, *parts)
         else:
             Rs, ps = kernels.pose_chain(nodes[:, :-1].contiguous(), mids.contiguous(), nodes[:, 1:].contiguous(),
                                         hb.T, R0, exp_fn=kernels.compiled("segment_exp"))
@@ -421,7 +441,7 @@ class TendonRobot(nn.Module):
             s=s_nodes.expand(B, S), sigma=sig_nodes.expand(B, S),
             v=nodes_aos[..., :3], u=nodes_aos[..., 3:],
             tendon_lengths=lengths, backbone_length=bb_len,
-            residual=sol.step, iterations=sol.iterations,
+            residual=step, iterations=iterations,
         )
 
     def _node_mid_maps(self, M: Tensor) -> tuple[Tensor, Tensor]:

@@ -5,7 +5,7 @@ material coordinate, so all derivatives of the tip position follow from the FK s
 
 * tensions: the implicit function theorem gives the strain sensitivity at every node,
   ``∂x/∂τ_n = −J⁻¹ [t_n; r_n × t_n]`` (:func:`tdcr_torch.robot.statics.strain_tangents`, or the
-  fused kernel when the robot is compiled). A strain perturbation ``(δv, δu)`` at ``s`` moves the
+  fused kernel with the "c" or "inductor" backend). A strain perturbation ``(δv, δu)`` at ``s`` moves the
   tip by ``R(s) δv + (R(s) δu) × (p_tip − p(s))`` per unit length, so
 
       ∂p_tip/∂τ_n = ∫_0^ℓ R ∂v/∂τ_n + (R ∂u/∂τ_n) × (p_tip − p) ds     (Simpson on the nodes);
@@ -71,12 +71,12 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
         tau, ell, beta = robot.split_q(q)
         B, S = res.positions.shape[:2]
         x = torch.cat((res.v, res.u), -1)  # (B, S, 6) at the nodes
-        if robot.uses_native:  # routing and tangents in C, in the kernel layout
+        if robot.backend == "c":  # routing and tangents in C, in the kernel layout
             sig = res.sigma if ell is not None else res.sigma[:1]  # without insertion: one routing for all
             parts = native.routing_soa(robot.theta_c, robot.dist_c, sig.contiguous())
             dx = native.strain_tangents(x.permute(2, 0, 1).contiguous(), tau.T.contiguous(), *parts,
                                         robot.kse, robot.kbt)  # (N, 6, B, S)
-        elif robot.fused:
+        elif robot.backend == "inductor":
             r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
             dx = kernels.compiled("strain_tangents")(
                 x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd),

@@ -124,54 +124,16 @@ def _residual_and_jacobian(x, tau, r, rd, kse, kbt, jacobian: bool = True):
     return F, J, na[..., None]
 
 
-def _gg(r: Tensor) -> Tensor:
-    """``G_i G_iᵀ`` with ``G_i = [I; r̂_i]``: ``(..., P, N, 6, 6)``, constant for a fixed grid."""
-    from .lie import hat
-
-    R = hat(r)  # (..., 3, 3)
-    eye = torch.eye(3, dtype=r.dtype, device=r.device).expand(R.shape)
-    top = torch.cat((eye, R.mT), -1)
-    bot = torch.cat((R, R @ R.mT), -1)
-    return torch.cat((top, bot), -2)
-
-
-def _residual_and_jacobian_dense(x, tau, r, rd, kse, kbt, jacobian: bool = True, gg: Tensor | None = None):
-    """Same as :func:`_residual_and_jacobian`, written with few, larger ops (vector/einsum form).
-
-    Faster when the batch is small and per-op overhead dominates (a single configuration, the
-    IK of one target); the component-wise form wins for large batches.
-    """
-    na, t = tendon_tangents(x, r, rd)  # (..., P, N, 1), (..., P, N, 3)
-    tb = tau[..., None, :, None]
-    w = torch.linalg.cross(*torch.broadcast_tensors(r, t))
-    y = torch.cat((t, w), -1)  # (..., P, N, 6)
-    k = torch.cat((kse, kbt))
-    F = k * x + (tb * y).sum(-2)
-    F[..., 2] -= kse[2]  # k (x − e3)
-    if not jacobian:
-        return F, None, na
-    c = (tb / na)[..., 0]  # (..., P, N)
-    if gg is None:
-        gg = _gg(r)
-    # Σ_n c_n G_n G_nᵀ − Σ_n c_n y_n y_nᵀ as two matmuls (einsum's path search costs more here)
-    cgg = (c[..., None, :] @ gg.reshape(*gg.shape[:-2], 36)).reshape(*F.shape, 6)
-    J = torch.diag_embed(k.expand_as(F)) + cgg - (c[..., None] * y).transpose(-1, -2) @ y
-    return F, J, na
-
-
 def strain_jacobian(x, tau, r, rd, kse, kbt) -> Tensor:
     """Analytic ``∂F/∂x`` of shape ``(..., P, 6, 6)`` (symmetric positive definite)."""
     return _residual_and_jacobian(x, tau, r, rd, kse, kbt)[1]
 
 
-def strain_tangents(x: Tensor, tau: Tensor, r: Tensor, rd: Tensor, kse: Tensor, kbt: Tensor,
-                    dense_below: int = 512) -> Tensor:
+def strain_tangents(x: Tensor, tau: Tensor, r: Tensor, rd: Tensor, kse: Tensor, kbt: Tensor) -> Tensor:
     """Sensitivity of the equilibrium strains to the tensions at a solution ``x (..., P, 6)``:
     ``∂x/∂τ_n = −J⁻¹ ∂F/∂τ_n`` with ``∂F/∂τ_n = [t_n; r_n × t_n]`` (implicit function theorem).
     Returns ``(..., P, 6, N)``."""
-    n_pts = x.shape[:-1].numel()
-    fj = _residual_and_jacobian_dense if n_pts <= dense_below else _residual_and_jacobian
-    _, J, _ = fj(x, tau, r, rd, kse, kbt)
+    _, J, _ = _residual_and_jacobian(x, tau, r, rd, kse, kbt)
     _, t = tendon_tangents(x, r, rd)
     Y = torch.cat((t, torch.linalg.cross(*torch.broadcast_tensors(r, t))), -1)  # (..., P, N, 6)
     return -torch.linalg.solve(J, Y.transpose(-1, -2))
@@ -214,10 +176,8 @@ def solve_strains(
     max_iter: int = 30,
     grad_mode: str = "implicit",
     x0: Tensor | None = None,
-    dense_below: int = 512,
     step_fn=None,
     routing_parts: list[Tensor] | None = None,
-    solve_fn=None,
 ) -> StrainSolution:
     """Solve the local equilibrium for the strains at every point.
 
@@ -225,7 +185,7 @@ def solve_strains(
         tau: tensions ``(..., N)`` (N).
         r, rd: tendon routing and its arc-length derivative, ``(..., P, N, 3)`` (broadcastable
             against the batch of ``tau``); may be ``None`` on the fused path without gradients
-            (``step_fn`` or ``solve_fn``, and ``routing_parts`` given).
+            (``step_fn`` and ``routing_parts`` given).
         kse, kbt: stiffness diagonals ``(3,)``.
         tol: stop when the Newton correction's max-norm is below ``tol · max(1, |x|_∞)``
             (relative for strongly bent robots; default 1e-12 in
@@ -233,15 +193,10 @@ def solve_strains(
         max_iter: iteration limit.
         grad_mode: ``"implicit"`` or ``"unroll"`` (see module docstring).
         x0: optional warm start ``(..., P, 6)``.
-        dense_below: batch × points up to which the few-op dense residual/Jacobian is used
-            (same values, less per-op overhead); above it the component-wise form.
         step_fn: optional fused Newton step with the signature of
-            :func:`tdcr_torch.robot.kernels.newton_step` (its compiled form, or
-            :func:`tdcr_torch.robot.native.newton_step`, which updates the strains in place),
-            used for the iterations that record no graph.
-        solve_fn: optional fused solve with the signature of
-            :func:`tdcr_torch.robot.native.newton_solve` (all iterations in one call, each
-            configuration stopping at its own tolerance), used instead of a ``step_fn`` loop.
+            :func:`tdcr_torch.robot.kernels.newton_step` (its compiled form, the ``"inductor"``
+            backend), used for the iterations that record no graph. (The ``"c"`` backend solves
+            through :func:`tdcr_torch.robot.ops.strain_solve` instead of this function.)
         routing_parts: ``r, rd`` in the kernel layout (:func:`tdcr_torch.robot.kernels.routing_soa`),
             if the caller already has them.
     """
@@ -249,24 +204,13 @@ def solve_strains(
         raise ValueError(f"grad_mode must be 'implicit' or 'unroll', got {grad_mode!r}")
     if tol is None:
         tol = 1e-12 if tau.dtype == torch.float64 else 1e-5
-    has_fused = step_fn is not None or solve_fn is not None
+    has_fused = step_fn is not None
     if r is None and (not has_fused or routing_parts is None or tau.ndim != 2):
-        raise ValueError("solve_strains: r, rd may be None only with step_fn or solve_fn, routing_parts and "
-                         "tau of shape (B, N)")
+        raise ValueError("solve_strains: r, rd may be None only with step_fn, routing_parts and tau of shape (B, N)")
     needs_graph = torch.is_grad_enabled() and (tau.requires_grad or (r is not None and (r.requires_grad or rd.requires_grad)))
     if r is None and needs_graph:
         raise ValueError("solve_strains: gradients need the routing r, rd")
-    # few-op dense form for small problems (op overhead dominates), component-wise otherwise
-    n_pts = tau.shape[:-1].numel() * (r.shape[-3] if r is not None else routing_parts[0].shape[-1])
-    if r is None:
-        fj = None
-    elif n_pts <= dense_below:  # the routing's G Gᵀ is fixed during the solve: build it once
-        gg = _gg(r)
-
-        def fj(x, tau, r, rd, kse, kbt, jacobian=True):
-            return _residual_and_jacobian_dense(x, tau, r, rd, kse, kbt, jacobian, gg=gg)
-    else:
-        fj = _residual_and_jacobian
+    fj = None if r is None else _residual_and_jacobian
     record = needs_graph and grad_mode == "unroll"
     with torch.set_grad_enabled(record):
         fused = has_fused and not record and tau.ndim == 2
@@ -285,10 +229,7 @@ def solve_strains(
                 xs = linear_strain_guess_soa(tau, parts[0], parts[1], kse, kbt)
             else:  # a fresh copy: the fused step/solve may update its input in place
                 xs = x.expand(*tau.shape[:-1], *x.shape[-2:]).permute(2, 0, 1).clone(memory_format=torch.contiguous_format)
-            if solve_fn is not None:  # all iterations in one call, each configuration to its tolerance
-                xs, step, its = solve_fn(xs, ts, *parts, kse, kbt, tol=tol, max_iter=max_iter)
-                it = int(its.max())
-            while solve_fn is None and it < max_iter:
+            while it < max_iter:
                 xs, step = step_fn(xs, ts, *parts, kse, kbt)
                 it += 1
                 if float(step.max()) < tol:

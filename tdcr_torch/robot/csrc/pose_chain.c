@@ -136,3 +136,135 @@ void tdcr_pose_chain(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64
         chain_range(lo, hi, B, K, nodes, ncs, njs, mids, mcs, mjs, h, hs, R0, r0s, Rs, ps);
     }
 }
+
+/* Backward pass of tdcr_pose_chain: from the cotangents gR (B, K+1, 3, 3) and gp (B, K+1, 3) of
+ * the node poses to those of the strains at the nodes (g_nodes (6, K+1, B), contiguous), at the
+ * midpoints (g_mids (6, K, B)), of h (gh (B), per configuration) and of R0 (gR0 (B, 3, 3)).
+ *
+ * Reverse sweep of the composition R_{j+1} = R_j A_j, p_{j+1} = p_j + R_j b_j from the tip:
+ *     gA_j = R_j^T GR,  gb_j = R_j^T Gp;   GR <- gR_j + GR A_j^T + Gp b_j^T,  Gp <- gp_j + Gp
+ * (A_j = R_j^T R_{j+1}, b_j = R_j^T (p_{j+1} - p_j): the forward's own segment transforms), and
+ * per segment the vector-Jacobian products of the SE(3) exponential and of the Magnus step in
+ * closed form (tdcr_torch.robot.ops.segment_vjp is the same in torch; tests check both against
+ * finite differences):
+ *     R = I + A phi^ + B phi^2, t = rho + B phi x rho + C phi x (phi x rho), A, B, C of th^2 = |phi|^2;
+ *     rho = h/6 (v0 + 4 vm + v1) + h^2/12 (u0 x v1 - u1 x v0), phi = h/6 (u0 + 4 um + u1) + h^2/12 u0 x u1.
+ * Strains are read with the forward's strides (ncs, njs; mcs, mjs); one configuration per
+ * iteration of the parallel loop. */
+static inline void cross3(const REAL *a, const REAL *b, REAL *o)
+{
+    o[0] = a[1] * b[2] - a[2] * b[1];
+    o[1] = a[2] * b[0] - a[0] * b[2];
+    o[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+static inline REAL dot3(const REAL *a, const REAL *b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+
+void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64_t njs, const REAL *mids,
+                              int64_t mcs, int64_t mjs, const REAL *h, int64_t hs, const REAL *restrict Rs,
+                              const REAL *restrict ps, const REAL *restrict gR, const REAL *restrict gp,
+                              REAL *restrict g_nodes, REAL *restrict g_mids, REAL *restrict gh,
+                              REAL *restrict gR0, int nthreads)
+{
+    const int64_t S = K + 1;
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+    for (int64_t b = 0; b < B; ++b) {
+        REAL G[9], g[3], carry[6] = {0, 0, 0, 0, 0, 0}, ghb = 0;
+        const REAL *gRb = gR + b * S * 9, *gpb = gp + b * S * 3, *Rb = Rs + b * S * 9, *pb = ps + b * S * 3;
+        const REAL hb = h[b * hs], w = hb / 6, c = hb * hb / 12;
+        for (int q = 0; q < 9; ++q) G[q] = gRb[K * 9 + q];
+        for (int q = 0; q < 3; ++q) g[q] = gpb[K * 3 + q];
+        for (int64_t j = K - 1; j >= 0; --j) {
+            const REAL *R = Rb + j * 9, *Rn = Rb + (j + 1) * 9;
+            REAL A[9], bt[3], Ab[9], bb[3], dp[3];
+            for (int q = 0; q < 3; ++q) dp[q] = pb[(j + 1) * 3 + q] - pb[j * 3 + q];
+            for (int i = 0; i < 3; ++i) {
+                bt[i] = R[i] * dp[0] + R[3 + i] * dp[1] + R[6 + i] * dp[2];
+                bb[i] = R[i] * g[0] + R[3 + i] * g[1] + R[6 + i] * g[2]; /* gb = R^T Gp */
+                for (int k = 0; k < 3; ++k) {
+                    A[3 * i + k] = R[i] * Rn[k] + R[3 + i] * Rn[3 + k] + R[6 + i] * Rn[6 + k];
+                    Ab[3 * i + k] = R[i] * G[k] + R[3 + i] * G[3 + k] + R[6 + i] * G[6 + k]; /* gA = R^T GR */
+                }
+            }
+            REAL Gn[9];
+            for (int i = 0; i < 3; ++i)
+                for (int k = 0; k < 3; ++k)
+                    Gn[3 * i + k] = gRb[j * 9 + 3 * i + k] + G[3 * i] * A[3 * k] + G[3 * i + 1] * A[3 * k + 1] +
+                                    G[3 * i + 2] * A[3 * k + 2] + g[i] * bt[k];
+            for (int q = 0; q < 9; ++q) G[q] = Gn[q];
+            for (int q = 0; q < 3; ++q) g[q] += gpb[j * 3 + q];
+            /* the segment's twist */
+            REAL v0[3], u0[3], v1[3], u1[3], vm[3], um[3];
+            for (int i = 0; i < 3; ++i) {
+                v0[i] = nodes[i * ncs + j * njs + b]; u0[i] = nodes[(3 + i) * ncs + j * njs + b];
+                v1[i] = nodes[i * ncs + (j + 1) * njs + b]; u1[i] = nodes[(3 + i) * ncs + (j + 1) * njs + b];
+                vm[i] = mids[i * mcs + j * mjs + b]; um[i] = mids[(3 + i) * mcs + j * mjs + b];
+            }
+            REAL c1[3], c2[3], bu[3], bv[3], sv[3], su[3], rho[3], phi[3];
+            cross3(u0, v1, c1); cross3(u1, v0, c2); cross3(u0, u1, bu);
+            for (int i = 0; i < 3; ++i) {
+                bv[i] = c1[i] - c2[i];
+                sv[i] = v0[i] + 4 * vm[i] + v1[i]; su[i] = u0[i] + 4 * um[i] + u1[i];
+                rho[i] = sv[i] * w + c * bv[i]; phi[i] = su[i] * w + c * bu[i];
+            }
+            const REAL t2 = dot3(phi, phi);
+            REAL cA, cB, cC, dA, dB, dC;
+            if (t2 < (REAL)0.25) {
+                REAL sa = (REAL)CA[7], sb = (REAL)CB[7], sc = (REAL)CC[7];
+                for (int k = 6; k >= 0; --k) {
+                    sa = sa * t2 + (REAL)CA[k]; sb = sb * t2 + (REAL)CB[k]; sc = sc * t2 + (REAL)CC[k];
+                }
+                REAL da = 7 * (REAL)CA[7], db = 7 * (REAL)CB[7], dc = 7 * (REAL)CC[7];
+                for (int k = 6; k >= 1; --k) {
+                    da = da * t2 + k * (REAL)CA[k]; db = db * t2 + k * (REAL)CB[k]; dc = dc * t2 + k * (REAL)CC[k];
+                }
+                cA = sa; cB = sb; cC = sc; dA = da; dB = db; dC = dc;
+            } else {
+                const REAL t = sqrt(t2), sn = sin(t), co = cos(t);
+                cA = sn / t; cB = (1 - co) / t2; cC = (t - sn) / (t2 * t);
+                dA = (cC - cB) / 2; dB = (cA - 2 * cB) / (2 * t2); dC = (cB - 3 * cC) / (2 * t2);
+            }
+            /* rotation part: A phi.s + B (phi^T Ab phi - th^2 tr Ab), s = vee(Ab - Ab^T) */
+            const REAL sx[3] = {Ab[7] - Ab[5], Ab[2] - Ab[6], Ab[3] - Ab[1]};
+            const REAL tr = Ab[0] + Ab[4] + Ab[8];
+            REAL Gp[3], GTp[3];
+            for (int i = 0; i < 3; ++i) {
+                Gp[i] = Ab[3 * i] * phi[0] + Ab[3 * i + 1] * phi[1] + Ab[3 * i + 2] * phi[2];
+                GTp[i] = Ab[i] * phi[0] + Ab[3 + i] * phi[1] + Ab[6 + i] * phi[2];
+            }
+            const REAL ps_ = dot3(phi, sx), pGp = dot3(phi, Gp);
+            /* translation part */
+            REAL rxg[3], gxp[3];
+            cross3(rho, bb, rxg); cross3(bb, phi, gxp);
+            const REAL gph = dot3(bb, phi), pr = dot3(phi, rho), gr = dot3(bb, rho);
+            const REAL kphi = 2 * (dA * ps_ + dB * (pGp - t2 * tr)) + 2 * (dB * dot3(phi, rxg) + dC * (gph * pr - t2 * gr));
+            REAL phib[3], rhob[3];
+            for (int i = 0; i < 3; ++i) {
+                phib[i] = cA * sx[i] + cB * (Gp[i] + GTp[i] - 2 * tr * phi[i]) + cB * rxg[i] +
+                          cC * (bb[i] * pr + rho[i] * gph - 2 * phi[i] * gr) + kphi * phi[i];
+                rhob[i] = bb[i] + cB * gxp[i] + cC * (gph * phi[i] - t2 * bb[i]);
+            }
+            /* Magnus step */
+            REAL x1[3], x2[3], x3[3], x4[3];
+            REAL gv0[3], gu0[3], gv1[3], gu1[3];
+            cross3(u1, rhob, x1); cross3(rhob, u0, x2);
+            for (int i = 0; i < 3; ++i) { gv0[i] = w * rhob[i] + c * x1[i]; gv1[i] = w * rhob[i] + c * x2[i]; }
+            cross3(v1, rhob, x1); cross3(u1, phib, x2); cross3(rhob, v0, x3); cross3(phib, u0, x4);
+            for (int i = 0; i < 3; ++i) {
+                gu0[i] = w * phib[i] + c * (x1[i] + x2[i]);
+                gu1[i] = w * phib[i] + c * (x3[i] + x4[i]);
+            }
+            for (int i = 0; i < 3; ++i) { /* node j+1: this segment's end, plus the next segment's start (carry) */
+                g_nodes[i * S * B + (j + 1) * B + b] = carry[i] + gv1[i];
+                g_nodes[(3 + i) * S * B + (j + 1) * B + b] = carry[3 + i] + gu1[i];
+                carry[i] = gv0[i]; carry[3 + i] = gu0[i];
+                g_mids[i * K * B + j * B + b] = 4 * w * rhob[i];
+                g_mids[(3 + i) * K * B + j * B + b] = 4 * w * phib[i];
+            }
+            ghb += dot3(rhob, sv) / 6 + hb / 6 * dot3(rhob, bv) + dot3(phib, su) / 6 + hb / 6 * dot3(phib, bu);
+        }
+        for (int i = 0; i < 6; ++i) g_nodes[i * S * B + b] = carry[i];
+        gh[b] = ghb;
+        for (int q = 0; q < 9; ++q) gR0[b * 9 + q] = G[q];
+    }
+}

@@ -42,3 +42,36 @@ void tdcr_routing(int64_t B, int64_t P, int64_t N, int64_t KC, const REAL *restr
         }
     }
 }
+
+/* Backward of tdcr_routing with respect to s: gs (B, P) = sum_n g . d(rx, ry, rdx, rdy)/ds with
+ * g (4, N, B, P) the outputs' cotangents; d r/ds = r', d r'/ds = r'' =
+ * D'' [sin, cos] + (2 D' th' + D th'') [cos, -sin] - D th'^2 [sin, cos]. */
+void tdcr_routing_backward(int64_t B, int64_t P, int64_t N, int64_t KC, const REAL *restrict s,
+                           const REAL *restrict theta_c, const REAL *restrict dist_c, const REAL *restrict g,
+                           REAL *restrict gs, int nthreads)
+{
+    const int64_t BP = B * P, NBP = N * BP;
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+    for (int64_t b = 0; b < B; ++b) {
+        for (int64_t p = 0; p < P; ++p) gs[b * P + p] = 0;
+        for (int64_t n = 0; n < N; ++n) {
+            const REAL *tc = theta_c + n * KC, *dc = dist_c + n * KC;
+            const int64_t o = n * BP + b * P;
+            for (int64_t p = 0; p < P; ++p) {
+                const REAL x = s[b * P + p];
+                REAL th = tc[KC - 1], th1 = 0, th2 = 0, D = dc[KC - 1], D1 = 0, D2 = 0;
+                for (int64_t k = KC - 2; k >= 0; --k) { /* Horner with two derivatives (th2, D2: half of f'') */
+                    th2 = th2 * x + th1; th1 = th1 * x + th; th = th * x + tc[k];
+                    D2 = D2 * x + D1; D1 = D1 * x + D; D = D * x + dc[k];
+                }
+                th2 *= 2; D2 *= 2;
+                const double sn = sin((double)th), cs = cos((double)th);
+                const REAL rdx = D1 * (REAL)sn + D * th1 * (REAL)cs, rdy = D1 * (REAL)cs - D * th1 * (REAL)sn;
+                const REAL k1 = 2 * D1 * th1 + D * th2, k2 = D2 - D * th1 * th1;
+                const REAL rddx = k2 * (REAL)sn + k1 * (REAL)cs, rddy = k2 * (REAL)cs - k1 * (REAL)sn;
+                gs[b * P + p] += g[o + p] * rdx + g[NBP + o + p] * rdy + g[2 * NBP + o + p] * rddx +
+                                 g[3 * NBP + o + p] * rddy;
+            }
+        }
+    }
+}

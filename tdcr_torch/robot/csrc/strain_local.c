@@ -213,3 +213,97 @@ void tdcr_tendon_speeds(int64_t B, int64_t P, const REAL *restrict x, const REAL
         }
     }
 }
+
+/* Adjoint of the strain solve (implicit function theorem), for its backward pass: with the
+ * cotangent gx (6, B, P) of the solution x, lambda = J^-1 gx per point (J symmetric), and the
+ * cotangents of the inputs theta are -(dF/dtheta)^T lambda:
+ *     gtau_n = -w_n . t_n,   w_n = lambda_v + lambda_u x r_n          (per point: (NT, B, P))
+ * and, with want_routing, those of the routing components (per point, (NT, B, P) each):
+ *     g_a = (w_n - (w_n . t_n) t_n) / |a_n|,
+ *     grx, gry = -tau_n (t_n x lambda_u + g_a x u)_{x,y},   grdx, grdy = -tau_n (g_a)_{x,y}.
+ * Sums over points (and over the batch for a shared routing) are left to the caller. */
+void tdcr_strain_adjoint(int64_t B, int64_t P, const REAL *restrict x, const REAL *restrict tau,
+                         const REAL *restrict rx, const REAL *restrict ry, const REAL *restrict rdx,
+                         const REAL *restrict rdy, int64_t rb, const REAL *restrict kse,
+                         const REAL *restrict kbt, const REAL *restrict gx, REAL *restrict gtau,
+                         REAL *restrict grx, REAL *restrict gry, REAL *restrict grdx, REAL *restrict grdy,
+                         int want_routing, int nthreads)
+{
+    const int64_t BP = B * P, ns = rb ? BP : P;
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+    for (int64_t b = 0; b < B; ++b) {
+        BATCH_SETUP
+        const REAL *gxb = gx + b * P;
+#pragma omp simd
+        for (int64_t p = 0; p < P; ++p) {
+            LOCAL_EQUILIBRIUM
+            (void)F;
+            REAL gv[6], lam[6];
+#pragma GCC unroll 16
+            for (int i = 0; i < 6; ++i) gv[i] = gxb[i * BP + p];
+            LDL_SOLVE(gv, lam)
+            const REAL ux = xv[3], uy = xv[4], uz = xv[5];
+#pragma GCC unroll 16
+            for (int n = 0; n < NT; ++n) {
+                const int64_t o = n * ns + ob + p, on = n * BP + b * P + p;
+                const REAL Rx = rx[o], Ry = ry[o];
+                const REAL tx = Y[n][0], ty = Y[n][1], tz = Y[n][2];
+                const REAL wx = lam[0] - lam[5] * Ry, wy = lam[1] + lam[5] * Rx, wz = lam[2] + lam[3] * Ry - lam[4] * Rx;
+                const REAL wt = wx * tx + wy * ty + wz * tz;
+                gtau[on] = -wt;
+                if (want_routing) {
+                    const REAL ax = xv[0] - uz * Ry + rdx[o], ay = xv[1] + uz * Rx + rdy[o], az = xv[2] + ux * Ry - uy * Rx;
+                    const REAL inv = 1 / sqrt(ax * ax + ay * ay + az * az), t = tb[n];
+                    const REAL gax = (wx - wt * tx) * inv, gay = (wy - wt * ty) * inv, gaz = (wz - wt * tz) * inv;
+                    grx[on] = -t * (ty * lam[5] - tz * lam[4] + gay * uz - gaz * uy);
+                    gry[on] = -t * (tz * lam[3] - tx * lam[5] + gaz * ux - gax * uz);
+                    grdx[on] = -t * gax;
+                    grdy[on] = -t * gay;
+                }
+            }
+        }
+    }
+}
+
+/* Backward of tdcr_tendon_speeds: from the cotangents gna (NT, B, P) of |a_n| and gnv (B, P) of
+ * |v|, those of the strains gx (6, B, P) and (with want_routing) of the routing components
+ * (NT, B, P) each, per point. d|a| = t . da, a = (vx - uz Ry + Rdx, vy + uz Rx + Rdy, vz + ux Ry - uy Rx). */
+void tdcr_tendon_speeds_backward(int64_t B, int64_t P, const REAL *restrict x, const REAL *restrict rx,
+                                 const REAL *restrict ry, const REAL *restrict rdx, const REAL *restrict rdy,
+                                 int64_t rb, const REAL *restrict gna, const REAL *restrict gnv, REAL *restrict gx,
+                                 REAL *restrict grx, REAL *restrict gry, REAL *restrict grdx, REAL *restrict grdy,
+                                 int want_routing, int nthreads)
+{
+    const int64_t BP = B * P, ns = rb ? BP : P;
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+    for (int64_t b = 0; b < B; ++b) {
+        const REAL *xb = x + b * P;
+        REAL *gxb = gx + b * P;
+        const int64_t ob = b * rb;
+#pragma omp simd
+        for (int64_t p = 0; p < P; ++p) {
+            const REAL vx = xb[p], vy = xb[BP + p], vz = xb[2 * BP + p];
+            const REAL ux = xb[3 * BP + p], uy = xb[4 * BP + p], uz = xb[5 * BP + p];
+            const REAL nv = sqrt(vx * vx + vy * vy + vz * vz), cv = gnv[b * P + p] / nv;
+            REAL g0 = cv * vx, g1 = cv * vy, g2 = cv * vz, g3 = 0, g4 = 0, g5 = 0;
+#pragma GCC unroll 16
+            for (int n = 0; n < NT; ++n) {
+                const int64_t o = n * ns + ob + p, on = n * BP + b * P + p;
+                const REAL Rx = rx[o], Ry = ry[o];
+                const REAL ax = vx - uz * Ry + rdx[o], ay = vy + uz * Rx + rdy[o], az = vz + ux * Ry - uy * Rx;
+                const REAL c = gna[on] / sqrt(ax * ax + ay * ay + az * az);
+                const REAL tx = c * ax, ty = c * ay, tz = c * az; /* gna t */
+                g0 += tx; g1 += ty; g2 += tz;
+                g3 += tz * Ry; g4 -= tz * Rx; g5 += ty * Rx - tx * Ry;
+                if (want_routing) {
+                    grx[on] = uz * ty - uy * tz;
+                    gry[on] = ux * tz - uz * tx;
+                    grdx[on] = tx;
+                    grdy[on] = ty;
+                }
+            }
+            gxb[p] = g0; gxb[BP + p] = g1; gxb[2 * BP + p] = g2;
+            gxb[3 * BP + p] = g3; gxb[4 * BP + p] = g4; gxb[5 * BP + p] = g5;
+        }
+    }
+}

@@ -1,0 +1,231 @@
+"""The C kernels of the FK as torch operators: ``torch.ops.tdcr.*``, differentiable and traceable.
+
+:mod:`tdcr_torch.robot.native` calls the C code through ``ctypes``; this module registers it with
+``torch.library.custom_op`` (fake implementations for meta tensors and ``torch.compile``, autograd
+formulas), so the fast path and the reference path are one computation to torch:
+
+* ``tdcr::strain_solve(tau, rx, ry, rdx, rdy, kse, kbt, x0, tol, max_iter) -> (x, step, iters)`` —
+  the Newton solve of the local equilibrium (:func:`tdcr_torch.robot.native.newton_solve`).
+  Backward by the implicit function theorem: ``λ = J⁻¹ x̄`` per point (``J`` is symmetric: one
+  more ``LDLᵀ`` solve), then ``θ̄ = −(∂F/∂θ)ᵀ λ`` for the tensions and the routing components
+  (``tdcr::strain_adjoint``, C). First derivatives only; no gradient to the initial guess.
+* ``tdcr::routing(theta_c, dist_c, s) -> parts (4, N, B, P)`` — ``r_x, r_y, ṙ_x, ṙ_y`` at material
+  arc lengths ``s (B, P)`` (C); backward to ``s`` (so the insertion ``ℓ`` gets its gradient) with
+  ``r̈`` (C); none to the routing's coefficients.
+* ``tdcr::tendon_speeds(x, rx, ry, rdx, rdy) -> (|ṗ_n| (N, B, P), |v| (B, P))`` — the length
+  integrands (C), backward in C.
+* ``tdcr::pose_chain(nodes, mids, h, R0) -> (Rs, ps)`` — Magnus steps, SE(3) exponentials and
+  their composition (:func:`tdcr_torch.robot.native.pose_chain`). Backward: the adjoint sweep of
+  the composition from the tip (``tdcr::pose_chain_adjoint``, C), then the exponential's and the
+  Magnus step's vector–Jacobian products in closed form, in one C pass (``tdcr::pose_chain_backward``).
+
+Layouts are the kernels' (structure of arrays, see :mod:`tdcr_torch.robot.native`): strains
+``(6, B, P)``, tensions ``(B, N)``, routing components ``(N, B|1, P)``; pose-chain strains
+``(6, K+1, B)`` at the nodes and ``(6, K, B)`` at the segment midpoints, ``h (B|1,)``,
+``R0 (B, 3, 3)``; outputs ``Rs (B, K+1, 3, 3)``, ``ps (B, K+1, 3)``. CPU, float32/float64.
+
+The eager torch FK (:mod:`tdcr_torch.robot.statics`, :mod:`tdcr_torch.robot.lie`) stays the
+reference and the path for second derivatives (``grad_mode="unroll"``).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from . import native
+from .statics import linear_strain_guess_soa
+
+__all__ = ["strain_solve", "pose_chain", "routing", "tendon_speeds", "strain_adjoint", "pose_chain_backward",
+           "tendon_speeds_backward", "routing_backward"]
+
+
+# ---------------------------------------------------------------------- strain solve
+@torch.library.custom_op("tdcr::strain_solve", mutates_args=(), device_types="cpu")
+def strain_solve(tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor, kse: Tensor, kbt: Tensor,
+                 x0: Optional[Tensor], tol: float, max_iter: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Strains ``x (6, B, P)`` solving the local equilibrium for tensions ``tau (B, N)`` and routing
+    ``(N, B|1, P)``, from ``x0 (6, B, P)`` or the linear guess; ``step (B,)`` the last relative
+    Newton correction, ``iters (B,)`` (int64) the iterations done."""
+    xs = linear_strain_guess_soa(tau, rx, ry, kse, kbt) if x0 is None else x0.clone(
+        memory_format=torch.contiguous_format)
+    x, step, iters = native.newton_solve(xs, tau.T.contiguous(), rx, ry, rdx, rdy, kse, kbt, tol=tol,
+                                         max_iter=max_iter)
+    return x, step, iters
+
+
+@strain_solve.register_fake
+def _(tau, rx, ry, rdx, rdy, kse, kbt, x0, tol, max_iter):
+    B, P = tau.shape[0], rx.shape[-1]
+    return tau.new_empty(6, B, P), tau.new_empty(B), tau.new_empty(B, dtype=torch.int64)
+
+
+@torch.library.custom_op("tdcr::strain_adjoint", mutates_args=(), device_types="cpu")
+def strain_adjoint(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor, kse: Tensor,
+                   kbt: Tensor, gx: Tensor, want_routing: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Cotangents of ``tau (B, N)`` and of the routing components (shaped like ``rx``; zeros
+    unless ``want_routing``) from the cotangent ``gx (6, B, P)`` of a solution ``x``."""
+    N, (_, B, P) = tau.shape[1], x.shape
+    gtau, grs = native.strain_adjoint(x.contiguous(), tau.T.contiguous(), rx, ry, rdx, rdy, kse, kbt,
+                                      gx.contiguous(), want_routing)
+    gtau = gtau.sum(-1).T.contiguous()  # (N, B, P) -> (B, N)
+    if want_routing:
+        grs = [g.sum(1, keepdim=True) if rx.shape[1] == 1 and B > 1 else g for g in grs]
+    else:
+        grs = [torch.zeros_like(rx) for _ in range(4)]
+    return (gtau, *grs)
+
+
+@strain_adjoint.register_fake
+def _(x, tau, rx, ry, rdx, rdy, kse, kbt, gx, want_routing):
+    return (torch.empty_like(tau), torch.empty_like(rx), torch.empty_like(ry), torch.empty_like(rdx),
+            torch.empty_like(rdy))
+
+
+def _strain_setup(ctx, inputs, output):
+    tau, rx, ry, rdx, rdy, kse, kbt, _x0, _tol, _max_iter = inputs
+    ctx.save_for_backward(output[0], tau, rx, ry, rdx, rdy, kse, kbt)
+    ctx.want_routing = any(ctx.needs_input_grad[1:5])
+
+
+def _strain_backward(ctx, gx, _gstep, _giters):
+    x, tau, rx, ry, rdx, rdy, kse, kbt = ctx.saved_tensors
+    if gx is None:
+        gx = torch.zeros_like(x)
+    gtau, grx, gry, grdx, grdy = torch.ops.tdcr.strain_adjoint(x, tau, rx, ry, rdx, rdy, kse, kbt, gx,
+                                                              ctx.want_routing)
+    g = (grx, gry, grdx, grdy) if ctx.want_routing else (None,) * 4
+    return gtau, *g, None, None, None, None, None
+
+
+strain_solve.register_autograd(_strain_backward, setup_context=_strain_setup)
+
+
+# ---------------------------------------------------------------------- routing, lengths
+@torch.library.custom_op("tdcr::routing", mutates_args=(), device_types="cpu")
+def routing(theta_c: Tensor, dist_c: Tensor, s: Tensor) -> Tensor:
+    """``[r_x, r_y, ṙ_x, ṙ_y]`` stacked ``(4, N, B, P)`` at material arc lengths ``s (B, P)`` (m)
+    from the ``(N, K)`` polynomial coefficients of ``θ(σ)`` and ``D(σ)``."""
+    return torch.stack(native.routing_soa(theta_c, dist_c, s))
+
+
+@routing.register_fake
+def _(theta_c, dist_c, s):
+    return s.new_empty(4, theta_c.shape[0], *s.shape)
+
+
+def _routing_setup(ctx, inputs, output):
+    theta_c, dist_c, s = inputs
+    ctx.save_for_backward(theta_c, dist_c, s, output)
+
+
+@torch.library.custom_op("tdcr::routing_backward", mutates_args=(), device_types="cpu")
+def routing_backward(theta_c: Tensor, dist_c: Tensor, s: Tensor, g: Tensor) -> Tensor:
+    """Cotangent of ``s (B, P)`` from that of the stacked routing ``g (4, N, B, P)`` (C)."""
+    return native.routing_backward(theta_c, dist_c, s, g)
+
+
+@routing_backward.register_fake
+def _(theta_c, dist_c, s, g):
+    return torch.empty_like(s)
+
+
+def _routing_backward(ctx, g):
+    theta_c, dist_c, s, _ = ctx.saved_tensors
+    return None, None, torch.ops.tdcr.routing_backward(theta_c, dist_c, s, g)
+
+
+routing.register_autograd(_routing_backward, setup_context=_routing_setup)
+
+
+@torch.library.custom_op("tdcr::tendon_speeds", mutates_args=(), device_types="cpu")
+def tendon_speeds(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor) -> tuple[Tensor, Tensor]:
+    """The length integrands ``|ṗ_n| (N, B, P)`` and ``|v| (B, P)`` of strains ``x (6, B, P)``."""
+    return native.tendon_speeds(x, rx, ry, rdx, rdy)
+
+
+@tendon_speeds.register_fake
+def _(x, rx, ry, rdx, rdy):
+    return x.new_empty(rx.shape[0], *x.shape[1:]), x.new_empty(x.shape[1:])
+
+
+@torch.library.custom_op("tdcr::tendon_speeds_backward", mutates_args=(), device_types="cpu")
+def tendon_speeds_backward(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor, gna: Tensor, gnv: Tensor,
+                           want_routing: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Cotangents of ``x`` and (zeros unless ``want_routing``) of the routing components."""
+    gx, grs = native.tendon_speeds_backward(x, rx, ry, rdx, rdy, gna, gnv, want_routing)
+    B = x.shape[1]
+    if want_routing:
+        grs = [g.sum(1, keepdim=True) if rx.shape[1] == 1 and B > 1 else g for g in grs]
+    else:
+        grs = [torch.zeros_like(rx) for _ in range(4)]
+    return (gx, *grs)
+
+
+@tendon_speeds_backward.register_fake
+def _(x, rx, ry, rdx, rdy, gna, gnv, want_routing):
+    return (torch.empty_like(x), torch.empty_like(rx), torch.empty_like(ry), torch.empty_like(rdx),
+            torch.empty_like(rdy))
+
+
+def _speeds_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+    ctx.want_routing = any(ctx.needs_input_grad[1:5])
+
+
+def _speeds_backward(ctx, gna, gnv):
+    x, rx, ry, rdx, rdy = ctx.saved_tensors
+    gna = torch.zeros(rx.shape[0], *x.shape[1:], dtype=x.dtype) if gna is None else gna
+    gnv = torch.zeros(x.shape[1:], dtype=x.dtype) if gnv is None else gnv
+    gx, *grs = torch.ops.tdcr.tendon_speeds_backward(x, rx, ry, rdx, rdy, gna, gnv, ctx.want_routing)
+    return (gx, *(grs if ctx.want_routing else (None,) * 4))
+
+
+tendon_speeds.register_autograd(_speeds_backward, setup_context=_speeds_setup)
+
+
+# ---------------------------------------------------------------------- pose chain
+@torch.library.custom_op("tdcr::pose_chain", mutates_args=(), device_types="cpu")
+def pose_chain(nodes: Tensor, mids: Tensor, h: Tensor, R0: Tensor) -> tuple[Tensor, Tensor]:
+    """Node rotations ``(B, K+1, 3, 3)`` and positions ``(B, K+1, 3)`` from the strains at the
+    nodes ``(6, K+1, B)`` and midpoints ``(6, K, B)``, segment length ``h (B|1,)`` (m) and base
+    rotation ``R0 (B, 3, 3)``."""
+    return native.pose_chain(nodes, mids, h, R0)
+
+
+@pose_chain.register_fake
+def _(nodes, mids, h, R0):
+    S, B = nodes.shape[1], nodes.shape[2]
+    return nodes.new_empty(B, S, 3, 3), nodes.new_empty(B, S, 3)
+
+
+@torch.library.custom_op("tdcr::pose_chain_backward", mutates_args=(), device_types="cpu")
+def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: Tensor, gR: Tensor,
+                        gp: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Cotangents of ``nodes``, ``mids``, ``h`` and ``R0`` from those of the node poses
+    (:func:`tdcr_torch.robot.native.pose_chain_backward`: the composition's reverse sweep and
+    each segment's exponential and Magnus step in closed form, one C pass)."""
+    return native.pose_chain_backward(nodes, mids, h, Rs, ps, gR, gp)
+
+
+@pose_chain_backward.register_fake
+def _(nodes, mids, h, Rs, ps, gR, gp):
+    _, S, B = nodes.shape
+    return (nodes.new_empty(6, S, B), nodes.new_empty(6, S - 1, B), torch.empty_like(h), nodes.new_empty(B, 3, 3))
+
+
+def _pose_setup(ctx, inputs, output):
+    nodes, mids, h, R0 = inputs
+    ctx.save_for_backward(nodes, mids, h, *output)
+
+
+def _pose_backward(ctx, gR, gp):
+    nodes, mids, h, Rs, ps = ctx.saved_tensors
+    gR = torch.zeros_like(Rs) if gR is None else gR
+    gp = torch.zeros_like(ps) if gp is None else gp
+    return torch.ops.tdcr.pose_chain_backward(nodes, mids, h, Rs, ps, gR, gp)
+
+
+pose_chain.register_autograd(_pose_backward, setup_context=_pose_setup)
