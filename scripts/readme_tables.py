@@ -17,7 +17,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 LABEL = {"paper_plane": "paper_plane (S = 41, 32 collocation points)",
-         "paper_pleural": "paper_pleural (S = 81, pointwise solve, insertion + rotation)"}
+         "paper_pleural": "paper_pleural (S = 81, 48 collocation points, insertion + rotation)"}
 
 
 def _fk_cell(runs, dtype, backend, batch):

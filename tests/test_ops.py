@@ -138,12 +138,13 @@ def test_fk_backward_is_the_operators_and_float32_works():
     q = r64.q_lower + (r64.q_upper - r64.q_lower) * (0.1 + 0.8 * torch.rand(8, 5, generator=g, dtype=torch.float64))
     q64 = q.clone().requires_grad_(True)
     tip = r64.fk(q64).tip
-    names = set()
+    names, seen = set(), set()
     stack = [tip.grad_fn]
     while stack:
         fn = stack.pop()
-        if fn is None or fn.name() in names:
+        if fn is None or id(fn) in seen:
             continue
+        seen.add(id(fn))
         names.add(fn.name())
         stack += [f for f, _ in fn.next_functions]
     assert any("tdcr_strain_solve" in n for n in names) and any("tdcr_pose_chain" in n for n in names), names

@@ -184,17 +184,18 @@ def strain_adjoint(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, 
     return gtau, gr
 
 
-def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: Tensor, gR: Tensor,
-                        gp: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: Tensor, gR: Tensor | None,
+                        gp: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Backward of :func:`pose_chain` (see ``csrc/pose_chain.c``): from its inputs, its outputs
-    ``Rs (B, K+1, 3, 3)``, ``ps (B, K+1, 3)`` and their cotangents ``gR``, ``gp``, the cotangents
+    ``Rs (B, K+1, 3, 3)``, ``ps (B, K+1, 3)`` and their cotangents ``gR``, ``gp`` (``None``: zero), the cotangents
     of ``nodes (6, K+1, B)``, ``mids (6, K, B)`` (contiguous), ``h`` (shaped like ``h``) and
     ``R0 (B, 3, 3)``."""
-    _check_cpu("pose_chain_backward", nodes, mids, h, Rs, ps, gR, gp)
+    _check_cpu("pose_chain_backward", nodes, mids, h, Rs, ps, *(t for t in (gR, gp) if t is not None))
     _, S, B = nodes.shape
     K = S - 1
     if (tuple(mids.shape) != (6, K, B) or tuple(Rs.shape) != (B, S, 3, 3) or tuple(ps.shape) != (B, S, 3)
-            or gR.shape != Rs.shape or gp.shape != ps.shape or h.numel() not in (1, B)):
+            or (gR is not None and gR.shape != Rs.shape) or (gp is not None and gp.shape != ps.shape)
+            or h.numel() not in (1, B)):
         raise ValueError(f"native pose_chain_backward: shapes nodes {tuple(nodes.shape)}, mids {tuple(mids.shape)}, "
                          f"h {tuple(h.shape)}, Rs {tuple(Rs.shape)}, ps {tuple(ps.shape)} do not match")
     if nodes.stride(2) != 1 and B > 1:
@@ -202,13 +203,15 @@ def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: 
     if mids.stride(2) != 1 and B > 1:
         mids = mids.contiguous()
     hf = h.reshape(-1).contiguous()
-    Rs, ps, gR, gp = (t.contiguous() for t in (Rs, ps, gR, gp))
+    Rs, ps = Rs.contiguous(), ps.contiguous()
+    gR, gp = (None if t is None else t.contiguous() for t in (gR, gp))
     dt = nodes.dtype
     g_nodes, g_mids = torch.empty(6, S, B, dtype=dt), torch.empty(6, K, B, dtype=dt)
     gh, gR0 = torch.empty(B, dtype=dt), torch.empty(B, 3, 3, dtype=dt)
     _lib("pose_chain_backward", _TYPES[dt])(B, K, nodes.data_ptr(), nodes.stride(0), nodes.stride(1), mids.data_ptr(),
                                             mids.stride(0), mids.stride(1), hf.data_ptr(), 1 if hf.numel() > 1 else 0,
-                                            Rs.data_ptr(), ps.data_ptr(), gR.data_ptr(), gp.data_ptr(),
+                                            Rs.data_ptr(), ps.data_ptr(), None if gR is None else gR.data_ptr(),
+                                            None if gp is None else gp.data_ptr(),
                                             g_nodes.data_ptr(), g_mids.data_ptr(), gh.data_ptr(), gR0.data_ptr(),
                                             torch.get_num_threads())
     gh = gh.sum().reshape(h.shape) if h.numel() == 1 else gh.reshape(h.shape)

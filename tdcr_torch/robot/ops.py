@@ -202,9 +202,9 @@ def _(nodes, mids, h, R0):
 
 
 @torch.library.custom_op("tdcr::pose_chain_backward", mutates_args=(), device_types="cpu")
-def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: Tensor, gR: Tensor,
-                        gp: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Cotangents of ``nodes``, ``mids``, ``h`` and ``R0`` from those of the node poses
+def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: Tensor, gR: Optional[Tensor],
+                        gp: Optional[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Cotangents of ``nodes``, ``mids``, ``h`` and ``R0`` from those of the node poses (``None``: zero)
     (:func:`tdcr_torch.robot.native.pose_chain_backward`: the composition's reverse sweep and
     each segment's exponential and Magnus step in closed form, one C pass)."""
     return native.pose_chain_backward(nodes, mids, h, Rs, ps, gR, gp)
@@ -223,8 +223,6 @@ def _pose_setup(ctx, inputs, output):
 
 def _pose_backward(ctx, gR, gp):
     nodes, mids, h, Rs, ps = ctx.saved_tensors
-    gR = torch.zeros_like(Rs) if gR is None else gR
-    gp = torch.zeros_like(ps) if gp is None else gp
     return torch.ops.tdcr.pose_chain_backward(nodes, mids, h, Rs, ps, gR, gp)
 
 

@@ -28,7 +28,7 @@
 #ifndef REAL
 #define REAL double
 #endif
-#define BLK 32
+#define BLK 8
 
 /* Taylor coefficients (-1)^k / (2k+1)!, (2k+2)!, (2k+3)!, k = 0..7 */
 static const double CA[8] = {1.0, -1.0 / 6, 1.0 / 120, -1.0 / 5040, 1.0 / 362880, -1.0 / 39916800,
@@ -138,7 +138,7 @@ void tdcr_pose_chain(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64
 }
 
 /* Backward pass of tdcr_pose_chain: from the cotangents gR (B, K+1, 3, 3) and gp (B, K+1, 3) of
- * the node poses to those of the strains at the nodes (g_nodes (6, K+1, B), contiguous), at the
+ * the node poses (either may be NULL: zero) to those of the strains at the nodes (g_nodes (6, K+1, B), contiguous), at the
  * midpoints (g_mids (6, K, B)), of h (gh (B), per configuration) and of R0 (gR0 (B, 3, 3)).
  *
  * Reverse sweep of the composition R_{j+1} = R_j A_j, p_{j+1} = p_j + R_j b_j from the tip:
@@ -149,8 +149,8 @@ void tdcr_pose_chain(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64
  * finite differences):
  *     R = I + A phi^ + B phi^2, t = rho + B phi x rho + C phi x (phi x rho), A, B, C of th^2 = |phi|^2;
  *     rho = h/6 (v0 + 4 vm + v1) + h^2/12 (u0 x v1 - u1 x v0), phi = h/6 (u0 + 4 um + u1) + h^2/12 u0 x u1.
- * Strains are read with the forward's strides (ncs, njs; mcs, mjs); one configuration per
- * iteration of the parallel loop. */
+ * Strains are read with the forward's strides (ncs, njs; mcs, mjs); a block of BLK
+ * configurations per iteration of the parallel loop, swept together segment by segment. */
 static inline void cross3(const REAL *a, const REAL *b, REAL *o)
 {
     o[0] = a[1] * b[2] - a[2] * b[1];
@@ -166,15 +166,27 @@ void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t n
                               REAL *restrict g_nodes, REAL *restrict g_mids, REAL *restrict gh,
                               REAL *restrict gR0, int nthreads)
 {
-    const int64_t S = K + 1;
+    const int64_t S = K + 1, nblk = (B + BLK - 1) / BLK;
 #pragma omp parallel for num_threads(nthreads) schedule(static)
-    for (int64_t b = 0; b < B; ++b) {
-        REAL G[9], g[3], carry[6] = {0, 0, 0, 0, 0, 0}, ghb = 0;
-        const REAL *gRb = gR + b * S * 9, *gpb = gp + b * S * 3, *Rb = Rs + b * S * 9, *pb = ps + b * S * 3;
-        const REAL hb = h[b * hs], w = hb / 6, c = hb * hb / 12;
-        for (int q = 0; q < 9; ++q) G[q] = gRb[K * 9 + q];
-        for (int q = 0; q < 3; ++q) g[q] = gpb[K * 3 + q];
-        for (int64_t j = K - 1; j >= 0; --j) {
+    for (int64_t blk = 0; blk < nblk; ++blk) {
+    /* a block of BLK configurations side by side: the strains of a segment are one cache line
+     * per component for the block (the batch index is contiguous) */
+    const int64_t b0 = blk * BLK, nl = B - b0 < BLK ? B - b0 : BLK;
+    REAL Gs[BLK][9], gs[BLK][3], carrys[BLK][6], ghs[BLK];
+    for (int64_t l = 0; l < nl; ++l) {
+        const int64_t b = b0 + l;
+        for (int q = 0; q < 9; ++q) Gs[l][q] = gR ? gR[(b * S + K) * 9 + q] : 0;
+        for (int q = 0; q < 3; ++q) gs[l][q] = gp ? gp[(b * S + K) * 3 + q] : 0;
+        for (int q = 0; q < 6; ++q) carrys[l][q] = 0;
+        ghs[l] = 0;
+    }
+    for (int64_t j = K - 1; j >= 0; --j) {
+        for (int64_t l = 0; l < nl; ++l) {
+            const int64_t b = b0 + l;
+            REAL *G = Gs[l], *g = gs[l], *carry = carrys[l];
+            const REAL *gRb = gR ? gR + b * S * 9 : 0, *gpb = gp ? gp + b * S * 3 : 0;
+            const REAL *Rb = Rs + b * S * 9, *pb = ps + b * S * 3;
+            const REAL hb = h[b * hs], w = hb / 6, c = hb * hb / 12;
             const REAL *R = Rb + j * 9, *Rn = Rb + (j + 1) * 9;
             REAL A[9], bt[3], Ab[9], bb[3], dp[3];
             for (int q = 0; q < 3; ++q) dp[q] = pb[(j + 1) * 3 + q] - pb[j * 3 + q];
@@ -189,10 +201,11 @@ void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t n
             REAL Gn[9];
             for (int i = 0; i < 3; ++i)
                 for (int k = 0; k < 3; ++k)
-                    Gn[3 * i + k] = gRb[j * 9 + 3 * i + k] + G[3 * i] * A[3 * k] + G[3 * i + 1] * A[3 * k + 1] +
+                    Gn[3 * i + k] = (gRb ? gRb[j * 9 + 3 * i + k] : 0) + G[3 * i] * A[3 * k] + G[3 * i + 1] * A[3 * k + 1] +
                                     G[3 * i + 2] * A[3 * k + 2] + g[i] * bt[k];
             for (int q = 0; q < 9; ++q) G[q] = Gn[q];
-            for (int q = 0; q < 3; ++q) g[q] += gpb[j * 3 + q];
+            if (gpb)
+                for (int q = 0; q < 3; ++q) g[q] += gpb[j * 3 + q];
             /* the segment's twist */
             REAL v0[3], u0[3], v1[3], u1[3], vm[3], um[3];
             for (int i = 0; i < 3; ++i) {
@@ -261,10 +274,14 @@ void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t n
                 g_mids[i * K * B + j * B + b] = 4 * w * rhob[i];
                 g_mids[(3 + i) * K * B + j * B + b] = 4 * w * phib[i];
             }
-            ghb += dot3(rhob, sv) / 6 + hb / 6 * dot3(rhob, bv) + dot3(phib, su) / 6 + hb / 6 * dot3(phib, bu);
+            ghs[l] += dot3(rhob, sv) / 6 + hb / 6 * dot3(rhob, bv) + dot3(phib, su) / 6 + hb / 6 * dot3(phib, bu);
         }
-        for (int i = 0; i < 6; ++i) g_nodes[i * S * B + b] = carry[i];
-        gh[b] = ghb;
-        for (int q = 0; q < 9; ++q) gR0[b * 9 + q] = G[q];
+    }
+    for (int64_t l = 0; l < nl; ++l) {
+        const int64_t b = b0 + l;
+        for (int i = 0; i < 6; ++i) g_nodes[i * S * B + b] = carrys[l][i];
+        gh[b] = ghs[l];
+        for (int q = 0; q < 9; ++q) gR0[b * 9 + q] = Gs[l][q];
+    }
     }
 }
