@@ -10,6 +10,7 @@
     tdcr fit|validate|test|predict --config configs/<task>/<model>.yaml   (LightningCLI)
     tdcr plan --ckpt PATH --context k1,k2,... [--out plan.json|plan.csv]
     tdcr evaluate --ckpt PATH --data DIR [--split test] --out eval.json   # the paper's metric, the authors' way
+    tdcr teleop --task eight --out data/mine --n 20 [--headless] [--udp-port 9870]  # record in the browser / UDP
     tdcr experiments table1|fig3|fig5|all|robot [--quick] [--out reports]  # the paper's experiments (all), with
                                                                           # controls; robot: training through the robot
     tdcr pipeline [--task eight] [--out runs/pipeline]   # the main job: demos -> 3 models -> test -> plan
@@ -155,6 +156,30 @@ def _task(args):
     elif getattr(args, "mesh_transform", None) or getattr(args, "mesh_scale", 1.0) != 1.0:
         raise _UsageError("--mesh-scale/--mesh-transform need --mesh FILE")
     return load_task(args.task, **over) if over else load_task(args.task)
+
+
+def _cmd_teleop(args) -> int:
+    """``tdcr teleop``: returns the exit status (events went to stdout as JSON lines)."""
+    from .teleop import Mapping, run_teleop
+    from .utils.io import check_output_dir
+
+    task = _task(args)
+    robot = None
+    if args.robot:
+        from .robot import TendonRobot, load_robot
+
+        robot = TendonRobot(load_robot(args.robot))
+    offset = _floats(args.map_offset, "--map-offset") if args.map_offset else [0.0, 0.0, 0.0]
+    if len(offset) != 3:
+        raise _UsageError(f"--map-offset: expected three numbers x,y,z (m), got {args.map_offset!r}")
+    mapping = Mapping(scale=args.map_scale, offset=tuple(offset))
+    if not 1 <= args.port <= 65535 or not 0 <= args.udp_port <= 65535:
+        raise _UsageError(f"--port/--udp-port: expected 1..65535 (UDP 0: any free port), got {args.port}, {args.udp_port}")
+    if not args.rate > 0:
+        raise _UsageError(f"--rate: must be > 0 (Hz), got {args.rate}")
+    check_output_dir(args.out, "--out")
+    return run_teleop(task, args.out, args.n, robot=robot, host=args.host, port=args.port, udp_port=args.udp_port,
+                      headless=args.headless, mapping=mapping, seed=args.seed, rate_hz=args.rate)
 
 
 def _cmd_demos_generate(args) -> dict:
@@ -320,6 +345,23 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--quick", action="store_true", help="a small version (CI): 2 seeds, fewer epochs and contexts")
     ex.add_argument("--out", default="reports", help="report folder (default reports)")
     ex.add_argument("--quiet", action="store_true")
+    tp = sub.add_parser("teleop", help="record demonstrations in the browser (viser) or from a device over UDP")
+    tp.add_argument("--task", required=True, help="eight | double_sphere | pleural | a task YAML file")
+    tp.add_argument("--robot", default=None, help="robot file (default: the task's)")
+    tp.add_argument("--mesh", default=None, help="pleural task: anatomy mesh (STL/OBJ/PLY)")
+    tp.add_argument("--mesh-scale", type=float, default=1.0, help="mesh units to metres (3D Slicer mm: 0.001)")
+    tp.add_argument("--mesh-transform", default=None, help="'x y z roll pitch yaw' or 16 numbers (4x4) into the robot frame")
+    tp.add_argument("--start-point", default=None, help="nominal start x,y,z on the mesh (default: chosen reachable)")
+    tp.add_argument("--out", required=True, help="dataset folder (created, or appended to)")
+    tp.add_argument("--n", type=int, default=20, help="demonstrations to record, then exit 0 (default 20)")
+    tp.add_argument("--host", default="127.0.0.1", help="web app and UDP address (default 127.0.0.1: this machine)")
+    tp.add_argument("--port", type=int, default=8080, help="web app port (default 8080)")
+    tp.add_argument("--udp-port", type=int, default=9870, help="device port (default 9870; 0: any free one)")
+    tp.add_argument("--headless", action="store_true", help="serve without opening a browser (devices, tests)")
+    tp.add_argument("--map-scale", type=float, default=1.0, help="device to robot scale (the authors' haptic: 0.5)")
+    tp.add_argument("--map-offset", default=None, help="device to robot translation x,y,z (m)")
+    tp.add_argument("--seed", type=int, default=0, help="seed of the context sampler")
+    tp.add_argument("--rate", type=float, default=30.0, help="ticks per second: IK, scene, samples (default 30)")
     dm = sub.add_parser("demos", help="scripted demonstrations: generate and inspect datasets")
     dsub = dm.add_subparsers(dest="demos_cmd", required=True)
     g = dsub.add_parser("generate", help="record scripted demonstrations into a dataset folder")
@@ -360,6 +402,8 @@ def main(argv: list[str] | None = None) -> int:
 
             return lightning_main(argv)
         args = _parser().parse_args(argv)
+        if args.cmd == "teleop":
+            return _cmd_teleop(args)
         if args.cmd == "demos":
             out = {"generate": _cmd_demos_generate, "show": _cmd_demos_show}[args.demos_cmd](args)
         else:
