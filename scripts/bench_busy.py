@@ -13,6 +13,7 @@ The issue's target: <= 1.6x slowdown with one core taken.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -45,6 +46,21 @@ def _spin(stop):
     x = 0
     while not stop.is_set():
         x += 1
+
+
+@contextlib.contextmanager
+def one_core_busy():
+    """Another process spinning on one core for the duration of the block (the other scripts'
+    ``--busy`` measurements use this too)."""
+    stop = mp.Event()
+    p = mp.Process(target=_spin, args=(stop,))
+    p.start()
+    time.sleep(0.3)
+    try:
+        yield
+    finally:
+        stop.set()
+        p.join()
 
 
 def _run(code: str) -> float:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
-from bench_busy import _spin  # noqa: E402
+from bench_busy import one_core_busy  # noqa: E402
 from bench_kinematics import _time  # noqa: E402  (median of repeats after a warm-up call)
 from tdcr_torch.utils.io import write_json_atomic  # noqa: E402
 from tdcr_torch.evaluation.frechet import frechet  # noqa: E402
@@ -62,15 +61,8 @@ def main():
     res = {"pairs": 1000, "points": 200, "max_abs_diff_equal_lengths_m": float(np.abs(frechet(P[:n], Q[:n]).numpy() - ref).max()),
            "max_abs_diff_unequal_lengths_m": float(np.abs(frechet(P[:n], Q[:n], pl, ql).numpy() - ref_r).max()),
            "quiet": measure(P, Q, sm, n, args.repeat)}
-    stop = mp.Event()
-    p = mp.Process(target=_spin, args=(stop,))
-    p.start()
-    time.sleep(0.3)
-    try:
+    with one_core_busy():
         res["one_core_busy"] = measure(P, Q, sm, n, args.repeat)
-    finally:
-        stop.set()
-        p.join()
     print(write_json_atomic(args.out, res) if args.out else json.dumps(res, indent=2))
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import statistics
 import sys
 import tempfile
@@ -27,12 +26,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def _spin(stop):
-    x = 0
-    while not stop.is_set():
-        x += 1
+sys.path.insert(0, str(ROOT / "scripts"))
 
 
 def _fit(config: str, data: str, epochs: int) -> dict:
@@ -101,15 +95,10 @@ def main() -> None:
     args = ap.parse_args()
     res = {"epochs": args.epochs, "repeat": args.repeat, "quiet": measure(args.tasks, args.epochs, args.repeat)}
     if args.busy:
-        stop = mp.Event()
-        p = mp.Process(target=_spin, args=(stop,))
-        p.start()
-        time.sleep(0.3)
-        try:
+        from bench_busy import one_core_busy
+
+        with one_core_busy():
             res["one_core_busy"] = measure(args.tasks, args.epochs, args.repeat)
-        finally:
-            stop.set()
-            p.join()
     from tdcr_torch.utils.io import write_json_atomic
 
     print(write_json_atomic(args.out, res) if args.out else json.dumps(res, indent=2))

@@ -176,12 +176,14 @@ def test_fit_through_the_robot(tmp_path, robot_eight):
 
 
 def test_robot_loss_bad_config_is_one_line_exit_2(tmp_path, robot_eight, capsys):
-    base = ["fit", "--data.data_dir", str(robot_eight), "--trainer.logger.init_args.save_dir", str(tmp_path),
-            "--trainer.max_epochs", "1"]
-    assert main([*base, "--config", "eight/mlp_robot", "--model.ik", json.dumps({"mode": "magic"})]) == 2
+    def args(config, *extra):  # the config first: later flags override it
+        return ["fit", "--config", config, "--data.data_dir", str(robot_eight), "--trainer.logger.init_args.save_dir",
+                str(tmp_path), "--trainer.max_epochs", "1", *extra]
+
+    assert main(args("eight/mlp_robot", "--model.ik", json.dumps({"mode": "magic"}))) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "ik.mode" in err[0], err
-    assert main([*base, "--config", "eight/ridge", "--model.lambda_exec", "1.0"]) == 2
+    assert main(args("eight/ridge", "--model.lambda_exec", "1.0")) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "lambda_config, lambda_exec" in err[0], err
 

@@ -65,19 +65,18 @@ def test_session_records_valid_teleoperated_demonstrations(tmp_path):
     the curve; discard keeps nothing; n reached -> done."""
     events = []
     s = TeleopSession(load_task("eight"), tmp_path / "d", n=2, on_event=events.append)
-    curve = s.ideal_curve(80)
-    s.record(now=0.0)
-    for i, p in enumerate(curve):
-        s.set_handle(p)
-        s.tick(now=0.05 * (i + 1))
-    s.discard()
-    assert len(list((tmp_path / "d" / "demos").glob("*.npz"))) == 0
-    for k in range(2):
-        curve = s.ideal_curve(80)
+
+    def draw():  # the handle along the current context's ideal curve, recording at 20 Hz
         s.record(now=0.0)
-        for i, p in enumerate(curve):
+        for i, p in enumerate(s.ideal_curve(80)):
             s.set_handle(p)
             s.tick(now=0.05 * (i + 1))
+
+    draw()
+    s.discard()
+    assert len(list((tmp_path / "d" / "demos").glob("*.npz"))) == 0
+    for _ in range(2):
+        draw()
         s.stop()
     assert s.done and [e["event"] for e in events].count("saved") == 2 and events[-1]["event"] == "done"
     ds = load_dataset(tmp_path / "d")

@@ -55,7 +55,7 @@ from ..evaluation.metrics import (dense_execution, eight_scores, execute_from_re
 from ..models import LinearRidge, RBFKernelRidge, TrajectoryNetwork
 from ..robot import TendonRobot
 from ..tasks import load_task
-from ..utils.io import write_bytes_atomic, write_json_atomic, write_text_atomic
+from ..utils.io import write_text_atomic
 
 __all__ = ["run_experiment", "EXPERIMENTS", "PAPER", "ARCHS", "robot_settings"]
 

@@ -107,6 +107,12 @@ def _routing_args(name: str, N: int, B: int, P: int, parts) -> tuple[list, int]:
     return parts, (P if parts[0].shape[1] == B and B > 1 else 0)
 
 
+def _batch_last(t: Tensor, B: int) -> Tensor:
+    """``t`` with a unit batch stride (last dimension), as the pose-chain kernels read it; any
+    other strides are kept."""
+    return t.contiguous() if t.stride(-1) != 1 and B > 1 else t
+
+
 def newton_solve(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
                  kse: Tensor, kbt: Tensor, *, tol: float, max_iter: int) -> tuple[Tensor, Tensor, Tensor]:
     """Newton iterations of the local equilibrium in C, updating ``x`` **in place**: each
@@ -198,10 +204,7 @@ def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: 
             or h.numel() not in (1, B)):
         raise ValueError(f"native pose_chain_backward: shapes nodes {tuple(nodes.shape)}, mids {tuple(mids.shape)}, "
                          f"h {tuple(h.shape)}, Rs {tuple(Rs.shape)}, ps {tuple(ps.shape)} do not match")
-    if nodes.stride(2) != 1 and B > 1:
-        nodes = nodes.contiguous()
-    if mids.stride(2) != 1 and B > 1:
-        mids = mids.contiguous()
+    nodes, mids = _batch_last(nodes, B), _batch_last(mids, B)
     hf = h.reshape(-1).contiguous()
     Rs, ps = Rs.contiguous(), ps.contiguous()
     gR, gp = (None if t is None else t.contiguous() for t in (gR, gp))
@@ -310,10 +313,7 @@ def pose_chain(nodes: Tensor, mids: Tensor, h: Tensor, R0: Tensor) -> tuple[Tens
     if tuple(mids.shape) != (6, K, B) or tuple(R0.shape) != (B, 3, 3) or h.numel() not in (1, B) or nodes.shape[0] != 6:
         raise ValueError(f"native pose_chain: shapes nodes {tuple(nodes.shape)}, mids {tuple(mids.shape)}, "
                          f"h {tuple(h.shape)}, R0 {tuple(R0.shape)} do not match (6, K+1, B), (6, K, B), (B|1,), (B, 3, 3)")
-    if nodes.stride(2) != 1 and B > 1:
-        nodes = nodes.contiguous()
-    if mids.stride(2) != 1 and B > 1:
-        mids = mids.contiguous()
+    nodes, mids = _batch_last(nodes, B), _batch_last(mids, B)
     h = h.reshape(-1).contiguous()
     if R0.stride()[1:] != (3, 1) or (B > 1 and R0.stride(0) not in (0, 9)):
         R0 = R0.contiguous()

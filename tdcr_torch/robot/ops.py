@@ -42,6 +42,14 @@ __all__ = ["strain_solve", "pose_chain", "routing", "tendon_speeds", "strain_adj
            "tendon_speeds_backward", "routing_backward"]
 
 
+def _routing_cotangents(grs: list[Tensor], rx: Tensor, B: int, want: bool) -> list[Tensor]:
+    """Per-point routing cotangents ``(N, B, P)`` shaped like the routing: summed over the batch
+    for a routing shared by it ``(N, 1, P)``; zeros when not wanted."""
+    if not want:
+        return [torch.zeros_like(rx) for _ in range(4)]
+    return [g.sum(1, keepdim=True) if rx.shape[1] == 1 and B > 1 else g for g in grs]
+
+
 # ---------------------------------------------------------------------- strain solve
 @torch.library.custom_op("tdcr::strain_solve", mutates_args=(), device_types="cpu")
 def strain_solve(tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor, kse: Tensor, kbt: Tensor,
@@ -67,15 +75,11 @@ def strain_adjoint(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, 
                    kbt: Tensor, gx: Tensor, want_routing: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Cotangents of ``tau (B, N)`` and of the routing components (shaped like ``rx``; zeros
     unless ``want_routing``) from the cotangent ``gx (6, B, P)`` of a solution ``x``."""
-    N, (_, B, P) = tau.shape[1], x.shape
+    B = x.shape[1]
     gtau, grs = native.strain_adjoint(x.contiguous(), tau.T.contiguous(), rx, ry, rdx, rdy, kse, kbt,
                                       gx.contiguous(), want_routing)
     gtau = gtau.sum(-1).T.contiguous()  # (N, B, P) -> (B, N)
-    if want_routing:
-        grs = [g.sum(1, keepdim=True) if rx.shape[1] == 1 and B > 1 else g for g in grs]
-    else:
-        grs = [torch.zeros_like(rx) for _ in range(4)]
-    return (gtau, *grs)
+    return (gtau, *_routing_cotangents(grs, rx, B, want_routing))
 
 
 @strain_adjoint.register_fake
@@ -156,12 +160,7 @@ def tendon_speeds_backward(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: 
                            want_routing: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Cotangents of ``x`` and (zeros unless ``want_routing``) of the routing components."""
     gx, grs = native.tendon_speeds_backward(x, rx, ry, rdx, rdy, gna, gnv, want_routing)
-    B = x.shape[1]
-    if want_routing:
-        grs = [g.sum(1, keepdim=True) if rx.shape[1] == 1 and B > 1 else g for g in grs]
-    else:
-        grs = [torch.zeros_like(rx) for _ in range(4)]
-    return (gx, *grs)
+    return (gx, *_routing_cotangents(grs, rx, x.shape[1], want_routing))
 
 
 @tendon_speeds_backward.register_fake

@@ -184,7 +184,8 @@ class TeleopApp:
             B = _np(env.from_plane(torch.tensor([[a, 0.0, b] for a, b in box], dtype=torch.float64)))
             segs = np.stack([np.stack((B[i], B[(i + 1) % 4])) for i in range(4)])
             self._env_nodes.append(sc.add_line_segments("/env/box", points=segs.astype(np.float32),
-                                                        colors=(90, 90, 90), line_width=1.5))
+                                                        colors=(90, 90, 90), thickness=1.5,
+                                                        thickness_units="screen"))
         elif isinstance(env, SphereUnion):
             for i, sp in enumerate(env.spheres):
                 self._env_nodes.append(sc.add_icosphere(f"/env/sphere{i}", radius=float(sp.radius),

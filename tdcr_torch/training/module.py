@@ -33,7 +33,7 @@ hyperparameters with the final metrics (``val/best_frechet``), no ``hp_metric`` 
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Callable
 
 import lightning.pytorch as pl
 import torch
