@@ -226,7 +226,7 @@ def test_browser_drag_moves_the_tip_and_record_stop_saves(tmp_path):
         return ((d @ r) / (z * t * cam.aspect) + 1) / 2 * W, (1 - (d @ u) / (z * t)) / 2 * H
 
     def button(page, name):  # viser renders its panel twice (desktop, mobile): the visible one
-        return page.locator("button:visible", has_text=re.compile(f"^{name}$")).first
+        return page.locator("button:visible", has_text=re.compile(f"^{re.escape(name)}$")).first
 
     with pw.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=[
@@ -279,3 +279,59 @@ def test_browser_drag_moves_the_tip_and_record_stop_saves(tmp_path):
     ds = load_dataset(tmp_path / "web")
     assert len(ds) == 1 and ds[0].meta["source"] == "teleoperated" and len(ds[0].t) >= 10
     assert float((ds[0].tip[-1] - ds[0].tip[0]).norm()) > 5e-3  # the drag is in the recording
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no Chromium (CI installs Debian's chromium)")
+def test_second_browser_and_a_disconnect_lose_nothing(tmp_path):
+    """Two browsers on one recorder: the first records, closes mid-recording (a disconnect); the
+    second stops, and the demonstration is saved; a third connects afterwards and sees the next
+    context."""
+    pw = pytest.importorskip("playwright.sync_api")
+    from tdcr_torch.teleop.app import TeleopApp
+
+    events = []
+    session = TeleopSession(load_task("double_sphere"), tmp_path / "two", n=2)
+    app = TeleopApp(session, port=_free_port(), udp_port=0, rate_hz=30, emit=events.append)
+    th = threading.Thread(target=app.run, kwargs={"max_seconds": 120}, daemon=True)
+    th.start()
+
+    def button(page, name):
+        return page.locator("button:visible", has_text=re.compile(f"^{re.escape(name)}$")).first
+
+    with pw.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=[
+            "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync", "--no-first-run"])
+        try:
+            pages = [browser.new_page(viewport={"width": 900, "height": 650}) for _ in range(2)]
+            for pg in pages:
+                pg.goto(app.url)
+                button(pg, "Record").wait_for(timeout=60000)
+            deadline = time.time() + 30
+            while app.clients < 2 and time.time() < deadline:
+                time.sleep(0.1)
+            assert app.clients == 2
+            button(pages[0], "Record").click()
+            for _ in range(5):
+                button(pages[0], "+z").click()
+                time.sleep(0.15)
+            pages[0].close()  # a browser goes away mid-recording
+            deadline = time.time() + 30
+            while app.clients > 1 and time.time() < deadline:
+                time.sleep(0.1)
+            assert app.clients == 1 and session.state.recording
+            button(pages[1], "Stop").click()
+            deadline = time.time() + 30
+            while not any(e["event"] == "saved" for e in events) and time.time() < deadline:
+                time.sleep(0.1)
+            third = browser.new_page()
+            third.goto(app.url)
+            button(third, "Record").wait_for(timeout=60000)
+        finally:
+            browser.close()
+    app.session.n = app.session.state.saved  # end the loop
+    th.join(timeout=30)
+    ds = load_dataset(tmp_path / "two")
+    assert len(ds) == 1 and ds[0].meta["source"] == "teleoperated" and len(ds[0].t) >= 5
+    assert float(ds[0].tip[-1, 2] - ds[0].tip[0, 2]) > 4e-3  # the five 2 mm nudges along +z
+    assert session.state.context_index == 2

@@ -126,13 +126,11 @@ void tdcr_pose_chain(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64
                      int64_t mcs, int64_t mjs, const REAL *h, int64_t hs, const REAL *R0, int64_t r0s,
                      REAL *Rs, REAL *ps, int nthreads)
 {
-    const int64_t blocks = (B + BLK - 1) / BLK;
-    if (nthreads > blocks) nthreads = (int)blocks;
+    const int64_t blocks = (B + BLK - 1) / BLK, per = 4; /* chunks of 4 blocks, taken as threads free up */
     if (nthreads < 1) nthreads = 1;
-    const int64_t per = (blocks + nthreads - 1) / nthreads * BLK;
-#pragma omp parallel for num_threads(nthreads) schedule(static, 1)
-    for (int w = 0; w < nthreads; ++w) {
-        const int64_t lo = w * per < B ? w * per : B, hi = lo + per < B ? lo + per : B;
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 1)
+    for (int64_t w = 0; w < (blocks + per - 1) / per; ++w) {
+        const int64_t lo = w * per * BLK, hi = lo + per * BLK < B ? lo + per * BLK : B;
         chain_range(lo, hi, B, K, nodes, ncs, njs, mids, mcs, mjs, h, hs, R0, r0s, Rs, ps);
     }
 }
@@ -167,7 +165,7 @@ void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t n
                               REAL *restrict gR0, int nthreads)
 {
     const int64_t S = K + 1, nblk = (B + BLK - 1) / BLK;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 4)
     for (int64_t blk = 0; blk < nblk; ++blk) {
     /* a block of BLK configurations side by side: the strains of a segment are one cache line
      * per component for the block (the batch index is contiguous) */

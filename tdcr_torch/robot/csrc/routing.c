@@ -19,7 +19,7 @@ void tdcr_routing(int64_t B, int64_t P, int64_t N, int64_t KC, const REAL *restr
                   REAL *restrict rdy, int nthreads)
 {
     const int64_t BP = B * P;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 16)
     for (int64_t b = 0; b < B; ++b) {
         for (int64_t n = 0; n < N; ++n) {
             const REAL *tc = theta_c + n * KC, *dc = dist_c + n * KC;
@@ -51,7 +51,7 @@ void tdcr_routing_backward(int64_t B, int64_t P, int64_t N, int64_t KC, const RE
                            REAL *restrict gs, int nthreads)
 {
     const int64_t BP = B * P, NBP = N * BP;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 16)
     for (int64_t b = 0; b < B; ++b) {
         for (int64_t p = 0; p < P; ++p) gs[b * P + p] = 0;
         for (int64_t n = 0; n < N; ++n) {

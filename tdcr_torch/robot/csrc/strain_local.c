@@ -127,7 +127,7 @@ void tdcr_newton_solve(int64_t B, int64_t P, REAL *restrict x, const REAL *restr
                        int64_t *restrict iters, int nthreads)
 {
     const int64_t BP = B * P, ns = rb ? BP : P;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 16)
     for (int64_t b = 0; b < B; ++b) {
         BATCH_SETUP
         REAL *xo = x + b * P;
@@ -166,7 +166,7 @@ void tdcr_strain_tangents(int64_t B, int64_t P, const REAL *restrict x, const RE
                           const REAL *restrict kbt, REAL *restrict out, int nthreads)
 {
     const int64_t BP = B * P, ns = rb ? BP : P;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 16)
     for (int64_t b = 0; b < B; ++b) {
         BATCH_SETUP
         REAL *restrict ob_out = out + b * P;
@@ -193,7 +193,7 @@ void tdcr_tendon_speeds(int64_t B, int64_t P, const REAL *restrict x, const REAL
                         REAL *restrict na, REAL *restrict nv, int nthreads)
 {
     const int64_t BP = B * P, ns = rb ? BP : P;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 16)
     for (int64_t b = 0; b < B; ++b) {
         const REAL *xb = x + b * P;
         const int64_t ob = b * rb;
@@ -230,7 +230,7 @@ void tdcr_strain_adjoint(int64_t B, int64_t P, const REAL *restrict x, const REA
                          int want_routing, int nthreads)
 {
     const int64_t BP = B * P, ns = rb ? BP : P;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 16)
     for (int64_t b = 0; b < B; ++b) {
         BATCH_SETUP
         const REAL *gxb = gx + b * P;
@@ -275,7 +275,7 @@ void tdcr_tendon_speeds_backward(int64_t B, int64_t P, const REAL *restrict x, c
                                  int want_routing, int nthreads)
 {
     const int64_t BP = B * P, ns = rb ? BP : P;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 16)
     for (int64_t b = 0; b < B; ++b) {
         const REAL *xb = x + b * P;
         REAL *gxb = gx + b * P;
