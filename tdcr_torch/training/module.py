@@ -175,10 +175,13 @@ class TrajectoryLearner(pl.LightningModule):
             opt = self.optimizers()
             opt.zero_grad()
             Q, idx = (batch[2], batch[3]) if len(batch) > 3 else (None, None)
-            terms = self._objective(self.model(X), T, Q, idx)
+            with self._net_threads(len(X)):  # the network's own operations: one thread when small
+                pred = self.model(X)
+            terms = self._objective(pred, T, Q, idx)  # the IK chooses its own threads
             loss = terms.pop("loss")
-            self.manual_backward(loss)
-            opt.step()
+            with self._net_threads(len(X)):
+                self.manual_backward(loss)
+                opt.step()
         self.log("train/loss", loss.float(), prog_bar=True, on_epoch=True, on_step=False, batch_size=len(X),
                  sync_dist=True)
         if terms and self._objective.active:  # summed here, logged once per epoch (on_train_epoch_end)
@@ -187,6 +190,15 @@ class TrajectoryLearner(pl.LightningModule):
                 s, c = self._term_sums.get(k, (0.0, 0))
                 self._term_sums[k] = (s + v.detach().double().cpu() * n, c + n)
         return loss
+
+    def _net_threads(self, batch: int):
+        """:func:`~tdcr_torch.utils.threads.threads_for` sized by the network's work (batch ×
+        activations): a small network's many tiny operations on two OpenMP threads wait for a
+        descheduled thread when another process holds a core."""
+        from ..utils.threads import threads_for
+
+        width = sum(p.shape[0] for p in self.model.parameters() if p.ndim == 2)
+        return threads_for(batch * width)
 
     def on_train_epoch_start(self) -> None:
         self._term_sums = {}
@@ -207,7 +219,8 @@ class TrajectoryLearner(pl.LightningModule):
 
     def _eval(self, batch, prefix: str, executed: bool):
         X, T = batch[0], batch[1]
-        pred = self.model(X)
+        with self._net_threads(len(X)):
+            pred = self.model(X)
         n = len(X)
         self.log(f"{prefix}/loss", self._loss(pred, T).float(), prog_bar=True, batch_size=n, sync_dist=True)
         fr = frechet(pred.double(), T.double()).mean()
