@@ -37,6 +37,31 @@ def _free_port(kind=socket.SOCK_STREAM) -> int:
     return p
 
 
+def _serve(task: str, out, n: int):
+    """The web app on a free port in a thread of this process (its session, app, thread and the
+    events it emitted)."""
+    from tdcr_torch.teleop.app import TeleopApp
+
+    events = []
+    session = TeleopSession(load_task(task), out, n=n)
+    app = TeleopApp(session, port=_free_port(), udp_port=0, rate_hz=30, emit=events.append)
+    th = threading.Thread(target=app.run, kwargs={"max_seconds": 120}, daemon=True)
+    th.start()
+    return session, app, th, events
+
+
+def _launch(p):
+    """Debian's Chromium, headless, software WebGL, no background network (this machine has none)."""
+    return p.chromium.launch(executable_path=CHROMIUM, headless=True, args=[
+        "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"])
+
+
+def button(page, name):
+    """The page's visible button ``name`` (viser renders its panel twice: desktop and mobile)."""
+    return page.locator("button:visible", has_text=re.compile(f"^{re.escape(name)}$")).first
+
+
 def _dist_to_curve(p: torch.Tensor, curve: torch.Tensor) -> torch.Tensor:
     """Distance of each point ``(T, 3)`` to a dense polyline ``(n, 3)`` (to its vertices)."""
     return torch.cdist(p, curve).min(1).values
@@ -206,13 +231,9 @@ def test_browser_drag_moves_the_tip_and_record_stop_saves(tmp_path):
     pw = pytest.importorskip("playwright.sync_api")
     import numpy as np
 
-    from tdcr_torch.teleop.app import GIZMO_SCALE, TeleopApp
+    from tdcr_torch.teleop.app import GIZMO_SCALE
 
-    events = []
-    session = TeleopSession(load_task("eight"), tmp_path / "web", n=1)
-    app = TeleopApp(session, port=_free_port(), udp_port=0, rate_hz=30, emit=events.append)
-    th = threading.Thread(target=app.run, kwargs={"max_seconds": 120}, daemon=True)
-    th.start()
+    session, app, th, events = _serve("eight", tmp_path / "web", 1)
     W, H = 1000, 700
 
     def project(cam, p):
@@ -225,13 +246,8 @@ def test_browser_drag_moves_the_tip_and_record_stop_saves(tmp_path):
         z, t = d @ f, math.tan(cam.fov / 2)
         return ((d @ r) / (z * t * cam.aspect) + 1) / 2 * W, (1 - (d @ u) / (z * t)) / 2 * H
 
-    def button(page, name):  # viser renders its panel twice (desktop, mobile): the visible one
-        return page.locator("button:visible", has_text=re.compile(f"^{re.escape(name)}$")).first
-
     with pw.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=[
-            "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-background-networking",
-            "--disable-component-update", "--disable-sync", "--no-first-run"])
+        browser = _launch(p)
         try:
             page = browser.new_page(viewport={"width": W, "height": H})
             page.goto(app.url)
@@ -287,21 +303,10 @@ def test_second_browser_and_a_disconnect_lose_nothing(tmp_path):
     second stops, and the demonstration is saved; a third connects afterwards and sees the next
     context."""
     pw = pytest.importorskip("playwright.sync_api")
-    from tdcr_torch.teleop.app import TeleopApp
-
-    events = []
-    session = TeleopSession(load_task("double_sphere"), tmp_path / "two", n=2)
-    app = TeleopApp(session, port=_free_port(), udp_port=0, rate_hz=30, emit=events.append)
-    th = threading.Thread(target=app.run, kwargs={"max_seconds": 120}, daemon=True)
-    th.start()
-
-    def button(page, name):
-        return page.locator("button:visible", has_text=re.compile(f"^{re.escape(name)}$")).first
+    session, app, th, events = _serve("double_sphere", tmp_path / "two", 2)
 
     with pw.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=[
-            "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-background-networking",
-            "--disable-component-update", "--disable-sync", "--no-first-run"])
+        browser = _launch(p)
         try:
             pages = [browser.new_page(viewport={"width": 900, "height": 650}) for _ in range(2)]
             for pg in pages:
