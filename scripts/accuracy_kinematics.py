@@ -44,7 +44,7 @@ def main() -> None:
             })
         qc = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(64, robot.n_q, generator=g, dtype=torch.float64)
         grid = robot.fk(qc, n_colloc=0)
-        for n in (16, 24, 32, 40, 56, 80):
+        for n in (16, 24, 32, 40, 48, 56, 80):
             col = robot.fk(qc, n_colloc=n)
             out["collocation_vs_grid"].append({
                 "robot": name, "n_colloc": n, "default": n == robot.n_colloc,
