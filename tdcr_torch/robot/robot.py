@@ -353,7 +353,7 @@ class TendonRobot(nn.Module):
         if tol is None:
             tol = 1e-12 if q.dtype == torch.float64 else 1e-5
         if backend == "c" and not (graph and grad_mode == "unroll"):
-            return self._fk_ops(tau, ell, beta, S, n_colloc, tol, max_iter, graph)
+            return self._fk_ops(tau, ell, beta, S, n_colloc, tol, max_iter)
         fused = backend == "inductor" and not graph
         h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc)
         parts = kernels.routing_soa(r, rd)  # kernel layout, shared by the solve and the lengths
@@ -388,7 +388,7 @@ class TendonRobot(nn.Module):
             iterations=sol.iterations,
         )
 
-    def _fk_ops(self, tau, ell, beta, S: int, n_colloc: int, tol: float, max_iter: int, graph: bool) -> dict:
+    def _fk_ops(self, tau, ell, beta, S: int, n_colloc: int, tol: float, max_iter: int) -> dict:
         """FK through the operators of :mod:`tdcr_torch.robot.ops` (the ``"c"`` backend), with or
         without an autograd graph (the routing of a robot with insertion depends on ``ℓ`` through
         ``tdcr::routing``; without insertion it is fixed and built once)."""
@@ -401,7 +401,7 @@ class TendonRobot(nn.Module):
             parts = list(torch.ops.tdcr.routing(self.theta_c, self.dist_c, sigma).unbind(0))
         x, step, iters = torch.ops.tdcr.strain_solve(tau, *parts, self.kse, self.kbt, None, float(tol), int(max_iter))
         return self._fk_tail(x, step, int(iters.max()) if iters.numel() else 0, s_pts, sigma, parts, M, w, h, beta,
-                             S, "c", graph)
+                             S, "c")
 
     def _fixed_parts(self, r, rd, S: int, n_colloc: int) -> list[Tensor]:
         """The routing components of a robot without insertion (the same for every
@@ -411,8 +411,7 @@ class TendonRobot(nn.Module):
             self._grid_cache[key] = kernels.routing_soa(r, rd)
         return self._grid_cache[key]
 
-    def _fk_tail(self, xs, step, iterations, s_pts, sigma, parts, M, w, h, beta, S: int, backend: str,
-                 graph: bool = False) -> dict:
+    def _fk_tail(self, xs, step, iterations, s_pts, sigma, parts, M, w, h, beta, S: int, backend: str) -> dict:
         """Poses and lengths from the solved strains ``xs (6, B, P)`` with the fused kernels: the
         pose-chain and length operators (``backend="c"``, differentiable) or TorchInductor's
         (no graph)."""

@@ -62,7 +62,6 @@ class TeleopApp:
         self._emit_fn = emit or self._print
         self._lock = threading.RLock()
         self._dirty_env = True
-        self._handle_from_ui = False
         check_port_free(host, port, socket.SOCK_STREAM, "--port")
         self.udp = UDPReceiver(host, udp_port)
         session.on_event = self._on_session_event

@@ -20,7 +20,6 @@ from tests.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -218,7 +217,3 @@ class TeleopSession:
     def ideal_curve(self, n: int = 200) -> torch.Tensor:
         """The current context's ideal curve ``(n, 3)`` (m)."""
         return self.task.ideal_curve(self.kappa, n)
-
-    @property
-    def tracking_ok(self) -> bool:
-        return math.isfinite(self.state.tracking_error_m)
