@@ -2,7 +2,8 @@
 (a streamed path is recorded and followed; garbage does not stop it), robustness (a taken port,
 a killed server), training on the recordings, and the web app in a real headless browser
 (Chromium driven by Playwright): the page shows the robot, a drag of the handle moves the tip,
-record -> stop writes a valid demonstration; the screenshot goes to reports/teleop.png."""
+record -> stop writes a valid demonstration; the screenshot goes to $TDCR_TELEOP_SCREENSHOT
+(reports/teleop.png for the README) or the test's temporary folder."""
 
 import json
 import math
@@ -280,9 +281,10 @@ def test_browser_drag_moves_the_tip_and_record_stop_saves(tmp_path):
             moved = float((session.tip - tip0).norm())
             assert moved > 5e-3, (moved, session.handle, h0)  # confirmed on the server side
             assert float(session.handle[0] - h0[0]) > 5e-3  # along +x, as dragged
-            out = ROOT / "reports" / "teleop.png"
-            if os.access(out.parent, os.W_OK):
-                page.screenshot(path=str(out))
+            # the README's screenshot: TDCR_TELEOP_SCREENSHOT=reports/teleop.png (a test run leaves the tree as it is)
+            out = Path(os.environ.get("TDCR_TELEOP_SCREENSHOT") or tmp_path / "teleop.png")
+            page.screenshot(path=str(out))
+            assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
             button(page, "Stop").click()
             deadline = time.time() + 30
             while not any(e["event"] == "saved" for e in events) and time.time() < deadline:
