@@ -30,6 +30,7 @@ class RBFKernelRidge(TrajectoryModel):
     """
 
     closed_form = True
+    kind = "kernel_ridge"
 
     def __init__(self, context_dim: int, n_waypoints: int, alpha: float = 0.01, gamma: float = 10.0,
                  n_centers: int | None = None, standardize: bool = False, n_fitted_centers: int = 0):
@@ -60,13 +61,15 @@ class RBFKernelRidge(TrajectoryModel):
         if self.n_centers is None or self.n_centers >= n:
             self.centers = X.clone()
             Phi = self.features(X)
-            self.W = torch.linalg.solve(Phi + self.alpha * torch.eye(n, dtype=X.dtype, device=X.device), T)
+            self.W = torch.linalg.solve(Phi + self.alpha * torch.eye(n, dtype=X.dtype, device=X.device), T).contiguous()
         else:
             pick = torch.linspace(0, n - 1, self.n_centers).round().long()
             self.centers = X[pick].clone()
             Phi = self.features(X)
             A = Phi.T @ Phi + self.alpha * torch.eye(self.n_centers, dtype=X.dtype, device=X.device)
-            self.W = torch.linalg.solve(A, Phi.T @ T)
+            self.W = torch.linalg.solve(A, Phi.T @ T).contiguous()
+        # row-major like a loaded buffer: a fitted and a reloaded model run the same matmul
+        # (LAPACK returns column-major solutions), so their predictions agree to the bit
         self.fitted.fill_(True)
         return self
 
