@@ -164,7 +164,7 @@ def _measure(args, spec) -> dict:
         solve_ik(rc, tgts[:8])
         t = time.perf_counter()
         rbc = solve_ik(rc, tgts)
-        result["ik_compiled"] = {"backend": rc.backend,
+        result["ik_compiled"] = {"backend": rc.backend.name,
                                  "batch_total_s": time.perf_counter() - t,
                                  "batch_converged_fraction": float(rbc.converged.double().mean()),
                                  "single_cold_start_ms": 1e3 * _time(lambda: solve_ik(rc, tgt), reps)}

@@ -26,7 +26,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tdcr_torch.robot import TendonRobot, native, statics  # noqa: E402
+from tdcr_torch.robot import TendonRobot, statics  # noqa: E402
+from tdcr_torch.robot._fused import native  # noqa: E402
 from tdcr_torch.utils import cbuild  # noqa: E402
 from tdcr_torch.utils.io import write_json_atomic  # noqa: E402
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from tdcr_torch.robot.routing import routing
 from tdcr_torch.robot.collocation import clenshaw_curtis_weights, interp_matrix, lobatto_points
 from tdcr_torch.robot.lie import compose_chain, so3_exp
 
@@ -73,7 +74,7 @@ def test_strain_jacobian_is_the_residuals_derivative(plane, pleural):
     for rob in (plane, pleural):
         q = random_q(rob, 3, seed=8)
         tau, ell, _ = rob.split_q(q)
-        _, _, _, r, rd, _, _ = rob._grid(ell, rob.spec.backbone.n_nodes, rob.n_colloc)
+        r, rd = routing(rob.theta_c, rob.dist_c, rob._grid(ell, rob.spec.backbone.n_nodes, rob.n_colloc)[2])
         g = torch.Generator().manual_seed(1)
         x = statics.linear_strain_guess(tau, r, rob.kse, rob.kbt)
         x = x + 0.05 * torch.randn(x.shape, generator=g, dtype=torch.float64)

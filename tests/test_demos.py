@@ -13,9 +13,9 @@ import pytest
 import torch
 
 from conftest import ROOT
-from tdcr_torch.demos import (DatasetWriter, DemonstratorConfig, ScriptedDemonstrator, load_dataset,
-                              reference_curve, spread_to_ideal)
+from tdcr_torch.demos import DatasetWriter, DemonstratorConfig, ScriptedDemonstrator, load_dataset
 from tdcr_torch.evaluation import frechet
+from tdcr_torch.evaluation.metrics import reference_curve, spread_to_ideal
 from tdcr_torch.robot import TendonRobot
 from tdcr_torch.tasks import load_task, resample_polyline
 

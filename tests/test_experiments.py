@@ -6,7 +6,8 @@ import json
 import pytest
 import torch
 
-from tdcr_torch.apps.experiments import QUICK, _gmr, run_experiment
+from tdcr_torch.apps.experiments import QUICK, run_experiment
+from tdcr_torch.apps.experiments.controls import gmr as _gmr
 from tdcr_torch.cli import main
 
 

@@ -1,11 +1,13 @@
-"""Fused FK kernels (tdcr_torch.robot.kernels): eager values against the reference forms, and the
+"""Fused FK kernels (tdcr_torch.robot._fused.inductor): eager values against the reference forms, and the
 TorchInductor-compiled FK (TendonRobot(backend="inductor")) against the eager FK. The C kernels
 (backend="c" on the CPU) are tested in test_native.py."""
 
 import pytest
 import torch
 
-from tdcr_torch.robot import kernels, statics
+from tdcr_torch.robot.routing import routing
+from tdcr_torch.robot import statics
+from tdcr_torch.robot._fused import inductor as kernels
 from tdcr_torch.robot.lie import compose_chain, magnus4_simpson, se3_exp
 
 from conftest import assert_fused_fk_matches_eager, random_q
@@ -14,7 +16,7 @@ from conftest import assert_fused_fk_matches_eager, random_q
 def _strain_problem(robot, B, seed):
     q = random_q(robot, B, seed=seed)
     tau, ell, _ = robot.split_q(q)
-    _, _, _, r, rd, _, _ = robot._grid(ell, 21, 0)
+    r, rd = routing(robot.theta_c, robot.dist_c, robot._grid(ell, 21, 0)[2])
     x = statics.linear_strain_guess(tau, r, robot.kse, robot.kbt)
     x = x + 0.05 * torch.randn(x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype)
     return tau, r, rd, x
@@ -41,7 +43,7 @@ def test_fused_newton_step_equals_reference_newton_step(name, request):
 def test_fused_pose_and_speeds_equal_reference(plane):
     q = random_q(plane, 5, seed=2)
     tau, _, _ = plane.split_q(q)
-    _, _, _, r, rd, _, _ = plane._grid(None, 21, 0)
+    r, rd = routing(plane.theta_c, plane.dist_c, plane._grid(None, 21, 0)[2])
     x = statics.solve_strains(tau, r, rd, plane.kse, plane.kbt).x  # (B, 41, 6)
     h = torch.full((5, 1), 0.01, dtype=x.dtype)
     Rj, tj = se3_exp(*magnus4_simpson(x[:, 0:-1:2], x[:, 1::2], x[:, 2::2], h))
@@ -70,5 +72,5 @@ def test_compiled_fk_equals_eager_fk(robot_file, dtype, tol):
     results: every output field, float64 to 1e-13 (m, 1/m), float32 to 2e-6; gradients (which
     come from the eager path with this backend) agree too."""
     fast = assert_fused_fk_matches_eager(robot_file, dtype, tol, backend="inductor")
-    assert fast.backend == "inductor"
+    assert fast.backend.name == "inductor"
 

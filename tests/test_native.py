@@ -1,4 +1,4 @@
-"""C kernels (tdcr_torch.robot.native, used by TendonRobot(backend="c") on the CPU) against the
+"""C kernels (tdcr_torch.robot._fused.native, used by TendonRobot(backend="c") on the CPU) against the
 torch references: each kernel alone, then the whole FK and the IK's sensitivity Jacobian."""
 
 import math
@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from tdcr_torch.robot import TendonRobot, kernels, native, statics
+from tdcr_torch.robot import TendonRobot, statics
+from tdcr_torch.robot._fused import inductor as kernels, native
 from tdcr_torch.robot.lie import compose_chain, magnus4_simpson, se3_exp, so3_exp
 from tdcr_torch.robot.routing import poly_coeffs, routing
 from tdcr_torch.utils import cbuild
@@ -20,7 +21,7 @@ pytestmark = pytest.mark.skipif(not native.available(torch.float64), reason="no 
 def _strain_problem(robot, B, seed, S=21):
     q = random_q(robot, B, seed=seed)
     tau, ell, _ = robot.split_q(q)
-    _, _, _, r, rd, _, _ = robot._grid(ell, S, 0)
+    r, rd = routing(robot.theta_c, robot.dist_c, robot._grid(ell, S, 0)[2])
     x = statics.linear_strain_guess(tau, r, robot.kse, robot.kbt)
     x = x + 0.05 * torch.randn(x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype)
     return tau, r, rd, x
@@ -151,17 +152,17 @@ def test_native_fk_equals_eager_fk(robot_file, dtype, tol):
     """backend="c" on the CPU (the C kernels) gives the eager FK's results: every output field,
     float64 to 1e-13 (m, 1/m, relative to max(1, |x|)), float32 to 2e-6; the IK's sensitivity
     Jacobian agrees too, and so do the gradients of every output through the operators'
-    backward passes (tdcr_torch.robot.ops)."""
+    backward passes (tdcr_torch.robot._fused.ops)."""
     fast = assert_fused_fk_matches_eager(robot_file, dtype, tol, backend="c")
-    assert fast.backend == "c"
+    assert fast.backend.name == "c"
 
 
 def test_default_robot_uses_native_kernels():
     """backend="auto" (the default) takes the C kernels on the CPU; backend="eager" is eager."""
     path = ROOT / "configs/robots/paper_plane.yaml"
     auto, eager = TendonRobot(path), TendonRobot(path, backend="eager")
-    assert auto.backend_request == "auto" and auto.backend == "c"
-    assert eager.backend == "eager"
+    assert auto.backend_request == "auto" and auto.backend.name == "c"
+    assert eager.backend.name == "eager"
     q = random_q(eager, 16, seed=11)
     with torch.no_grad():
         assert (auto.fk(q).positions - eager.fk(q).positions).abs().max() < 1e-15

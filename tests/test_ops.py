@@ -1,4 +1,4 @@
-"""The C kernels as torch operators (tdcr_torch.robot.ops): schema, fake tensors, autograd
+"""The C kernels as torch operators (tdcr_torch.robot._fused.ops): schema, fake tensors, autograd
 registration and AOT tracing (torch.library.opcheck), gradients against finite differences
 (float64), and torch.compile over them. The FK built from them is checked field by field and
 gradient by gradient against the eager FK in test_native.py (assert_fused_fk_matches_eager)."""
@@ -6,14 +6,15 @@ gradient by gradient against the eager FK in test_native.py (assert_fused_fk_mat
 import pytest
 import torch
 
-from tdcr_torch.robot import TendonRobot, native
+from tdcr_torch.robot import TendonRobot
+from tdcr_torch.robot._fused import native
 
 pytestmark = pytest.mark.skipif(not native.available(torch.float64), reason="no C compiler for the native kernels")
 
 
 def _inputs(name: str, B: int = 3, S: int = 7, seed: int = 0):
     """Tensions, per-configuration routing and solved strains for a small grid of ``name``."""
-    from tdcr_torch.robot import kernels, ops
+    from tdcr_torch.robot._fused import inductor as kernels, ops
     from tdcr_torch.robot.lie import rot_z
     from tdcr_torch.robot.routing import routing
 

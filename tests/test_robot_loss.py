@@ -17,7 +17,7 @@ def robot_eight_dataset(root, seed: int = 0, n_train: int = 12, n_test: int = 4,
     solved by warm-started IK along it, the recorded tip being FK of the recorded q."""
     from tdcr_torch.demos import DatasetWriter
     from tdcr_torch.robot import load_robot
-    from tdcr_torch.robot.ik import execute_waypoints
+    from tdcr_torch.planning.execute import execute_waypoints
     from tdcr_torch.tasks import load_task
 
     task = load_task("eight")

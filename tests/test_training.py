@@ -77,13 +77,13 @@ def test_fit_checkpoint_load_plan(tmp_path, tiny_eight, kind, extra):
 
 
 def test_closed_form_validation_sees_the_solved_model(tmp_path, tiny_eight):
-    """Validation metrics are those of the solved model, and an optimizer block (here on the
-    command line, as from YAML) does not break a model without parameters."""
+    """Validation metrics are those of the solved model, and an optimizer (here on the command
+    line, as from YAML) does not break a model without parameters."""
     from tdcr_torch.models import LinearRidge
     from tdcr_torch.training import DemoDataModule
 
     ck = _fit(tmp_path, tiny_eight, "ridge", ["--trainer.max_epochs", "1", "--model.model.alpha", "0.01",
-                                              "--optimizer", "Adam"])
+                                              "--model.optimizer", "Adam"])
     dm = DemoDataModule(str(tiny_eight))
     ref = LinearRidge(6, 9, alpha=0.01).fit(*dm.train_data)
     planner = load_planner(ck)
@@ -96,6 +96,25 @@ def test_closed_form_validation_sees_the_solved_model(tmp_path, tiny_eight):
     want = ((ref(dm.val_data[0]) - dm.val_data[1]) ** 2).mean().item()
     assert val == pytest.approx(want, rel=1e-5)
     assert "hp_metric" not in ev.Tags()["scalars"]
+
+
+def test_optimizer_of_the_network(tmp_path, tiny_eight, capsys):
+    """``model.optimizer`` replaces the network's Adam (the module's own configure_optimizers:
+    the CLI adds no optimizer arguments of its own, so a top-level --optimizer is refused)."""
+    from tdcr_torch.training.cli import run_config
+
+    cli = run_config("eight/mlp", ["--data.data_dir", str(tiny_eight), "--trainer.max_epochs", "1",
+                                                      "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"),
+                                                      "--trainer.enable_progress_bar", "false",
+                                                      "--model.optimizer", "torch.optim.SGD",
+                                                      "--model.optimizer.lr", "0.05"])
+    opt = cli.trainer.optimizers[0]
+    assert type(opt) is torch.optim.SGD and opt.param_groups[0]["lr"] == 0.05
+    ck = torch.load(next((tmp_path / "runs").rglob("last.ckpt")), weights_only=True)
+    assert "optimizer" not in ck["hyper_parameters"]
+    assert main(["fit", "--config", "eight/mlp", "--data.data_dir", str(tiny_eight), "--optimizer", "Adam"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--optimizer" in err[0]
 
 
 def test_plan_cli_and_errors(tmp_path, tiny_eight, capsys):

@@ -1,1 +1,2 @@
-"""User-facing applications: plots/reports (and, later, the teleoperation recorder)."""
+"""User-facing applications behind the ``tdcr`` commands: the pipeline, dataset summaries, evaluation,
+sweeps and the paper's experiments (the teleoperation recorder is :mod:`tdcr_torch.teleop`)."""

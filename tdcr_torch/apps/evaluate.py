@@ -12,11 +12,9 @@ import numpy as np
 import torch
 
 from ..demos.dataset import load_dataset
-from ..evaluation.metrics import (dense_execution, eight_scores, execute_from_rest, keyframe_scores,
-                                  oracle_keyframes, reference_displacement)
+from ..evaluation.metrics import dense_execution, execute_from_rest
 from ..planning import load_planner
 from ..utils.io import check_output_file, write_json_atomic
-from .report import task_of
 
 __all__ = ["evaluate"]
 
@@ -32,9 +30,10 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
     result (per context: context, waypoints, configurations, executed tips, score) to ``out``
     (JSON, SI units, atomically) and return it.
 
-    The metric is the eight's reference-displacement Fréchet (``eight_reference_frechet``, in the
-    reference frame) or, for the other tasks, the Fréchet distance of the executed tips to the
-    held-out demonstration's keyframes (``keyframe_frechet``, robot frame). Each waypoint is
+    The metric is the task's (:meth:`~tdcr_torch.tasks.base.Task.metric`): for the eight the
+    reference-displacement Fréchet (``eight_reference_frechet``, in the reference frame) with the
+    human band, for the other tasks the Fréchet distance of the executed tips to the held-out
+    demonstration's keyframes (``keyframe_frechet``, robot frame) with the oracle floor. Each waypoint is
     solved from the previous solution (the first from rest); where that misses ``tol``, from up
     to ``restarts`` random starts: the authors' solver reached its waypoints, while a single local
     solve of this one from rest stalls at the zero-tension bound for about half the eights
@@ -46,7 +45,7 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
     ds = load_dataset(data)
     if ds.task_name != planner.task:
         raise ValueError(f"--data: {data} holds task {ds.task_name!r}, the checkpoint is for {planner.task!r}")
-    task = task_of(ds)
+    task = ds.task()
     demos = ds.split(split)
     if not demos:
         raise ValueError(f"--split: {data} has no {split!r} demonstrations")
@@ -58,22 +57,19 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
     q, E, err = execute_from_rest(planner.robot, W, tol=tol, restarts=restarts)
     res: dict[str, Any] = {"task": task.name, "model": planner.kind, "ckpt": str(ckpt), "data": str(data),
                            "split": split, "n_waypoints": M, "ik_tol_m": tol, "ik_restarts": restarts}
-    if task.name == "eight":
-        train = ds.split("train")
-        if not train:
-            raise ValueError(f"--data: {data} has no training demonstrations for the reference displacement")
-        kt = torch.stack([d.context for d in train])
-        Kt = torch.stack([d.keyframes(M) for d in train])
-        dbar = reference_displacement(task, kt, Kt)
-        scores = eight_scores(task, ctx, E, dbar)
-        res["metric"] = "eight_reference_frechet"
-        res["reference_displacement"] = dbar.tolist()
-        res["human_band"] = {"train": _ms(eight_scores(task, kt, Kt, dbar)),
-                             f"held_out_{split}": _ms(eight_scores(task, ctx, K, dbar))}
-    else:
-        scores = keyframe_scores(E, K)
-        res["metric"] = "keyframe_frechet"
-        oracle = keyframe_scores(oracle_keyframes(task, ctx, M), K)
+    train = ds.split("train")
+    metric = task.metric(torch.stack([d.context for d in train]) if train else None,
+                         torch.stack([d.keyframes(M) for d in train]) if train else None)
+    if metric.needs_training and not train:
+        raise ValueError(f"--data: {data} has no training demonstrations for the {metric.name} metric")
+    scores = metric(ctx, E, K)
+    res["metric"] = metric.name
+    res.update(metric.describe())
+    band = metric.human_band(ctx, K)
+    if band is not None:
+        res["human_band"] = {"train": _ms(band["train"]), f"held_out_{split}": _ms(band["held_out"])}
+    oracle = metric.oracle_floor(ctx, K)
+    if oracle is not None:
         res["oracle_floor"] = _ms(oracle)
     res.update(_ms(scores))
     dense = dense_execution(planner.robot, task, ctx, q)
@@ -87,7 +83,7 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
                         "off_surface_m": float(of)}
                        for c, w, qq, e, ee, s, df, of in zip(ctx, W, q, E, err, scores, dense["dense_frechet_m"],
                                                              dense["off_surface_m"])]
-    if task.name != "eight":
+    if oracle is not None:
         for row, o in zip(res["contexts"], oracle):
             row["oracle_floor"] = float(o)
     write_json_atomic(out, res)

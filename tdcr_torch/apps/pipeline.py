@@ -39,7 +39,7 @@ def model_config(task: str, model: str) -> Path:
 
 
 def run_pipeline(task_name: str = "eight", out: str | Path = "runs/pipeline", seed: int = 0) -> dict[str, Any]:
-    from ..demos import generate, load_dataset, reference_curve
+    from ..demos import generate, load_dataset
     from ..demos.generate import context_stream
     from ..evaluation import frechet
     from ..planning import load_planner
@@ -61,7 +61,7 @@ def run_pipeline(task_name: str = "eight", out: str | Path = "runs/pipeline", se
     timings["demonstrations_s"] = time.perf_counter() - t
     ds = load_dataset(data)
     test = ds.split("test")
-    human = reference_curve(task, torch.stack([d.context for d in test]), [d.tip for d in test]) if task_name == "eight" else None
+    human = task.metric().reference_spread(torch.stack([d.context for d in test]), [d.tip for d in test])
 
     results: dict[str, Any] = {}
     for i, name in enumerate(MODELS):

@@ -11,22 +11,12 @@ import numpy as np
 import torch
 
 from ..demos.dataset import load_dataset
-from ..demos.reference import reference_curve, spread_to_ideal
+from ..evaluation.metrics import spread_to_ideal
 from ..robot import TendonRobot
-from ..tasks import load_task, task_from_dict
 from ..demos.analysis import affine_fit, max_step, speed_curvature_exponent
 from ..evaluation.plots import plot_demos, plot_personas
 
-__all__ = ["dataset_summary", "task_of"]
-
-
-def task_of(ds):
-    """Rebuild the task a dataset was recorded for (from its saved config)."""
-    cfg = ds.header["task"].get("config") or {"task": ds.task_name}
-    try:
-        return task_from_dict(cfg, str(ds.root / "dataset.json"))
-    except ValueError:
-        return load_task(ds.task_name)
+__all__ = ["dataset_summary", "persona_summary"]
 
 
 def _stats(x) -> dict[str, float]:
@@ -37,11 +27,12 @@ def _stats(x) -> dict[str, float]:
 def dataset_summary(root: str | Path, png: str | Path | None = None, max_panels: int = 3) -> dict[str, Any]:
     """Summary of a dataset and (``png`` or ``DIR/demos.png``) a figure. Spread numbers: Fréchet
     distance of each demonstration to its ideal curve, and for the eight the paper's
-    reference-curve scores (reference frame)."""
+    reference-curve scores (reference frame) where the task's metric has one
+    (:meth:`~tdcr_torch.evaluation.metrics.Metric.reference_spread`)."""
     ds = load_dataset(root)
     if len(ds) == 0:
         raise ValueError(f"{root}: the dataset holds no demonstrations")
-    task = task_of(ds)
+    task = ds.task()
     robot = TendonRobot(ds.robot_spec())
     out: dict[str, Any] = {"dir": str(ds.root), "task": ds.task_name, "robot": ds.header["robot"]["name"],
                            "format_version": ds.header["version"], "n": len(ds),
@@ -52,11 +43,12 @@ def dataset_summary(root: str | Path, png: str | Path | None = None, max_panels:
     tips = [d.tip for d in ds]
     ctx = ds.contexts()
     out["frechet_to_ideal_m"] = _stats(spread_to_ideal(task, ctx, tips).numpy())
-    if ds.task_name == "eight":
-        for split in ("train", "test"):
-            sel = ds.split(split)
-            if len(sel) >= 2:
-                ref = reference_curve(task, torch.stack([d.context for d in sel]), [d.tip for d in sel])
+    metric = task.metric()
+    for split in ("train", "test"):
+        sel = ds.split(split)
+        if len(sel) >= 2:
+            ref = metric.reference_spread(torch.stack([d.context for d in sel]), [d.tip for d in sel])
+            if ref is not None:
                 out[f"reference_frechet_{split}_m"] = {"mean": ref.mean, "std": ref.std}
     out["personas"] = persona_summary(task, ds.demos)
     fig = Path(png) if png else ds.root / "demos.png"

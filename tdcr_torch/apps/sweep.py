@@ -1,6 +1,6 @@
 """Hyperparameter grids (``tdcr sweep``), selected on the validation split only.
 
-Grids (the issue's, after the paper): ridge ``α ∈ {0.01, 0.1, 1, 10}``; kernel ridge
+Grids (after the paper): ridge ``α ∈ {0.01, 0.1, 1, 10}``; kernel ridge
 ``α × γ ∈ {0.01, 0.1, 1, 10}²`` (the paper found γ = 10, α = 0.01); trajectory network
 ``2×16, 2×32, 2×64, 2×128, 3×32, 3×64, 3×128``. Each point is the task's shipped config
 (``configs/<task>/<model>.yaml``) with the grid values overridden, fitted in the shared Lightning loop;

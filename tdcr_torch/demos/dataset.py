@@ -141,6 +141,17 @@ class DemoDataset:
     def context_names(self) -> list[str]:
         return list(self.header["task"]["context_names"])
 
+    def task(self) -> Task:
+        """The task the dataset was recorded for, rebuilt from its saved config (the shipped task
+        of that name where the saved config no longer parses, e.g. a mesh file that moved)."""
+        from ..tasks import load_task, task_from_dict
+
+        cfg = self.header["task"].get("config") or {"task": self.task_name}
+        try:
+            return task_from_dict(cfg, str(self.root / "dataset.json"))
+        except ValueError:
+            return load_task(self.task_name)
+
     def robot_spec(self) -> RobotSpec:
         return robot_from_dict(self.header["robot"], source=str(self.root / "dataset.json"))
 

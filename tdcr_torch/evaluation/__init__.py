@@ -1,4 +1,5 @@
-"""Evaluation: curve distances (discrete Fréchet) and, later, the paper's experiments."""
+"""Evaluation: curve distances (discrete Fréchet), the paper's metrics computed the authors' way
+(:mod:`.metrics`) and the figures (:mod:`.plots`)."""
 
 from .frechet import frechet
 

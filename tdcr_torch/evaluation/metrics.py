@@ -18,6 +18,12 @@ secondary ones.
   Fréchet distance between the M executed tips and the held-out demonstration's M keyframes for
   the same context (:func:`keyframe_scores`); the *oracle floor* is the score of the ideal
   curve's M keyframes for that context.
+* **The task's metric** (:class:`Metric`, made by :meth:`tdcr_torch.tasks.base.Task.metric`):
+  :class:`KeyframeFrechet` by default, :class:`ReferenceDisplacement` for the eight; each knows
+  its reference band (the human band of the eight, the oracle floor of the others).
+* **Reference curve and spread** (:func:`reference_curve`, :func:`spread_to_ideal`): the paper's
+  human band of a set of demonstrations (the eight's procedure on dense tips, resampled by arc
+  length in the reference frame), and each demonstration's distance to its own ideal curve.
 * **Dense executed curve** (this project's, :func:`dense_execution`): the configurations
   interpolated linearly between consecutive waypoints (``β`` along the shorter way round), FK
   at 20 points per segment; its Fréchet distance to the ideal curve and how far it leaves the
@@ -31,13 +37,16 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..planning.execute import execute_waypoints
 from ..robot import TendonRobot
-from ..robot.ik import execute_waypoints
+from dataclasses import dataclass
+
 from ..tasks.base import Task, resample_polyline
 from .frechet import frechet
 
 __all__ = ["execute_from_rest", "reference_displacement", "eight_scores", "keyframe_scores", "oracle_keyframes",
-           "dense_execution"]
+           "dense_execution", "Metric", "KeyframeFrechet", "ReferenceDisplacement", "ReferenceCurve",
+           "reference_curve", "spread_to_ideal"]
 
 
 def execute_from_rest(robot: TendonRobot, waypoints: Tensor, tol: float = 1e-5, restarts: int = 4):
@@ -55,6 +64,54 @@ def execute_from_rest(robot: TendonRobot, waypoints: Tensor, tol: float = 1e-5, 
 def _disp(task: Task, contexts: Tensor, pts: Tensor) -> Tensor:
     ref = task.to_reference(contexts, pts.double())
     return ref - ref[:, :1]
+
+
+@dataclass
+class ReferenceCurve:
+    """``displacement (M, 3)``: the mean displacement from the start in the reference frame (m);
+    ``scores (n,)``: each demonstration's Fréchet distance to it (m); ``mean``/``std`` of scores."""
+
+    displacement: Tensor
+    scores: Tensor
+
+    @property
+    def mean(self) -> float:
+        return float(self.scores.mean())
+
+    @property
+    def std(self) -> float:
+        return float(self.scores.std(unbiased=False)) if len(self.scores) > 1 else 0.0
+
+
+def reference_curve(task: Task, contexts: Tensor, tips: list[Tensor], m: int = 100) -> ReferenceCurve:
+    """The paper's reference curve of a set of demonstrations and their scores (Sec. V-A): each
+    demonstration mapped into the task's reference frame (:meth:`Task.to_reference`) and
+    resampled there to ``m`` points by arc length; ``d̄`` the mean displacement from the start; each
+    scored by the Fréchet distance of its displacement to ``d̄`` (the eight's human band).
+
+    Args:
+        task: defines the reference frame.
+        contexts: ``(n, k)``.
+        tips: ``n`` tip polylines ``(T_i, 3)`` (m).
+        m: points per demonstration.
+    """
+    contexts = task.check_context(contexts)
+    if contexts.ndim != 2 or len(tips) != contexts.shape[0] or len(tips) == 0:
+        raise ValueError("reference_curve: expected contexts (n, k) and n >= 1 tip polylines")
+    X = torch.stack([resample_polyline(task.to_reference(k, p[None].double())[0], m) for k, p in zip(contexts, tips)])
+    disp = X - X[:, :1]
+    mean = disp.mean(0)
+    return ReferenceCurve(displacement=mean, scores=frechet(disp, mean.expand_as(disp)))
+
+
+def spread_to_ideal(task: Task, contexts: Tensor, tips: list[Tensor], m: int = 100) -> Tensor:
+    """Fréchet distance ``(n,)`` (m) of each demonstration to its context's ideal curve (both
+    resampled to ``m`` points by arc length): the spread of tasks whose curves share no shape
+    after normalization (spheres, anatomy)."""
+    contexts = task.check_context(contexts)
+    A = torch.stack([resample_polyline(p.double(), m) for p in tips])
+    B = torch.stack([resample_polyline(task.ideal_curve(k, 4 * m), m) for k in contexts])
+    return frechet(A, B)
 
 
 def reference_displacement(task: Task, contexts: Tensor, keyframes: Tensor) -> Tensor:
@@ -79,6 +136,92 @@ def keyframe_scores(executed: Tensor, keyframes: Tensor) -> Tensor:
 def oracle_keyframes(task: Task, contexts: Tensor, m: int) -> Tensor:
     """The noise-free ideal curve's ``m`` arc-length keyframes ``(n, m, 3)`` per context."""
     return torch.stack([resample_polyline(task.ideal_curve(k, 600), m) for k in task.check_context(contexts)])
+
+
+class Metric:
+    """The paper's score of a task (m per context), made by :meth:`Task.metric`.
+
+    Args:
+        task: the task.
+        train_contexts, train_keyframes: the training demonstrations ``(n, k)``, ``(n, M, 3)``,
+            for a metric defined by them (:attr:`needs_training`).
+    """
+
+    name = "metric"
+    needs_training = False
+
+    def __init__(self, task: Task, train_contexts: Tensor | None = None, train_keyframes: Tensor | None = None):
+        self.task = task
+        self.train_contexts, self.train_keyframes = train_contexts, train_keyframes
+
+    def __call__(self, contexts: Tensor, tips: Tensor, keyframes: Tensor) -> Tensor:
+        """Scores ``(n,)`` (m) of M-point curves ``tips (n, M, 3)`` (executed tips, or
+        demonstrations' keyframes) for ``contexts (n, k)`` against the held-out demonstrations'
+        ``keyframes (n, M, 3)``."""
+        raise NotImplementedError
+
+    def human_band(self, contexts: Tensor, keyframes: Tensor) -> dict[str, Tensor] | None:
+        """The demonstrations' own scores, ``{"train": (n_train,), "held_out": (n,)}``, where the
+        metric compares with something other than the demonstration itself; else ``None``."""
+        return None
+
+    def oracle_floor(self, contexts: Tensor, keyframes: Tensor) -> Tensor | None:
+        """The score ``(n,)`` of the noise-free ideal curve's keyframes (not executed), where it is
+        a floor no model of the context can beat; else ``None``."""
+        return None
+
+    def reference_spread(self, contexts: Tensor, tips: list[Tensor]) -> ReferenceCurve | None:
+        """The paper's reference curve of a set of demonstrations (``tips``: dense polylines), where
+        the task's curves share one shape in the reference frame; else ``None``."""
+        return None
+
+    def describe(self) -> dict:
+        """Plain-type values the metric was defined by (saved with results)."""
+        return {}
+
+
+class KeyframeFrechet(Metric):
+    """The double-sphere and anatomy score: the discrete Fréchet distance between the executed
+    tips and the held-out demonstration's M keyframes, in the robot frame; the ideal curve's
+    keyframes are the oracle floor."""
+
+    name = "keyframe_frechet"
+
+    def __call__(self, contexts, tips, keyframes):
+        return keyframe_scores(tips, keyframes)
+
+    def oracle_floor(self, contexts, keyframes):
+        return keyframe_scores(oracle_keyframes(self.task, contexts, keyframes.shape[-2]), keyframes)
+
+
+class ReferenceDisplacement(Metric):
+    """The authors' eight score (:func:`eight_scores`) against the reference displacement ``d̄`` of
+    the training demonstrations (:func:`reference_displacement`); the human band is the
+    demonstrations' own score, training and held out."""
+
+    name = "eight_reference_frechet"
+    needs_training = True
+
+    @property
+    def displacement(self) -> Tensor:
+        """``d̄ (M, 3)`` (m, reference frame)."""
+        if self.train_contexts is None or len(self.train_contexts) == 0:
+            raise ValueError(f"{self.name}: needs training demonstrations (the reference displacement)")
+        if not hasattr(self, "_dbar"):
+            self._dbar = reference_displacement(self.task, self.train_contexts, self.train_keyframes)
+        return self._dbar
+
+    def __call__(self, contexts, tips, keyframes=None):
+        return eight_scores(self.task, contexts, tips, self.displacement)
+
+    def human_band(self, contexts, keyframes):
+        return {"train": self(self.train_contexts, self.train_keyframes), "held_out": self(contexts, keyframes)}
+
+    def reference_spread(self, contexts, tips):
+        return reference_curve(self.task, contexts, tips)
+
+    def describe(self):
+        return {"reference_displacement": self.displacement.tolist()}
 
 
 def dense_execution(robot: TendonRobot, task: Task, contexts: Tensor, q: Tensor, per_segment: int = 20) -> dict:

@@ -1,4 +1,4 @@
-"""Figures (PNG, headless: matplotlib's Agg backend) of tasks and demonstrations."""
+"""Figures (PNG, headless: matplotlib's Agg backend) of tasks, demonstrations, plans and experiments."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["plot_demos", "plot_personas", "plot_execution", "save_figure", "curves_figure", "plot_plans"]
+__all__ = ["plot_demos", "plot_personas", "plot_execution", "save_figure", "curves_figure", "plot_plans",
+           "plot_scores_against_d", "plot_score_bars"]
 
 
 def _plt():
@@ -238,4 +239,53 @@ def plot_plans(ideal, plans: dict, title: str, path: str | Path) -> Path:
     _equal(ax, np.concatenate(pts))
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=9)
+    return save_figure(fig, path)
+
+
+def plot_scores_against_d(summary: dict, path: str | Path, title: str, models=None, ylabel: str = "score (mm)",
+                          dashed=(), panel_size=(5.5, 4.2)) -> Path:
+    """Scores against the number of training demonstrations D, one panel per task, a line per
+    model (``models``, in that order; default every model, sorted): the mean with ± the std of
+    the run means. ``summary``: ``(task, model, arch, D) -> {"mean", "std_runs", ...}`` (m);
+    models in ``dashed`` (or starting with ``human``) are drawn dashed (controls and bands)."""
+    plt = _plt()
+    tasks = sorted({k[0] for k in summary})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(panel_size[0] * len(tasks), panel_size[1]), squeeze=False)
+    for ax, t in zip(axes[0], tasks):
+        names = models if models is not None else sorted({k[1] for k in summary if k[0] == t})
+        for m in names:
+            ks = sorted((k for k in summary if k[0] == t and k[1] == m), key=lambda k: k[3])
+            if not ks:
+                continue
+            style = dict(ls="--") if m.startswith("human") or m in dashed else {}
+            ax.errorbar([k[3] for k in ks], [1e3 * summary[k]["mean"] for k in ks],
+                        yerr=[1e3 * summary[k]["std_runs"] for k in ks], marker="o", capsize=3, label=m, **style)
+        ax.set_xlabel("training demonstrations D")
+        ax.set_ylabel(ylabel)
+        ax.set_title(t, fontsize=9)
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_score_bars(summary: dict, path: str | Path, title: str) -> Path:
+    """Horizontal bars of the scores, one panel per task, a bar per (model, architecture): the
+    mean with ± the std of the run means (``summary`` as in :func:`plot_scores_against_d`)."""
+    plt = _plt()
+    tasks = sorted({k[0] for k in summary})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(7 * len(tasks), 4.5), squeeze=False)
+    for ax, t in zip(axes[0], tasks):
+        ks = sorted((k for k in summary if k[0] == t), key=lambda k: (k[1], k[2]))
+        labels = [f"{k[1]} {k[2]}".strip() for k in ks]
+        y = np.array([summary[k]["mean"] for k in ks]) * 1e3
+        e = np.array([summary[k]["std_runs"] for k in ks]) * 1e3
+        ax.barh(range(len(ks)), y, xerr=e, color="tab:blue", alpha=0.7)
+        ax.set_yticks(range(len(ks)))
+        ax.set_yticklabels(labels, fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlabel("score (mm)")
+        ax.set_title(f"{t}: mean ± std over runs", fontsize=9)
+    fig.suptitle(title)
+    fig.tight_layout()
     return save_figure(fig, path)

@@ -5,7 +5,7 @@ from .kernel_ridge import RBFKernelRidge
 from .mlp import TrajectoryNetwork
 from .ridge import LinearRidge
 
-MODELS = {"ridge": LinearRidge, "kernel_ridge": RBFKernelRidge, "mlp": TrajectoryNetwork}
+MODELS = {cls.kind: cls for cls in (LinearRidge, RBFKernelRidge, TrajectoryNetwork)}
 
 
 def build_model(kind: str, **hparams) -> TrajectoryModel:
@@ -16,10 +16,10 @@ def build_model(kind: str, **hparams) -> TrajectoryModel:
 
 
 def model_kind(model: TrajectoryModel) -> str:
-    for k, cls in MODELS.items():
-        if type(model) is cls:
-            return k
-    raise ValueError(f"unknown model type {type(model).__name__}")
+    """The registry name of a model (its class's ``kind``)."""
+    if MODELS.get(getattr(model, "kind", None)) is not type(model):
+        raise ValueError(f"unknown model type {type(model).__name__}")
+    return model.kind
 
 
 __all__ = ["TrajectoryModel", "LinearRidge", "RBFKernelRidge", "TrajectoryNetwork", "MODELS", "build_model",

@@ -24,6 +24,7 @@ class TrajectoryModel(nn.Module):
     """Base class. Subclasses implement ``_forward(z) -> (B, M*3)`` on (standardized) contexts."""
 
     closed_form = False
+    kind = "model"  # the registry name (models.MODELS), saved in checkpoints
 
     def __init__(self, context_dim: int, n_waypoints: int, standardize: bool = False):
         super().__init__()

@@ -18,6 +18,8 @@ class TrajectoryNetwork(TrajectoryModel):
         depth, width: hidden layers and units.
     """
 
+    kind = "mlp"
+
     def __init__(self, context_dim: int, n_waypoints: int, depth: int = 2, width: int = 128, standardize: bool = False):
         super().__init__(context_dim, n_waypoints, standardize)
         if depth < 1 or width < 1:

@@ -22,6 +22,7 @@ class LinearRidge(TrajectoryModel):
     """
 
     closed_form = True
+    kind = "ridge"
 
     def __init__(self, context_dim: int, n_waypoints: int, alpha: float = 0.1, standardize: bool = False):
         super().__init__(context_dim, n_waypoints, standardize)

@@ -25,10 +25,10 @@ from torch import Tensor
 from ..models import TrajectoryModel, build_model
 from ..models.record import TaskInfo, checkpoint_meta
 from ..robot import TendonRobot, robot_from_dict
-from ..robot.ik import execute_waypoints
 from ..utils.io import write_text_atomic
+from .execute import execute_waypoints
 
-__all__ = ["Plan", "Planner", "load_planner", "execute_waypoints"]
+__all__ = ["Plan", "Planner", "load_planner"]
 
 
 @dataclass
@@ -80,10 +80,10 @@ class Plan:
 class Planner:
     """A trained model with its task/robot description (:class:`~tdcr_torch.models.record.TaskInfo`)."""
 
-    def __init__(self, model: TrajectoryModel, task_info: TaskInfo | dict, kind: str):
+    def __init__(self, model: TrajectoryModel, task_info: TaskInfo | dict):
         self.model = model.eval()
         self.info = TaskInfo.from_dict(task_info)
-        self.kind = kind
+        self.kind = model.kind
         self.robot = TendonRobot(robot_from_dict(self.info.robot, "checkpoint"))
 
     @property
@@ -162,4 +162,4 @@ def load_planner(path: str | Path, kind: str | None = None, task: str | None = N
                          f"{str(e).splitlines()[0][:160]})") from None
     if model.closed_form and not bool(model.fitted):
         raise ValueError(f"{path}: the {meta['kind']} model in this checkpoint was never fitted")
-    return Planner(model.double() if meta["kind"] != "mlp" else model, meta["task_info"], meta["kind"])
+    return Planner(model.double() if model.closed_form else model, meta["task_info"])

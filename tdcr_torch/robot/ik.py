@@ -8,8 +8,6 @@
 * :func:`solve_ik_trajectory` — waypoints solved one after another, each warm-started from the
   previous solution (as the paper executes a plan); a leading batch of trajectories runs in
   parallel.
-* :func:`execute_waypoints` — how a plan is executed (the paper's way): the first waypoint by a
-  cold-start solve with restarts, each next one warm-started from the previous solution.
 * :func:`ik_unrolled` — a differentiable solve. ``backward_mode`` chooses how gradients reach the
   targets and ``q0`` (after theseus' ``BackwardMode``):
 
@@ -39,10 +37,11 @@ import torch
 from torch import Tensor
 
 from ..utils.threads import threads_for
+from .modes import BackwardMode, JacobianMode
 from .robot import TendonRobot
 from .sensitivity import tip_jacobian_sensitivity
 
-__all__ = ["implicit_sensitivity", "implicit_ik", "IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory", "execute_waypoints",
+__all__ = ["implicit_sensitivity", "implicit_ik", "IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory",
            "ik_unrolled"]
 
 
@@ -129,7 +128,7 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
     Returns ``q, tip, err, iters``, the Jacobians ``J (B, 3, n_q)`` and ``fresh (B,)``: whether
     ``J`` is the one at the returned ``q``.
     """
-    sens = jacobian == "sensitivity"
+    sens = JacobianMode.resolve(jacobian, "jacobian") is JacobianMode.SENSITIVITY
     B = x.shape[0]
     lam = torch.full((B,), lam0, dtype=robot.dtype, device=robot.device)
     iters = torch.zeros(B, dtype=torch.long, device=robot.device)
@@ -242,8 +241,7 @@ def solve_ik(
         :class:`IKResult` with the batch shape of ``target``; ``iterations`` counts all starts.
         With ``return_jacobian``: ``(IKResult, J)``.
     """
-    if jacobian not in ("sensitivity", "autograd"):
-        raise ValueError(f"jacobian must be 'sensitivity' or 'autograd', got {jacobian!r}")
+    jacobian = JacobianMode.resolve(jacobian, "jacobian")
     if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
         raise ValueError(f"tol: must be a finite number > 0 (m), got {tol}")
     if int(max_iter) < 1 or int(restarts) < 0:
@@ -299,7 +297,7 @@ def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, j
         J[sel], fresh[sel] = J2[better], fresh2[better]
     if want_jacobian and not bool(fresh.all()):
         stale = (~fresh).nonzero()[:, 0]
-        J[stale] = (tip_jacobian_sensitivity(robot, q[stale], n_nodes=n_nodes) if jacobian == "sensitivity"
+        J[stale] = (tip_jacobian_sensitivity(robot, q[stale], n_nodes=n_nodes) if jacobian == JacobianMode.SENSITIVITY
                     else tip_jacobian(robot, q[stale], n_nodes=n_nodes))[1]
     return IKResult(
         q=q.reshape(*batch, robot.n_q),
@@ -332,25 +330,6 @@ def solve_ik_trajectory(
         q = res.q
     return IKResult(**{f.name: torch.stack([getattr(o, f.name) for o in outs], -2 if f.name in ("q", "tip") else -1)
                        for f in fields(IKResult)})
-
-
-def execute_waypoints(robot: TendonRobot, waypoints: Tensor, first_restarts: int = 8, restarts: int = 2,
-                      tol: float = 1e-5, from_rest: bool = False):
-    """Execute planned waypoints ``(B, M, 3)``: the first by a cold-start IK (with
-    ``first_restarts`` random restarts; ``from_rest``: a solve from the rest configuration
-    ``q = 0``, insertion at its default, as the authors' scripts do), each following one
-    warm-started from the previous solution, each to the position tolerance ``tol`` (m). Returns
-    ``q (B, M, n_q)``, executed ``tip (B, M, 3)`` and ``error (B, M)`` (m)."""
-    # leave any inference mode / no_grad of the caller (solve_ik(jacobian="autograd") needs a graph)
-    with torch.inference_mode(False), torch.enable_grad():
-        W = waypoints.detach().clone().to(dtype=robot.dtype, device=robot.device)
-        first = solve_ik(robot, W[:, 0], robot.home((W.shape[0],)) if from_rest else None, restarts=first_restarts,
-                         tol=tol)
-        rest = solve_ik_trajectory(robot, W[:, 1:], first.q, restarts=restarts, tol=tol)
-        q = torch.cat((first.q[:, None], rest.q), 1)
-        tip = torch.cat((first.tip[:, None], rest.tip), 1)
-        err = torch.cat((first.error[:, None], rest.error), 1)
-    return q, tip, err
 
 
 def implicit_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | None = None) -> Tensor:
@@ -432,21 +411,20 @@ def ik_unrolled(
     reachable target, the projection onto the directions the free variables can move for one on
     a bound); otherwise one FK with a graph (``grad_mode="unroll"``).
 
-    Cost (paper_plane, float64, 288 targets, 2-core CPU, issue 12's measurements): ``"implicit"``
-    forward+backward about 1.3× a warm-started :func:`solve_ik`; ``"unroll"`` with K = 5 23 s and
-    1.5 GB, K = 10 30 s and 3 GB (second derivatives through the unrolled strain solve): for tests
-    and small batches.
+    Cost: ``"implicit"`` is one solve plus a 3×3 tip-space solve per target; ``"unroll"`` and
+    ``"truncated"`` record ``K`` Gauss–Newton steps with second derivatives through the unrolled
+    strain solve (seconds and gigabytes for a few hundred targets: tests and small batches;
+    measured in ``docs/bench/implicit_ik.json`` and the README).
     """
-    if backward_mode not in ("unroll", "truncated", "implicit"):
-        raise ValueError(f"backward_mode must be 'unroll', 'truncated' or 'implicit', got {backward_mode!r}")
+    backward_mode = BackwardMode.resolve(backward_mode, "backward_mode")
     if target.ndim != 2 or target.shape[-1] != 3:
         raise ValueError(f"target: expected shape (B, 3), got {tuple(target.shape)}")
     B = target.shape[0]
     q = robot.home((B,)) if q0 is None else q0
-    if backward_mode == "implicit":
+    if backward_mode is BackwardMode.IMPLICIT:
         q, tip, _ = implicit_ik(robot, target, q, n_nodes=n_nodes, **(solve_kwargs or {}))
         return (q, tip) if with_tip else q
-    if backward_mode == "truncated":
+    if backward_mode is BackwardMode.TRUNCATED:
         with torch.no_grad():
             sol = solve_ik(robot, target.detach(), q.detach(), n_nodes=n_nodes, **(solve_kwargs or {}))
         q = sol.q

@@ -9,13 +9,10 @@ node grid (:func:`tdcr_torch.robot.lie.magnus4_simpson`). Constant strains (a st
 integrated exactly. The full Rucker ODE reference path, which also takes tip loads, is
 :func:`tdcr_torch.robot.cosserat_ode.fk_ode`.
 
-Backends (``TendonRobot(backend=...)``, one switch): ``"c"``, the CPU default, runs the strain
-solve and the pose chain as the C kernels registered as differentiable torch operators
-(:mod:`tdcr_torch.robot.ops`: implicit-function-theorem and adjoint-sweep backward passes, fake
-implementations for ``torch.compile``), with or without a graph; ``"inductor"`` runs the
-gradient-free parts as TorchInductor kernels (:mod:`tdcr_torch.robot.kernels`, any device);
-``"eager"`` is plain torch ops, the reference, and the path for second derivatives
-(``grad_mode="unroll"`` uses it whatever the backend).
+Backends (``TendonRobot(backend=...)``): every stage of that path (routing, strain solve, pose
+chain, length integrands) is a method of a :class:`~tdcr_torch.robot.backends.Backend`, chosen by
+name from :data:`~tdcr_torch.robot.backends.BACKENDS` (``"c"``, the CPU default: the C kernels as
+differentiable torch operators; ``"inductor"``; ``"eager"``, the reference).
 
 Frames and units: base frame at the origin with the backbone along +z (rotated about z by ``β``
 when rotation is enabled); metres, newtons, radians.
@@ -34,15 +31,13 @@ import numpy as np
 
 from ..utils.threads import threads_for
 from .collocation import clenshaw_curtis_weights, interp_matrix, lobatto_points
-from . import kernels, native
-from .lie import compose_chain, magnus4_simpson, rot_z, se3_exp, wrap_angle
-from .routing import poly_coeffs, routing
+from .backends import BACKENDS, Backend, resolve_backend
+from .lie import rot_z, wrap_angle
+from .modes import GradMode
+from .routing import poly_coeffs, routing, routing_soa
 from .spec import RobotSpec, load_robot
-from .statics import solve_strains
 
 __all__ = ["FKResult", "TendonRobot", "BACKENDS"]
-
-BACKENDS = ("auto", "c", "inductor", "eager")
 
 
 @dataclass
@@ -106,31 +101,25 @@ class TendonRobot(nn.Module):
     ):
         """``n_colloc`` overrides the spec's ``backbone.n_colloc`` (strain-solve points).
 
-        ``backend`` chooses how FK runs (results agree to 1e-13 in float64; tests check every
-        output field and the gradients):
+        ``backend`` chooses how FK runs (:mod:`tdcr_torch.robot.backends`; results agree to
+        rounding, tests check every output field and the gradients):
 
-        * ``"auto"`` (default): ``"c"`` on the CPU when the C kernels build (system C compiler,
-          about 1.3 s per dtype on first use, then cached on disk), ``"eager"`` otherwise (no C
-          compiler, or the robot on another device).
-        * ``"c"``: the C kernels as torch operators (:mod:`tdcr_torch.robot.ops`), forward and
-          backward (first derivatives; ``grad_mode="unroll"`` falls back to eager). CPU only.
-        * ``"inductor"``: ``torch.compile``'d kernels (:mod:`tdcr_torch.robot.kernels`) for the
-          gradient-free parts, eager with a graph (first calls compile: about 40–60 s per dtype
-          with an empty TorchInductor cache, 4–8 s with a warm one, on a 2-core CPU).
-        * ``"eager"``: torch ops only (the reference path)."""
+        * ``"auto"`` (default): ``"c"`` where the C kernels build (the CPU with a system C
+          compiler; built on first use, then cached on disk), ``"eager"`` otherwise.
+        * ``"c"``: the C kernels as torch operators, forward and backward (first derivatives;
+          ``grad_mode="unroll"`` runs eager). CPU only.
+        * ``"inductor"``: TorchInductor kernels for the stages that record no graph, eager with a
+          graph (the first calls per dtype compile).
+        * ``"eager"``: torch operations only (the reference path).
+
+        An unknown name, or a backend that cannot run here, is a one-line ``ValueError``
+        starting ``backend:``."""
         super().__init__()
-        if backend not in BACKENDS:
-            raise ValueError(f"backend: expected one of {', '.join(repr(b) for b in BACKENDS)}, got {backend!r}")
         if not isinstance(spec, RobotSpec):
             spec = load_robot(spec)
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        dev_type = torch.device(device or "cpu").type
-        if backend == "c" and not (dev_type == "cpu" and native.available(dtype, spec.n_tendons)):
-            raise ValueError("backend: 'c' needs the robot on the CPU and a C compiler (cc/gcc/clang) for the native "
-                             "kernels; use backend='auto', 'inductor' or 'eager'")
-        if backend == "inductor" and not kernels.compile_available(dev_type):
-            raise ValueError("backend: 'inductor' needs g++/clang++ (CPU) or triton (CUDA); use backend='eager'")
+        self._backend = resolve_backend(backend, dtype, device, spec.n_tendons)
         self.backend_request = backend
         self.spec = spec
         bb = spec.backbone
@@ -248,13 +237,14 @@ class TendonRobot(nn.Module):
         return q
 
     # ------------------------------------------------------------------ grids
-    def _grid(self, ell: Tensor | None, S: int, n_colloc: int, with_routing: bool = True):
+    def _grid(self, ell: Tensor | None, S: int, n_colloc: int):
         """Strain-solve points and their map to the half-step integration grid.
 
         Returns ``h (B|1,)`` segment length, ``s, sigma (B|1, P)`` exposed/material arc length of
-        the solve points, ``r, rd (B|1, P, N, 3)`` routing there, ``M (2S−1, P)`` or ``None``
-        (interpolation to the integration grid; ``None`` when the solve points *are* the grid) and
-        ``w (P,)`` or ``None`` (Clenshaw–Curtis weights on ``[0, 1]``).
+        the solve points, ``M (2S−1, P)`` or ``None`` (interpolation to the integration grid;
+        ``None`` when the solve points *are* the grid) and ``w (P,)`` or ``None``
+        (Clenshaw–Curtis weights on ``[0, 1]``). Without insertion the points are the same for
+        every configuration (``B|1 = 1``).
         """
         L = self.length
         G = 2 * S - 1
@@ -269,16 +259,25 @@ class TendonRobot(nn.Module):
             else:
                 frac, M, w = torch.linspace(0, 1, G, **kw), None, None
             sp = (frac * L)[None]
-            r, rd = routing(self.theta_c, self.dist_c, sp)
-            fixed = (torch.full((1,), L / (S - 1), **kw), sp, sp, r, rd)
-            self._grid_cache[key] = (frac, M, w, fixed)
+            self._grid_cache[key] = (frac, M, w, (torch.full((1,), L / (S - 1), **kw), sp, sp))
         frac, M, w, fixed = self._grid_cache[key]
         if ell is None:
             return (*fixed, M, w)
         s = ell[:, None] * frac  # exposed arc length
         sigma = (L - ell)[:, None] + s
-        r, rd = routing(self.theta_c, self.dist_c, sigma) if with_routing else (None, None)
-        return ell / (S - 1), s, sigma, r, rd, M, w
+        return ell / (S - 1), s, sigma, M, w
+
+    def _routing(self, backend: Backend, ell: Tensor | None, sigma: Tensor, S: int, n_colloc: int) -> list[Tensor]:
+        """The routing at the solve points in the kernels' layout (:func:`routing_soa`). Without
+        insertion it is the same for every configuration: computed once per grid by the reference
+        routing (:func:`tdcr_torch.robot.routing.routing`) and kept; with insertion it depends on
+        ``ℓ`` and is the backend's (differentiable in ``ℓ``)."""
+        if ell is not None:
+            return backend.routing(self.theta_c, self.dist_c, sigma)
+        key = ("parts", S, n_colloc, self.dtype, self.device)
+        if key not in self._grid_cache:
+            self._grid_cache[key] = routing_soa(*routing(self.theta_c, self.dist_c, sigma))
+        return self._grid_cache[key]
 
     # ------------------------------------------------------------------ FK
     def fk(
@@ -286,7 +285,7 @@ class TendonRobot(nn.Module):
         q: Tensor,
         *,
         n_nodes: int | None = None,
-        grad_mode: str = "implicit",
+        grad_mode: str | GradMode = "implicit",
         tol: float | None = None,
         max_iter: int = 30,
         chunk_size: int | None = None,
@@ -299,9 +298,9 @@ class TendonRobot(nn.Module):
             q: configurations ``(..., n_q)`` in the robot's dtype and device.
             n_nodes: backbone nodes ``S`` (default: the spec's ``n_nodes``).
             grad_mode: ``"implicit"`` (IFT gradients, default) or ``"unroll"`` (exact higher
-                derivatives), see :mod:`tdcr_torch.robot.statics`.
+                derivatives, on the eager backend), see :class:`~tdcr_torch.robot.modes.GradMode`.
             tol, max_iter: Newton tolerance on the strain correction and iteration limit.
-            chunk_size: batch elements per chunk (bounds memory; default chosen from ``S``).
+            chunk_size: batch elements per chunk (bounds memory; default from the backend and ``S``).
             n_colloc: Chebyshev–Lobatto points at which the strains are solved (interpolated to
                 the integration grid); ``0`` solves at every grid point (the reference). Default:
                 the robot's ``n_colloc``.
@@ -311,6 +310,7 @@ class TendonRobot(nn.Module):
         Returns:
             :class:`FKResult` with leading dims ``...``.
         """
+        grad_mode = GradMode.resolve(grad_mode, "grad_mode")
         q = self.check_q(q, check_bounds=check_bounds)
         S = int(self.spec.backbone.n_nodes if n_nodes is None else n_nodes)
         if S < 2:
@@ -320,10 +320,12 @@ class TendonRobot(nn.Module):
             raise ValueError(f"n_colloc: must be 0 (no collocation) or >= 2, got {nc}")
         if nc >= 2 * S - 1:
             nc = 0
+        if tol is None:
+            tol = 1e-12 if self.dtype == torch.float64 else 1e-5
         batch = q.shape[:-1]
         qf = q.reshape(-1, self.n_q)
-        if chunk_size is None:  # fused kernels keep no large intermediates: bigger chunks
-            chunk_size = max(1, (2**20 if self.backend != "eager" else 16384) // (2 * S - 1))
+        if chunk_size is None:
+            chunk_size = max(1, self._backend.chunk_points // (2 * S - 1))
         with threads_for(qf.shape[0] * (2 * S - 1)):  # small batches: one thread (utils/threads.py)
             parts = [self._fk_flat(c, S, nc, grad_mode, tol, max_iter) for c in qf.split(chunk_size)]
         out = {}
@@ -333,89 +335,31 @@ class TendonRobot(nn.Module):
             else:
                 v = parts[0][k] if len(parts) == 1 else torch.cat([p[k] for p in parts], 0)
                 out[k] = v.reshape(tuple(batch) + tuple(v.shape[1:]))
-        tol_eff = tol if tol is not None else (1e-12 if self.dtype == torch.float64 else 1e-5)
-        out["converged"] = out["residual"] <= tol_eff * 10
+        out["converged"] = out["residual"] <= tol * 10
         return FKResult(**out)
 
     @property
-    def backend(self) -> str:
-        """The backend FK uses on the robot's current device: ``"c"``, ``"inductor"`` or
-        ``"eager"`` (``"auto"`` resolved; see the constructor)."""
-        if self.backend_request != "auto":
-            return self.backend_request
-        return "c" if self.device.type == "cpu" and native.available(self.dtype, self.n_tendons) else "eager"
+    def backend(self) -> Backend:
+        """The :class:`~tdcr_torch.robot.backends.Backend` FK runs on (``backend="auto"``
+        resolved for the robot's current dtype and device; ``.name`` is its registry name)."""
+        return self._backend
 
-    def _fk_flat(self, q: Tensor, S: int, n_colloc: int, grad_mode: str, tol, max_iter) -> dict:
+    def _apply(self, fn, recurse=True):
+        """``.to()``, ``.double()``, ...: the backend is resolved again for the new dtype and device."""
+        out = super()._apply(fn, recurse)
+        self._backend = resolve_backend(self.backend_request, self.dtype, self.device, self.n_tendons)
+        return out
+
+    def _fk_flat(self, q: Tensor, S: int, n_colloc: int, grad_mode: GradMode, tol: float, max_iter: int) -> dict:
+        """FK of configurations ``q (B, n_q)``: every stage on the backend (the eager one for
+        recorded higher derivatives, :meth:`Backend.for_graph`)."""
         B = q.shape[0]
         tau, ell, beta = self.split_q(q)
-        backend = self.backend
-        graph = torch.is_grad_enabled() and q.requires_grad
-        if tol is None:
-            tol = 1e-12 if q.dtype == torch.float64 else 1e-5
-        if backend == "c" and not (graph and grad_mode == "unroll"):
-            return self._fk_ops(tau, ell, beta, S, n_colloc, tol, max_iter)
-        fused = backend == "inductor" and not graph
-        h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc)
-        parts = kernels.routing_soa(r, rd)  # kernel layout, shared by the solve and the lengths
-        sol = solve_strains(tau, r, rd, self.kse, self.kbt, tol=tol, max_iter=max_iter, grad_mode=grad_mode,
-                            step_fn=kernels.compiled("newton_step") if fused else None, routing_parts=parts)
-        Xc = sol.x  # (B, P, 6) at the solve points
-        hb = h.expand(B)[:, None]
-        if fused:
-            return self._fk_tail(sol.x.permute(2, 0, 1), sol.step, sol.iterations, s_pts, sigma, parts, M, w, h,
-                                 beta, S, "inductor")
-        X = Xc if M is None else M @ Xc  # (B, 2S-1, 6) on the integration grid
-        Rj, tj = se3_exp(*magnus4_simpson(X[:, 0:-1:2], X[:, 1::2], X[:, 2::2], hb))  # (B, S-1, 3, 3), (B, S-1, 3)
-        if beta is None:
-            R0 = torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3)
-        else:
-            R0 = rot_z(beta)
-        Rs, ps = compose_chain(R0, Rj, tj)
-        na, nv = kernels.tendon_speeds(Xc.permute(2, 0, 1), *parts)
-        simpson, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, hb, S)
-        nodes = X[:, ::2]
-        return dict(
-            tip=ps[:, -1],
-            positions=ps,
-            rotations=Rs,
-            s=s_nodes.expand(B, S),
-            sigma=sig_nodes.expand(B, S),
-            v=nodes[..., :3],
-            u=nodes[..., 3:],
-            tendon_lengths=simpson,
-            backbone_length=bb_len,
-            residual=sol.step,
-            iterations=sol.iterations,
-        )
-
-    def _fk_ops(self, tau, ell, beta, S: int, n_colloc: int, tol: float, max_iter: int) -> dict:
-        """FK through the operators of :mod:`tdcr_torch.robot.ops` (the ``"c"`` backend), with or
-        without an autograd graph (the routing of a robot with insertion depends on ``ℓ`` through
-        ``tdcr::routing``; without insertion it is fixed and built once)."""
-        from . import ops  # noqa: F401  (registers torch.ops.tdcr)
-
-        h, s_pts, sigma, r, rd, M, w = self._grid(ell, S, n_colloc, with_routing=ell is None)
-        if ell is None:
-            parts = self._fixed_parts(r, rd, S, n_colloc)
-        else:
-            parts = list(torch.ops.tdcr.routing(self.theta_c, self.dist_c, sigma).unbind(0))
-        x, step, iters = torch.ops.tdcr.strain_solve(tau, *parts, self.kse, self.kbt, None, float(tol), int(max_iter))
-        return self._fk_tail(x, step, int(iters.max()) if iters.numel() else 0, s_pts, sigma, parts, M, w, h, beta,
-                             S, "c")
-
-    def _fixed_parts(self, r, rd, S: int, n_colloc: int) -> list[Tensor]:
-        """The routing components of a robot without insertion (the same for every
-        configuration) in the kernel layout, built once per grid."""
-        key = ("parts", S, n_colloc, self.dtype, self.device)
-        if key not in self._grid_cache:
-            self._grid_cache[key] = kernels.routing_soa(r, rd)
-        return self._grid_cache[key]
-
-    def _fk_tail(self, xs, step, iterations, s_pts, sigma, parts, M, w, h, beta, S: int, backend: str) -> dict:
-        """Poses and lengths from the solved strains ``xs (6, B, P)`` with the fused kernels: the
-        pose-chain and length operators (``backend="c"``, differentiable) or TorchInductor's
-        (no graph)."""
-        B, P = xs.shape[1], xs.shape[2]
+        be = self._backend.for_graph(torch.is_grad_enabled() and q.requires_grad, grad_mode)
+        h, s_pts, sigma, M, w = self._grid(ell, S, n_colloc)
+        parts = self._routing(be, ell, sigma, S, n_colloc)
+        xs, step, iterations = be.strain_solve(tau, parts, self.kse, self.kbt, tol, max_iter, grad_mode)  # (6, B, P)
+        P = xs.shape[2]
         if M is None:  # (6, P, B) batch last, one copy; nodes and midpoints are strided views
             xt = xs.transpose(1, 2).contiguous()
             nodes, mids = xt[:, ::2], xt[:, 1::2]
@@ -424,16 +368,10 @@ class TendonRobot(nn.Module):
             xb = xs.permute(2, 0, 1).reshape(P, 6 * B)
             nodes = (Mn @ xb).reshape(S, 6, B).transpose(0, 1)
             mids = (Mm @ xb).reshape(S - 1, 6, B).transpose(0, 1)  # strided views: read in place by the kernel
-        R0 = torch.eye(3, dtype=xs.dtype, device=xs.device).expand(B, 3, 3) if beta is None else rot_z(beta)
-        hb = h.expand(B)[:, None]
-        if backend == "c":
-            Rs, ps = torch.ops.tdcr.pose_chain(nodes, mids, h, R0)
-            na, nv = torch.ops.tdcr.tendon_speeds(xs, *parts)
-        else:
-            Rs, ps = kernels.pose_chain(nodes[:, :-1].contiguous(), mids.contiguous(), nodes[:, 1:].contiguous(),
-                                        hb.T, R0, exp_fn=kernels.compiled("segment_exp"))
-            na, nv = kernels.compiled("tendon_speeds")(xs.contiguous(), *parts)
-        lengths, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, hb, S)
+        R0 = torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3) if beta is None else rot_z(beta)
+        Rs, ps = be.pose_chain(nodes, mids, h, R0)
+        na, nv = be.tendon_speeds(xs, parts)
+        lengths, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, h.expand(B)[:, None], S)
         nodes_aos = nodes.permute(2, 1, 0)
         return dict(
             tip=ps[:, -1], positions=ps, rotations=Rs,

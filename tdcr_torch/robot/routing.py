@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["poly_coeffs", "eval_poly", "routing"]
+__all__ = ["poly_coeffs", "eval_poly", "routing", "routing_soa", "routing_aos"]
 
 
 def poly_coeffs(polys: list[tuple[float, ...]], dtype=None, device=None) -> Tensor:
@@ -64,3 +64,18 @@ def routing(theta_c: Tensor, dist_c: Tensor, s: Tensor, second: bool = False) ->
     # e'' = -e θ'^2 + ep θ''
     rdd = D2[..., None] * e + (2 * D1 * th1 + D * th2)[..., None] * ep - (D * th1 * th1)[..., None] * e
     return r, rd, rdd
+
+
+def routing_soa(r: Tensor, rd: Tensor) -> list[Tensor]:
+    """The kernels' layout of the routing: ``r, ṙ (B|1, P, N, 3)`` -> contiguous
+    ``[r_x, r_y, ṙ_x, ṙ_y]``, each ``(N, B|1, P)`` (the routing lies in the cross-section plane,
+    so the z components are dropped)."""
+    return [c.permute(2, 0, 1).contiguous() for c in (r[..., 0], r[..., 1], rd[..., 0], rd[..., 1])]
+
+
+def routing_aos(parts: list[Tensor]) -> tuple[Tensor, Tensor]:
+    """The inverse of :func:`routing_soa`: ``[r_x, r_y, ṙ_x, ṙ_y]`` ``(N, B|1, P)`` ->
+    ``r, ṙ (B|1, P, N, 3)`` with zero z components."""
+    rx, ry, rdx, rdy = parts
+    z = torch.zeros_like(rx)
+    return (torch.stack((rx, ry, z), -1).permute(1, 2, 0, 3), torch.stack((rdx, rdy, z), -1).permute(1, 2, 0, 3))

@@ -4,8 +4,7 @@ For the unloaded rod the strains at each arc length are a local function of the 
 material coordinate, so all derivatives of the tip position follow from the FK solution itself:
 
 * tensions: the implicit function theorem gives the strain sensitivity at every node,
-  ``∂x/∂τ_n = −J⁻¹ [t_n; r_n × t_n]`` (:func:`tdcr_torch.robot.statics.strain_tangents`, or the
-  fused kernel with the "c" or "inductor" backend). A strain perturbation ``(δv, δu)`` at ``s`` moves the
+  ``∂x/∂τ_n = −J⁻¹ [t_n; r_n × t_n]`` (the backend's :meth:`~tdcr_torch.robot.backends.Backend.strain_tangents`). A strain perturbation ``(δv, δu)`` at ``s`` moves the
   tip by ``R(s) δv + (R(s) δu) × (p_tip − p(s))`` per unit length, so
 
       ∂p_tip/∂τ_n = ∫_0^ℓ R ∂v/∂τ_n + (R ∂u/∂τ_n) × (p_tip − p) ds     (Simpson on the nodes);
@@ -29,10 +28,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from . import kernels, native
 from .robot import FKResult, TendonRobot
-from .routing import routing
-from .statics import strain_tangents
 
 __all__ = ["tip_jacobian_sensitivity"]
 
@@ -71,19 +67,8 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
         tau, ell, beta = robot.split_q(q)
         B, S = res.positions.shape[:2]
         x = torch.cat((res.v, res.u), -1)  # (B, S, 6) at the nodes
-        if robot.backend == "c":  # routing and tangents in C, in the kernel layout
-            sig = res.sigma if ell is not None else res.sigma[:1]  # without insertion: one routing for all
-            parts = native.routing_soa(robot.theta_c, robot.dist_c, sig.contiguous())
-            dx = native.strain_tangents(x.permute(2, 0, 1).contiguous(), tau.T.contiguous(), *parts,
-                                        robot.kse, robot.kbt)  # (N, 6, B, S)
-        elif robot.backend == "inductor":
-            r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
-            dx = kernels.compiled("strain_tangents")(
-                x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(), *kernels.routing_soa(r, rd),
-                robot.kse, robot.kbt)  # (N, 6, B, S)
-        else:
-            r, rd = routing(robot.theta_c, robot.dist_c, res.sigma)  # (B, S, N, 3)
-            dx = strain_tangents(x, tau, r, rd, robot.kse, robot.kbt).permute(3, 2, 0, 1)  # (N, 6, B, S)
+        dx = robot.backend.strain_tangents(x, tau, robot.theta_c, robot.dist_c, res.sigma, ell is None, robot.kse,
+                                           robot.kbt)  # (N, 6, B, S)
         # R δv + (R δu) × (p_tip − p) = R (δv + δu × d̃), d̃ = Rᵀ (p_tip − p) the lever arm in the
         # body frame: the cross product on (N, B, S) component planes, one rotation per node
         R = res.rotations  # (B, S, 3, 3)

@@ -28,7 +28,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["StrainSolution", "tendon_tangents", "solve_strains", "strain_residual", "strain_jacobian", "strain_tangents", "linear_strain_guess"]
+from .modes import GradMode
+
+__all__ = ["StrainSolution", "tendon_tangents", "solve_strains", "strain_residual", "strain_jacobian", "strain_tangents",
+           "linear_strain_guess", "linear_strain_guess_soa"]
 
 
 @dataclass
@@ -176,71 +179,40 @@ def solve_strains(
     max_iter: int = 30,
     grad_mode: str = "implicit",
     x0: Tensor | None = None,
-    step_fn=None,
-    routing_parts: list[Tensor] | None = None,
 ) -> StrainSolution:
-    """Solve the local equilibrium for the strains at every point.
+    """Solve the local equilibrium for the strains at every point (the reference solve; the fused
+    backends have their own, :mod:`tdcr_torch.robot.backends`).
 
     Args:
         tau: tensions ``(..., N)`` (N).
         r, rd: tendon routing and its arc-length derivative, ``(..., P, N, 3)`` (broadcastable
-            against the batch of ``tau``); may be ``None`` on the fused path without gradients
-            (``step_fn`` and ``routing_parts`` given).
+            against the batch of ``tau``).
         kse, kbt: stiffness diagonals ``(3,)``.
         tol: stop when the Newton correction's max-norm is below ``tol · max(1, |x|_∞)``
             (relative for strongly bent robots; default 1e-12 in
             float64, 1e-5 in float32).
         max_iter: iteration limit.
-        grad_mode: ``"implicit"`` or ``"unroll"`` (see module docstring).
+        grad_mode: ``"implicit"`` or ``"unroll"`` (see module docstring and
+            :class:`~tdcr_torch.robot.modes.GradMode`).
         x0: optional warm start ``(..., P, 6)``.
-        step_fn: optional fused Newton step with the signature of
-            :func:`tdcr_torch.robot.kernels.newton_step` (its compiled form, the ``"inductor"``
-            backend), used for the iterations that record no graph. (The ``"c"`` backend solves
-            through :func:`tdcr_torch.robot.ops.strain_solve` instead of this function.)
-        routing_parts: ``r, rd`` in the kernel layout (:func:`tdcr_torch.robot.kernels.routing_soa`),
-            if the caller already has them.
     """
-    if grad_mode not in ("implicit", "unroll"):
-        raise ValueError(f"grad_mode must be 'implicit' or 'unroll', got {grad_mode!r}")
+    grad_mode = GradMode.resolve(grad_mode, "grad_mode")
     if tol is None:
         tol = 1e-12 if tau.dtype == torch.float64 else 1e-5
-    has_fused = step_fn is not None
-    if r is None and (not has_fused or routing_parts is None or tau.ndim != 2):
-        raise ValueError("solve_strains: r, rd may be None only with step_fn, routing_parts and tau of shape (B, N)")
-    needs_graph = torch.is_grad_enabled() and (tau.requires_grad or (r is not None and (r.requires_grad or rd.requires_grad)))
-    if r is None and needs_graph:
-        raise ValueError("solve_strains: gradients need the routing r, rd")
-    fj = None if r is None else _residual_and_jacobian
-    record = needs_graph and grad_mode == "unroll"
+    needs_graph = torch.is_grad_enabled() and (tau.requires_grad or r.requires_grad or rd.requires_grad)
+    record = needs_graph and grad_mode is GradMode.UNROLL
     with torch.set_grad_enabled(record):
-        fused = has_fused and not record and tau.ndim == 2
-        x = x0 if x0 is not None or fused else linear_strain_guess(tau, r, kse, kbt)
+        x = x0 if x0 is not None else linear_strain_guess(tau, r, kse, kbt)
         it = 0
         step = torch.full(tau.shape[:-1], float("inf"), dtype=tau.dtype, device=tau.device)
         lu = None
         prev = float("inf")
-        if fused:
-            # fused full Newton steps in structure-of-arrays layout (one kernel each when compiled)
-            from .kernels import routing_soa
-
-            parts = routing_soa(r, rd) if routing_parts is None else routing_parts
-            ts = tau.T[..., None].contiguous()
-            if x0 is None:  # the same linear guess, built in the kernel layout
-                xs = linear_strain_guess_soa(tau, parts[0], parts[1], kse, kbt)
-            else:  # a fresh copy: the fused step/solve may update its input in place
-                xs = x.expand(*tau.shape[:-1], *x.shape[-2:]).permute(2, 0, 1).clone(memory_format=torch.contiguous_format)
-            while it < max_iter:
-                xs, step = step_fn(xs, ts, *parts, kse, kbt)
-                it += 1
-                if float(step.max()) < tol:
-                    break
-            x = xs.permute(1, 2, 0)
-        while it < max_iter and not fused:
+        while it < max_iter:
             # Newton for the first two iterations; after that a chord step reusing the last LU
             # factors (error ~1e-6 by then, so one chord step contracts like a Newton step),
             # refreshed whenever a chord step contracts by less than 10x.
             chord = lu is not None and it >= 2
-            F, J, na = fj(x, tau, r, rd, kse, kbt, jacobian=not chord)
+            F, J, na = _residual_and_jacobian(x, tau, r, rd, kse, kbt, jacobian=not chord)
             if not chord:
                 lu = torch.linalg.lu_factor(J)
             dx = torch.linalg.lu_solve(*lu, F[..., None])[..., 0]
@@ -256,6 +228,6 @@ def solve_strains(
     if needs_graph and not record:
         # One Newton step at the solution with the graph: the IFT derivative.
         x = x.detach()
-        F, J, na = fj(x, tau, r, rd, kse, kbt)
+        F, J, na = _residual_and_jacobian(x, tau, r, rd, kse, kbt)
         x = x - torch.linalg.solve(J.detach(), F[..., None])[..., 0]
     return StrainSolution(x=x, step=step, iterations=it)

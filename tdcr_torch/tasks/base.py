@@ -13,7 +13,8 @@ numeric parameter has a default reproducing the paper's protocol.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable, ClassVar, Mapping
 
 import torch
 from torch import Tensor
@@ -124,6 +125,71 @@ class Task:
 
     name = "task"
     closed = False
+    #: the task's own config keys -> parser ``(value, source, field) -> dataclass argument``
+    #: (:mod:`tdcr_torch.tasks.config`); the shared keys are ``task, robot, protocol, demonstrator``
+    CONFIG_FIELDS: ClassVar[dict[str, Callable]] = {}
+
+    # ------------------------------------------------------------------ config
+    @classmethod
+    def config_keys(cls) -> set[str]:
+        """Every key a config of this task may have."""
+        from .config import COMMON_KEYS
+
+        return COMMON_KEYS | set(cls.CONFIG_FIELDS)
+
+    @classmethod
+    def config_arguments(cls, d: Mapping[str, Any], source: str, base_dir: Path | None) -> dict[str, Any]:
+        """The dataclass arguments of a config mapping ``d`` (read from ``source``; relative paths
+        are looked up beside it in ``base_dir``): the shared keys, then :attr:`CONFIG_FIELDS`. A
+        one-line ``ValueError`` naming the field and the file for anything wrong. Subclasses with
+        keys that need more than a parser (a mesh file) extend this."""
+        from .config import fail
+
+        unknown = set(d) - cls.config_keys()
+        if unknown:
+            raise fail(source, sorted(unknown)[0],
+                       f"unknown for task {cls.name!r} (allowed: {sorted(cls.config_keys())})")
+        kw: dict[str, Any] = {}
+        if "robot" in d:
+            if not isinstance(d["robot"], str):
+                raise fail(source, "robot", "expected a robot name or file path")
+            kw["robot"] = d["robot"]
+        if "protocol" in d:
+            p = d["protocol"]
+            if not isinstance(p, Mapping) or set(p) - {"n_train", "n_test", "keyframes"}:
+                raise fail(source, "protocol", "expected {n_train, n_test, keyframes}")
+            dflt = cls.__dataclass_fields__["protocol"].default
+            vals = {}
+            for k in ("n_train", "n_test", "keyframes"):
+                v = p.get(k, getattr(dflt, k))
+                low = 2 if k == "keyframes" else 0
+                if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                    raise fail(source, f"protocol.{k}", f"expected an integer >= {low}, got {v!r}")
+                vals[k] = v
+            kw["protocol"] = Protocol(**vals)
+        for k, parse in cls.CONFIG_FIELDS.items():
+            if d.get(k) is not None:  # null keeps the default (pleural start_point: chosen automatically)
+                kw[k] = parse(d[k], source, k)
+        return kw
+
+    @classmethod
+    def from_config(cls, d: Mapping[str, Any], source: str = "<task config>", base_dir: Path | None = None) -> "Task":
+        """The task of a config mapping in the ``configs/tasks`` schema (see
+        :meth:`config_arguments`); ``task.config`` keeps the mapping (saved with datasets)."""
+        task = cls(**cls.config_arguments(d, source, base_dir))
+        task.config = dict(d)
+        return task
+
+    # ------------------------------------------------------------------ metric
+    def metric(self, train_contexts: Tensor | None = None, train_keyframes: Tensor | None = None):
+        """The paper's score of this task (:class:`tdcr_torch.evaluation.metrics.Metric`): the
+        discrete Fréchet distance of the executed tips to the held-out demonstration's keyframes,
+        with the ideal curve's keyframes as the oracle floor. ``train_contexts (n, k)`` and
+        ``train_keyframes (n, M, 3)`` are the training demonstrations, for a metric that is
+        defined by them (the eight's reference displacement)."""
+        from ..evaluation.metrics import KeyframeFrechet
+
+        return KeyframeFrechet(self, train_contexts, train_keyframes)
 
     # ------------------------------------------------------------------ context
     @property

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import config
 from .base import Protocol, Task, point_and_pair_fields, polyline_length, sample_point_and_pair
 from .geometry import Plane, Sphere, SphereUnion
 
@@ -54,6 +55,9 @@ class DoubleSphereTask(Task):
     end_azimuth: float = 90.0  # deg, where the curve ends round sphere 2
 
     name = "double_sphere"
+    CONFIG_FIELDS = {"patch": config.plane, "patch_size": config.sizes, "radius_range": config.value_range,
+                     "start_elevation": config.number, "sweep_azimuth": config.number, "end_elevation": config.number,
+                     "end_azimuth": config.number}
     closed = False
 
     def __post_init__(self):

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from . import config
 from .base import Protocol, Task, point_and_pair_fields, sample_point_and_pair
 from .geometry import Plane
 
@@ -46,6 +47,16 @@ class EightTask(Task):
 
     name = "eight"
     closed = True
+    CONFIG_FIELDS = {"plane": config.plane, "p_ref_size": config.sizes, "size_range": config.value_range}
+
+    def metric(self, train_contexts=None, train_keyframes=None):
+        """The authors' eight score (:class:`~tdcr_torch.evaluation.metrics.ReferenceDisplacement`):
+        the Fréchet distance of the executed tips' displacement from their start to the training
+        demonstrations' mean displacement, in the reference frame (:meth:`to_reference`), with
+        the demonstrations' own scores as the human band."""
+        from ..evaluation.metrics import ReferenceDisplacement
+
+        return ReferenceDisplacement(self, train_contexts, train_keyframes)
 
     def __post_init__(self):
         if self.plane is None:

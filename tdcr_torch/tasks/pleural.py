@@ -28,11 +28,13 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 from dataclasses import dataclass
 
 import torch
 
 from .anatomy import default_pleural_mesh
+from . import config
 from .base import ContextField, Protocol, Task, polyline_length, resample_polyline
 from .geometry import TriangleMesh
 
@@ -52,6 +54,32 @@ class PleuralTask(Task):
     half_diagonals: tuple[float, float] = (0.015, 0.012)  # a (along e1), b (along e2) at s = 1 (m)
 
     name = "pleural"
+    CONFIG_FIELDS = {"start_point": config.vec3, "scale_range": config.value_range, "start_noise": config.number,
+                     "half_diagonals": config.sizes}
+    MESH_KEYS = ("mesh", "mesh_scale", "mesh_transform")  # parsed together: the mesh file, its units and frame
+
+    @classmethod
+    def config_keys(cls):
+        return super().config_keys() | set(cls.MESH_KEYS)
+
+    @classmethod
+    def config_arguments(cls, d, source, base_dir):
+        """The shared and :attr:`CONFIG_FIELDS` arguments, and the anatomy: ``mesh`` (a file,
+        relative to the config's folder when not found as given), ``mesh_scale`` (its units in m)
+        and ``mesh_transform`` (its frame), or the stand-in anatomy."""
+        kw = super().config_arguments(d, source, base_dir)
+        if d.get("mesh") is not None:
+            mp = Path(str(d["mesh"]))
+            if not mp.is_absolute() and base_dir is not None and not mp.exists():
+                mp = base_dir / mp
+            scale = config.number(d.get("mesh_scale", 1.0), source, "mesh_scale")
+            try:
+                kw["mesh"] = TriangleMesh.from_file(mp, scale=scale, transform=d.get("mesh_transform"))
+            except ValueError as e:
+                raise ValueError(f"{source}: {e}") from None
+        elif d.get("mesh_scale") not in (None, 1, 1.0) or d.get("mesh_transform") is not None:
+            raise config.fail(source, "mesh", "mesh_scale/mesh_transform given without a mesh file")
+        return kw
     closed = True
 
     def __post_init__(self):

@@ -17,7 +17,6 @@ TensorBoard events there), or into ``--out DIR``.
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 import warnings
@@ -26,6 +25,7 @@ from typing import Any
 
 from lightning.pytorch.callbacks import BasePredictionWriter
 from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.strategies import DDPStrategy
 
 from ..utils.io import check_output_dir, write_json_atomic
 from ..utils.resources import shipped_config
@@ -34,7 +34,7 @@ from .data import DemoDataModule
 from ..models.record import check_checkpoint, checkpoint_meta
 from .module import TrajectoryLearner
 
-__all__ = ["TdcrCLI", "lightning_main", "run_config", "fit_and_test", "PredictionsJSON", "quiet_lightning"]
+__all__ = ["TdcrCLI", "ClosedFormDDPStrategy", "lightning_main", "run_config", "fit_and_test", "PredictionsJSON", "quiet_lightning"]
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
@@ -80,7 +80,40 @@ def quiet_lightning() -> None:
         pass
 
 
+class ClosedFormDDPStrategy(DDPStrategy):
+    """DDP for a model solved in closed form (ridge, kernel ridge): the module is left unwrapped,
+    as nothing in it takes a gradient (``DistributedDataParallel`` refuses such a module, and
+    there is nothing to all-reduce: every process solves the same system on the same full
+    training split, :meth:`~tdcr_torch.training.module.TrajectoryLearner.on_fit_start`)."""
+
+    def configure_ddp(self) -> None:
+        if any(p.requires_grad for p in self.model.parameters()):
+            super().configure_ddp()
+
+
+def _closed_form_strategy(strategy):
+    """The strategy a closed-form model runs under in place of ``strategy`` (a registry name or a
+    strategy): :class:`ClosedFormDDPStrategy` with the same settings for a DDP one, else as given."""
+    from lightning.pytorch.strategies import StrategyRegistry
+
+    if isinstance(strategy, str) and strategy in StrategyRegistry:
+        entry = StrategyRegistry[strategy]
+        if issubclass(entry["strategy"], DDPStrategy):
+            return ClosedFormDDPStrategy(**entry["init_params"])
+    return strategy
+
+
 class TdcrCLI(LightningCLI):
+    """LightningCLI with this project's links, checks and defaults, through its public hooks:
+    the checkpoint and output checks after :meth:`parse_arguments` (before any class is
+    instantiated or the checkpoint is read), the model's own ``configure_optimizers``
+    (``auto_configure_optimizers=False``), results beside the fit's run folder and closed-form
+    models under :class:`ClosedFormDDPStrategy` (:meth:`instantiate_trainer`)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("auto_configure_optimizers", False)  # TrajectoryLearner.configure_optimizers (lr, weight_decay)
+        super().__init__(*args, **kwargs)
+
     def add_arguments_to_parser(self, parser):
         parser.link_arguments("data.context_dim", "model.context_dim", apply_on="instantiate")
         parser.link_arguments("data.M", "model.n_waypoints", apply_on="instantiate")
@@ -88,38 +121,33 @@ class TdcrCLI(LightningCLI):
         parser.add_argument("--out", type=str | None, default=None,
                             help="validate/test/predict: folder for the results (default: the fit's run folder)")
 
-    def _add_configure_optimizers_method_to_model(self, subcommand: str | None) -> None:
-        """An ``optimizer:`` block applies to trainable models; a closed-form model takes none."""
-        if getattr(self.model, "closed_form", False):
-            return
-        super()._add_configure_optimizers_method_to_model(subcommand)
-
-    # -- checkpoint and output checks before anything is instantiated or written -----------------
-    def _parse_ckpt_path(self) -> None:
+    def parse_arguments(self, parser, args) -> None:
+        """Parse, then check the checkpoint and the output folder (one line naming the argument)."""
+        super().parse_arguments(parser, args)
         sub = self.config.get("subcommand")
         cfg = self.config[sub] if sub else None
-        if cfg is not None:
-            ckpt = cfg.get("ckpt_path")
-            if sub == "fit" and cfg.get("out") is not None:
-                raise ValueError("--out: only for validate/test/predict (fit writes to trainer.logger's save_dir)")
-            if sub != "fit" and not ckpt:
-                raise ValueError(f"{sub}: needs --ckpt_path (a checkpoint written by `tdcr fit`, e.g. "
-                                 f"runs/<name>/version_0/checkpoints/best.ckpt)")
-            if ckpt:
-                self._ckpt = checkpoint_meta(ckpt)
-                if cfg.get("out") is not None:
-                    check_output_dir(cfg.get("out"), "--out")
-        super()._parse_ckpt_path()
+        if cfg is None:
+            return
+        ckpt = cfg.get("ckpt_path")
+        if sub == "fit" and cfg.get("out") is not None:
+            raise ValueError("--out: only for validate/test/predict (fit writes to trainer.logger's save_dir)")
+        if sub != "fit" and not ckpt:
+            raise ValueError(f"{sub}: needs --ckpt_path (a checkpoint written by `tdcr fit`, e.g. "
+                             f"runs/<name>/version_0/checkpoints/best.ckpt)")
+        if ckpt:
+            self._ckpt = checkpoint_meta(ckpt)
+            if cfg.get("out") is not None:
+                check_output_dir(cfg.get("out"), "--out")
 
     def before_instantiate_classes(self) -> None:
         sub = self.config.subcommand
         cfg = self.config[sub]
         ckpt = cfg.get("ckpt_path")
-        if ckpt:  # the checkpoint read in _parse_ckpt_path must fit the configured model and data
-            from ..models import MODELS
+        if ckpt:  # the checkpoint read in parse_arguments must fit the configured model and data
+            from .. import models
 
             model_cp = str(cfg.model.model.class_path) if cfg.get("model") and cfg.model.get("model") else ""
-            kind = {c.__name__: k for k, c in MODELS.items()}.get(model_cp.rsplit(".", 1)[-1])
+            kind = getattr(getattr(models, model_cp.rsplit(".", 1)[-1], None), "kind", None)
             data_dir = cfg.data.get("data_dir") if cfg.get("data") else None
             task = None
             if data_dir and Path(data_dir).is_dir():
@@ -134,6 +162,10 @@ class TdcrCLI(LightningCLI):
 
     def instantiate_trainer(self, **kwargs: Any):
         sub = self.subcommand
+        if getattr(self.model, "closed_form", False):
+            init = self.config_init.get(sub, self.config_init) if sub else self.config_init
+            trainer_cfg = init.get("trainer") or {}
+            kwargs["strategy"] = _closed_form_strategy(trainer_cfg.get("strategy", "auto"))
         if sub != "fit":
             # results go beside the fit's own config.yaml: never overwrite it
             self.save_config_kwargs = {**self.save_config_kwargs, "config_filename": f"{sub}_config.yaml"}

@@ -11,7 +11,8 @@ training logic.
   no optimizer (``configure_optimizers`` returns ``None``); the training epoch only logs the
   training loss. Under a distributed strategy every process solves the same system on the same
   full training split (nothing to synchronize), and the model is not wrapped for gradient
-  all-reduce (it has no parameter that takes a gradient).
+  all-reduce (it has no parameter that takes a gradient:
+  :class:`~tdcr_torch.training.cli.ClosedFormDDPStrategy`, chosen by the CLI).
 * **The trajectory network** trains with Adam on the MSE of the paper's eq. 4, plus, when
   ``lambda_config`` or ``lambda_exec`` is set, the configuration-space and execution losses
   through the differentiable IK (:mod:`tdcr_torch.training.robot_loss`; ``configs/<task>/
@@ -36,11 +37,12 @@ from __future__ import annotations
 from typing import Callable
 
 import lightning.pytorch as pl
+from lightning.pytorch.cli import OptimizerCallable
 import torch
 from torch import Tensor
 
 from ..evaluation.frechet import frechet
-from ..models import TrajectoryModel, build_model, model_kind
+from ..models import TrajectoryModel, build_model
 from ..models.record import CHECKPOINT_FORMAT, TaskInfo, check_checkpoint
 
 __all__ = ["TrajectoryLearner"]
@@ -51,6 +53,10 @@ class TrajectoryLearner(pl.LightningModule):
         model: a :class:`TrajectoryModel`, or a factory called as ``model(context_dim, n_waypoints)``
             (the configs' ``model.model: {class_path: LinearRidge, init_args: {alpha: 0.01}}``).
         lr, weight_decay: Adam settings (trainable models only).
+        optimizer: another optimizer for the network, ``params -> Optimizer`` (in YAML
+            ``model.optimizer: {class_path: torch.optim.SGD, init_args: {lr: 0.01}}``; ``lr`` and
+            ``weight_decay`` then do not apply); ignored by closed-form models. Not saved in the
+            checkpoint's hyperparameters (plain types only).
         executed_every_n_epochs: evaluate executed curves (IK on the robot) every N epochs
             (0: only in the last epoch of fitting; always at test).
         validate_executed: ``False`` skips executed curves during fitting altogether (sweeps).
@@ -66,7 +72,7 @@ class TrajectoryLearner(pl.LightningModule):
                  weight_decay: float = 0.0, executed_every_n_epochs: int = 0, validate_executed: bool = True,
                  lambda_config: float = 0.0, lambda_exec: float = 0.0, ik: dict | None = None,
                  context_dim: int | None = None, n_waypoints: int | None = None,
-                 task_info: TaskInfo | dict | None = None):
+                 task_info: TaskInfo | dict | None = None, optimizer: OptimizerCallable | None = None):
         super().__init__()
         if not isinstance(model, TrajectoryModel):
             if context_dim is None or n_waypoints is None:
@@ -77,11 +83,9 @@ class TrajectoryLearner(pl.LightningModule):
         if not lr > 0 or not weight_decay >= 0 or executed_every_n_epochs < 0:
             raise ValueError(f"lr > 0, weight_decay >= 0 and executed_every_n_epochs >= 0 required, got {lr}, "
                              f"{weight_decay}, {executed_every_n_epochs}")
-        from .robot_loss import IKSettings
+        from .robot_loss import IKSettings, check_weights
 
-        for name, v in (("lambda_config", lambda_config), ("lambda_exec", lambda_exec)):
-            if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
-                raise ValueError(f"{name}: must be a number >= 0, got {v!r}")
+        check_weights(lambda_config, lambda_exec)
         if (lambda_config or lambda_exec) and model.closed_form:
             raise ValueError(f"lambda_config, lambda_exec: the robot losses train networks; {type(model).__name__} "
                              "is solved in closed form")
@@ -90,7 +94,8 @@ class TrajectoryLearner(pl.LightningModule):
         self._objective = None
         self._term_sums: dict = {}
         self.task_info = None if task_info is None else TaskInfo.from_dict(task_info, "task_info")
-        self.save_hyperparameters(ignore=["model", "task_info"])
+        self._optimizer = optimizer
+        self.save_hyperparameters(ignore=["model", "task_info", "optimizer"])
         self.hparams.update(context_dim=model.context_dim, n_waypoints=model.n_waypoints)
         self.automatic_optimization = False
         self._robot = None
@@ -99,7 +104,7 @@ class TrajectoryLearner(pl.LightningModule):
     # ------------------------------------------------------------------ helpers
     @property
     def kind(self) -> str:
-        return model_kind(self.model)
+        return self.model.kind
 
     @property
     def closed_form(self) -> bool:
@@ -109,7 +114,9 @@ class TrajectoryLearner(pl.LightningModule):
         return self.model(kappa)
 
     def _loss(self, pred: Tensor, target: Tensor) -> Tensor:
-        return ((pred - target.to(pred)) ** 2).mean()  # eq. 4: mean over waypoints and coordinates
+        from .robot_loss import tip_mse
+
+        return tip_mse(pred, target)
 
     def robot(self):
         if self._robot is None:
@@ -122,21 +129,11 @@ class TrajectoryLearner(pl.LightningModule):
 
     def execute(self, waypoints: Tensor) -> Tensor:
         """Executed tip positions ``(B, M, 3)``: bounded IK along the waypoints, warm-started."""
-        from ..robot.ik import execute_waypoints
+        from ..planning.execute import execute_waypoints
 
         return execute_waypoints(self.robot(), waypoints.cpu())[1]
 
     # ------------------------------------------------------------------ fit
-    def setup(self, stage: str) -> None:
-        if stage == "fit" and self.closed_form:
-            from lightning.pytorch.strategies import DDPStrategy
-
-            strategy = self.trainer.strategy
-            if isinstance(strategy, DDPStrategy):
-                # nothing takes a gradient: DistributedDataParallel refuses such a module, and there
-                # is nothing to all-reduce (each process solves the same system, on_fit_start)
-                strategy._setup_model = lambda module: module
-
     def on_fit_start(self) -> None:
         """The one place where a closed-form model is solved (or a network's scaling is set)."""
         dm = self.trainer.datamodule
@@ -158,9 +155,13 @@ class TrajectoryLearner(pl.LightningModule):
                               train_q if on else None)
 
     def configure_optimizers(self):
+        """``optimizer(params)`` when one is given, else Adam with ``lr`` and ``weight_decay``;
+        none for a closed-form model."""
         params = [p for p in self.parameters() if p.requires_grad]
         if self.closed_form or not params:
             return None
+        if self._optimizer is not None:
+            return self._optimizer(params)
         return torch.optim.Adam(params, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
 
     def training_step(self, batch, batch_idx):
@@ -205,8 +206,8 @@ class TrajectoryLearner(pl.LightningModule):
 
     def on_train_epoch_end(self) -> None:
         """The robot terms' epoch means, reduced over processes as one tensor and written in one
-        logger call (Lightning's ``self.log`` costs ~0.3 ms per key and step on this CPU, which
-        for six terms was a sixth of a training step)."""
+        logger call (one ``self.log`` per key and step would cost a noticeable share of a small
+        network's training step)."""
         sums = getattr(self, "_term_sums", None)
         if not sums or self.logger is None:
             return

@@ -1,6 +1,6 @@
 """Training through the robot: the configuration-space and execution losses.
 
-The trajectory network's objective (issue 12) is
+The trajectory network's objective is
 
     L = tip MSE + λ_q · L_config + λ_exec · L_exec
 
@@ -45,7 +45,32 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor
 
-__all__ = ["IKSettings", "RobotObjective"]
+from ..robot.modes import BackwardMode, Mode
+
+__all__ = ["IKSettings", "RobotObjective", "WarmStart", "check_weights", "tip_mse"]
+
+
+def tip_mse(pred: Tensor, target: Tensor) -> Tensor:
+    """The paper's eq. 4: ``mean ‖T′ − T‖²`` over waypoints and coordinates (m²), in ``pred``'s
+    dtype and device."""
+    return ((pred - target.to(pred)) ** 2).mean()
+
+
+class WarmStart(Mode):
+    """Where the robot terms' IK starts: each waypoint's own last solution (``"cache"``) or the
+    demonstration's configuration at that keyframe (``"demo"``)."""
+
+    CACHE = "cache"
+    DEMO = "demo"
+
+
+def check_weights(lambda_config, lambda_exec) -> tuple[float, float]:
+    """The robot terms' weights as floats; a one-line ``ValueError`` naming the weight unless
+    each is a finite number >= 0 (the one check, for the LightningModule and every loop)."""
+    for name, v in (("lambda_config", lambda_config), ("lambda_exec", lambda_exec)):
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name}: must be a number >= 0, got {v!r}")
+    return float(lambda_config), float(lambda_exec)
 
 
 @dataclass(frozen=True)
@@ -67,10 +92,8 @@ class IKSettings:
         if extra:
             raise ValueError(f"{where}.{extra[0]}: unknown setting (expected one of {', '.join(sorted(names))})")
         out = cls(**d)
-        if out.mode not in ("implicit", "unroll", "truncated"):
-            raise ValueError(f"{where}.mode: expected 'implicit', 'unroll' or 'truncated', got {out.mode!r}")
-        if out.warm_start not in ("cache", "demo"):
-            raise ValueError(f"{where}.warm_start: expected 'cache' or 'demo', got {out.warm_start!r}")
+        BackwardMode.resolve(out.mode, f"{where}.mode")
+        WarmStart.resolve(out.warm_start, f"{where}.warm_start")
         for k in ("tol", "unreachable_tol"):
             v = getattr(out, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -100,11 +123,8 @@ class RobotObjective:
 
     def __init__(self, robot, lambda_config: float = 0.0, lambda_exec: float = 0.0, ik: IKSettings | dict | None = None,
                  train_q: Tensor | None = None):
-        for name, v in (("lambda_config", lambda_config), ("lambda_exec", lambda_exec)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: must be a number >= 0, got {v!r}")
         self.robot = robot
-        self.lambda_config, self.lambda_exec = float(lambda_config), float(lambda_exec)
+        self.lambda_config, self.lambda_exec = check_weights(lambda_config, lambda_exec)
         self.ik = ik if isinstance(ik, IKSettings) else IKSettings.from_dict(ik)
         self._cache = None if train_q is None else train_q.detach().to(robot.dtype).clone()
         self._cache_tj = None  # tips and Jacobians at the cached solutions (after the first solve)
@@ -124,8 +144,8 @@ class RobotObjective:
         Returns ``{"loss", "tip_mse"}``, plus ``"config"``, ``"exec"``, ``"unreachable"`` (share of
         waypoints with IK error above ``unreachable_tol``) and ``"ik_error"`` (mean, m) when the
         robot terms ran this call; ``loss`` keeps ``pred``'s dtype and device."""
-        tip_mse = ((pred - T.to(pred)) ** 2).mean()
-        out = {"tip_mse": tip_mse, "loss": tip_mse}
+        mse = tip_mse(pred, T)
+        out = {"tip_mse": mse, "loss": mse}
         run = self.active and self._calls % self.ik.every_n_steps == 0
         self._calls += 1
         if not run:
@@ -136,9 +156,9 @@ class RobotObjective:
         B, M, _ = pred.shape
         x = pred.to(dtype=robot.dtype, device=robot.device).reshape(B * M, 3)
         Tq = T.to(dtype=robot.dtype, device=robot.device)
-        if Q is None and (self.ik.warm_start == "demo" or self._cache is None or index is None):
+        if Q is None and (self.ik.warm_start == WarmStart.DEMO or self._cache is None or index is None):
             raise ValueError("ik.warm_start: needs the keyframe configurations of the batch (Q)")
-        cached = self.ik.warm_start == "cache" and self._cache is not None and index is not None
+        cached = self.ik.warm_start == WarmStart.CACHE and self._cache is not None and index is not None
         start = None
         if cached:
             ic = index.cpu()
@@ -151,7 +171,7 @@ class RobotObjective:
         solve = {"tol": self.ik.tol, "max_iter": self.ik.max_iter, "restarts": 0}
         if start is not None:
             solve["q0_tip_jacobian"] = start
-        if self.ik.mode == "implicit":
+        if self.ik.mode == BackwardMode.IMPLICIT:
             q, tip, J = implicit_ik(robot, x, q0, **solve)
         else:
             solve.pop("q0_tip_jacobian", None)
@@ -169,7 +189,7 @@ class RobotObjective:
                 self._cache_tj[1][ic] = J.reshape(B, M, 3, -1).cpu()
                 self._cache_tj[2][ic] = True
         err = torch.linalg.vector_norm(tip.detach() - x.detach(), dim=-1)
-        loss = tip_mse
+        loss = mse
         if Q is not None:
             dq = robot.q_difference(q, Q.to(dtype=robot.dtype, device=robot.device).reshape(B * M, -1)) / robot.q_span
             l_config = (dq ** 2).mean()

@@ -1,13 +1,13 @@
 """Build and load small C kernels at run time (the system C compiler, ``ctypes``).
 
-Used by :mod:`tdcr_torch.robot.native` (FK kernels) and :mod:`tdcr_torch.tasks.geometry` (mesh
+Used by :mod:`tdcr_torch.robot._fused.native` (FK kernels) and :mod:`tdcr_torch.tasks.geometry` (mesh
 queries). A source is compiled with ``$CC``, ``cc``, ``gcc`` or ``clang`` (``-O3 -march=native
 -fopenmp``, retried with fewer flags) into ``$TDCR_CACHE_DIR/native`` (default
 ``~/.cache/tdcr_torch/native``), keyed by a hash of the source, the flags, the compiler and the
 CPU, and written atomically (a concurrent or killed build never leaves a partial library).
 Built with ``-fopenmp`` in a process that already holds torch's ``libgomp.so.1``, the loader
 resolves the same soname to that copy, so the kernels run on torch's OpenMP threads (a separate
-thread pool ran 2–4× slower next to torch's spinning workers, measured).
+thread pool would compete with torch's spinning workers).
 """
 
 from __future__ import annotations

@@ -4,9 +4,9 @@ The eager FK (:mod:`tdcr_torch.robot.statics`, :mod:`tdcr_torch.robot.lie`) is w
 large tensor ops; on a CPU its cost is per-op overhead and memory traffic, not arithmetic. The
 functions here compute the same quantities as plain scalar arithmetic on ``(B, P)`` tensors (the
 tendon sum and the 6×6 LDLᵀ solve unrolled in Python), which is slow in eager mode but which
-TorchInductor fuses into vectorized loops over the points: ``TendonRobot(..., compile="inductor")``
-(and ``compile=True`` where the C kernels of :mod:`tdcr_torch.robot.native`, the CPU default,
-are unavailable, e.g. on CUDA).
+TorchInductor fuses into vectorized loops over the points: the ``"inductor"`` backend
+(:class:`tdcr_torch.robot.backends.InductorBackend`, ``TendonRobot(..., backend="inductor")``, any
+device with a TorchInductor toolchain).
 
 They run without an autograd graph (the Newton iterations of the ``"implicit"`` gradient mode and
 gradient-free FK); gradients always come from the eager path, so compiled and eager FK have the
@@ -35,9 +35,10 @@ import functools
 import torch
 from torch import Tensor
 
-from .lie import _exp_coeffs, compose_chain
+from ..lie import _exp_coeffs, compose_chain
+from ..routing import routing_soa  # noqa: F401  (re-exported: the layout of every kernel here)
 
-__all__ = ["routing_soa", "newton_step", "strain_tangents", "tendon_speeds", "segment_exp", "pose_chain", "compiled", "compile_available"]
+__all__ = ["compile_available", "compiled"]
 
 # upper-triangle entries (i, j), i <= j, of the 6x6 strain Jacobian
 _UPPER = [(i, j) for i in range(6) for j in range(i, 6)]
@@ -153,11 +154,6 @@ def strain_tangents(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor,
     return torch.stack([torch.stack(_ldl_apply6(L, inv, [-c for c in y]), 0) for y in ys], 0)
 
 
-def routing_soa(r: Tensor, rd: Tensor) -> list[Tensor]:
-    """``r, ṙ (B|1, P, N, 3)`` -> contiguous ``[r_x, r_y, ṙ_x, ṙ_y]``, each ``(N, B|1, P)``."""
-    return [c.permute(2, 0, 1).contiguous() for c in (r[..., 0], r[..., 1], rd[..., 0], rd[..., 1])]
-
-
 def tendon_speeds(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor) -> tuple[Tensor, Tensor]:
     """``|ṗ_i|`` ``(N, B, P)`` and ``|v|`` ``(B, P)`` from strains ``x (6, B, P)`` and routing
     components ``(N, B|1, P)`` (the integrands of the tendon and backbone lengths)."""
@@ -255,8 +251,8 @@ _OPTIONS = {"cpp.dynamic_threads": True, "max_fusion_size": 1 << 16}
 def compiled(name: str):
     """The ``torch.compile``'d kernel ``name`` (``"newton_step"``, ``"tendon_speeds"``, ``"segment_exp"``).
 
-    Built lazily on first use; the first FK calls per dtype compile (measured on the 2-core CPU:
-    about 40–60 s with an empty TorchInductor cache, 4–8 s when its on-disk cache is warm)."""
+    Built lazily on first use; the first FK calls per dtype compile (TorchInductor's on-disk cache
+    makes later processes faster; times in the README)."""
     fn = {"newton_step": newton_step, "strain_tangents": strain_tangents, "tendon_speeds": tendon_speeds,
           "segment_exp": segment_exp}[name]
     return torch.compile(fn, dynamic=True, fullgraph=True, options=_OPTIONS)

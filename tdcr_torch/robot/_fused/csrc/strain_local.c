@@ -2,7 +2,7 @@
  * (tdcr_newton_solve), the strain sensitivities at a solution (tdcr_strain_tangents) and the
  * integrands of the tendon lengths (tdcr_tendon_speeds).
  *
- * Same equations and layout as tdcr_torch.robot.kernels (structure of arrays, contiguous along
+ * Same equations and layout as tdcr_torch.robot._fused.inductor (structure of arrays, contiguous along
  * the points):
  *     F = [K_se (v - e3); K_bt u] + sum_n tau_n y_n,   y_n = [t_n; r_n x t_n],
  *     t_n = a_n / |a_n|,  a_n = u x r_n + r'_n + v,   r_n = (Rx, Ry, 0),
@@ -119,7 +119,7 @@
  * falls below tol, at most max_iter times. The configuration's strains and routing stay in
  * cache between its iterations: memory is read and written once. step (B): the last step (NaN if
  * any new strain or correction is not finite: then the configuration stops); iters (B): the
- * iterations done. With max_iter = 1 this is one Newton step (tdcr_torch.robot.kernels.newton_step). */
+ * iterations done. With max_iter = 1 this is one Newton step (tdcr_torch.robot._fused.inductor.newton_step). */
 void tdcr_newton_solve(int64_t B, int64_t P, REAL *restrict x, const REAL *restrict tau,
                        const REAL *restrict rx, const REAL *restrict ry, const REAL *restrict rdx,
                        const REAL *restrict rdy, int64_t rb, const REAL *restrict kse,

@@ -1,5 +1,5 @@
 /* Tendon routing in the kernel layout (tdcr_torch.robot.routing.routing, then
- * tdcr_torch.robot.kernels.routing_soa): r_n(s) = D_n(s) [sin th_n(s), cos th_n(s), 0] and
+ * tdcr_torch.robot._fused.inductor.routing_soa): r_n(s) = D_n(s) [sin th_n(s), cos th_n(s), 0] and
  * r_n' = D_n' [sin, cos, 0] + D_n th_n' [cos, -sin, 0] at material arc lengths s.
  *
  * Compiled at run time by tdcr_torch/robot/native.py with -DREAL=double|float; called through

@@ -1,6 +1,7 @@
 """Native (C) kernels of the FK hot path, built at first use and called through ``ctypes``.
 
-``TendonRobot(compile=True)`` on the CPU runs, when no gradient is recorded:
+The ``"c"`` backend (:class:`tdcr_torch.robot.backends.CBackend`) calls these through the
+operators of :mod:`tdcr_torch.robot._fused.ops`:
 
 * :func:`newton_solve` — the Newton iterations of the local equilibrium (the equations of
   :mod:`tdcr_torch.robot.statics`): residual, 6×6 Jacobian and its ``LDLᵀ`` solve per point in
@@ -14,15 +15,15 @@
   the rod in one pass (segments outside, a block of configurations inside), writing the FK's
   output layout.
 
-They compute what :mod:`tdcr_torch.robot.kernels` (TorchInductor) computes; tests check both
+They compute what :mod:`tdcr_torch.robot._fused.inductor` (TorchInductor) computes; tests check both
 against the eager FK. Why C: a Newton step that keeps its 21 Jacobian entries in registers is one
 pass over memory (TorchInductor's kernel stored ~45 intermediates per point), and the pose chain
 is ``2K`` tiny batched products in torch.
 
 Build: the sources in ``csrc/`` are compiled at first use by :mod:`tdcr_torch.utils.cbuild`
-(system C compiler, cached on disk, about 1.3 s per dtype the first time) and run on torch's
+(system C compiler, cached on disk; the build time is in the README) and run on torch's
 OpenMP threads. If no compiler works, :func:`available` is ``False`` (with one warning) and the
-robot falls back (see ``TendonRobot``'s ``compile``).
+``"auto"`` backend resolves to ``"eager"`` (:mod:`tdcr_torch.robot.backends`).
 """
 
 from __future__ import annotations
@@ -36,11 +37,9 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..utils import cbuild
+from ...utils import cbuild
 
-__all__ = ["available", "newton_solve", "newton_step", "strain_tangents", "strain_adjoint", "tendon_speeds",
-           "tendon_speeds_backward", "routing_backward",
-           "routing_soa", "pose_chain", "pose_chain_backward"]
+__all__ = ["available"]  # the rest is called by the operators of ops.py and the C backend
 
 _CSRC = Path(__file__).with_name("csrc")
 _TYPES = {torch.float64: "double", torch.float32: "float"}
@@ -148,7 +147,7 @@ def newton_solve(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rd
 
 def newton_step(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
                 kse: Tensor, kbt: Tensor) -> tuple[Tensor, Tensor]:
-    """One Newton step, :func:`tdcr_torch.robot.kernels.newton_step` in C (:func:`newton_solve`
+    """One Newton step, :func:`tdcr_torch.robot._fused.inductor.newton_step` in C (:func:`newton_solve`
     with ``max_iter = 1``), updating ``x`` in place. Returns ``x`` and the step ``(B,)``."""
     x, step, _ = newton_solve(x, tau, rx, ry, rdx, rdy, kse, kbt, tol=0.0, max_iter=1)
     return x, step
@@ -156,7 +155,7 @@ def newton_step(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy
 
 def strain_tangents(x: Tensor, tau: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor,
                     kse: Tensor, kbt: Tensor) -> Tensor:
-    """:func:`tdcr_torch.robot.kernels.strain_tangents` in C: ``∂x/∂τ_n`` at a solution
+    """:func:`tdcr_torch.robot._fused.inductor.strain_tangents` in C: ``∂x/∂τ_n`` at a solution
     ``x (6, B, P)``; returns ``(N, 6, B, P)``."""
     _check_cpu("strain_tangents", x, tau, rx, ry, rdx, rdy, kse, kbt)
     _, B, P = x.shape
@@ -222,7 +221,7 @@ def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: 
 
 
 def tendon_speeds(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: Tensor) -> tuple[Tensor, Tensor]:
-    """:func:`tdcr_torch.robot.kernels.tendon_speeds` in C: ``|ṗ_i| (N, B, P)`` and
+    """:func:`tdcr_torch.robot._fused.inductor.tendon_speeds` in C: ``|ṗ_i| (N, B, P)`` and
     ``|v| (B, P)`` from strains ``x (6, B, P)``."""
     _check_cpu("tendon_speeds", x, rx, ry, rdx, rdy)
     _, B, P = x.shape
@@ -256,7 +255,7 @@ def tendon_speeds_backward(x: Tensor, rx: Tensor, ry: Tensor, rdx: Tensor, rdy: 
 
 def routing_soa(theta_c: Tensor, dist_c: Tensor, s: Tensor) -> list[Tensor]:
     """:func:`tdcr_torch.robot.routing.routing` followed by
-    :func:`tdcr_torch.robot.kernels.routing_soa`, in C: ``[r_x, r_y, ṙ_x, ṙ_y]``, each
+    :func:`tdcr_torch.robot._fused.inductor.routing_soa`, in C: ``[r_x, r_y, ṙ_x, ṙ_y]``, each
     ``(N, B, P)``, at material arc lengths ``s (B, P)`` (m) from the ``(N, K)`` polynomial
     coefficients of ``θ(σ)`` and ``D(σ)``."""
     _check_cpu("routing", s, theta_c, dist_c)
@@ -295,7 +294,7 @@ def routing_backward(theta_c: Tensor, dist_c: Tensor, s: Tensor, g: Tensor) -> T
 
 def pose_chain(nodes: Tensor, mids: Tensor, h: Tensor, R0: Tensor) -> tuple[Tensor, Tensor]:
     """Node poses from the strains: the fourth-order Magnus step and exact SE(3) exponential of
-    every segment (:func:`tdcr_torch.robot.kernels.segment_exp`) chained from ``g_0 = (R0, 0)``
+    every segment (:func:`tdcr_torch.robot._fused.inductor.segment_exp`) chained from ``g_0 = (R0, 0)``
     (:func:`tdcr_torch.robot.lie.compose_chain`), in one C pass. No autograd graph.
 
     Args:

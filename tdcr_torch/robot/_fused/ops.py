@@ -1,11 +1,11 @@
 """The C kernels of the FK as torch operators: ``torch.ops.tdcr.*``, differentiable and traceable.
 
-:mod:`tdcr_torch.robot.native` calls the C code through ``ctypes``; this module registers it with
+:mod:`tdcr_torch.robot._fused.native` calls the C code through ``ctypes``; this module registers it with
 ``torch.library.custom_op`` (fake implementations for meta tensors and ``torch.compile``, autograd
 formulas), so the fast path and the reference path are one computation to torch:
 
 * ``tdcr::strain_solve(tau, rx, ry, rdx, rdy, kse, kbt, x0, tol, max_iter) -> (x, step, iters)`` —
-  the Newton solve of the local equilibrium (:func:`tdcr_torch.robot.native.newton_solve`).
+  the Newton solve of the local equilibrium (:func:`tdcr_torch.robot._fused.native.newton_solve`).
   Backward by the implicit function theorem: ``λ = J⁻¹ x̄`` per point (``J`` is symmetric: one
   more ``LDLᵀ`` solve), then ``θ̄ = −(∂F/∂θ)ᵀ λ`` for the tensions and the routing components
   (``tdcr::strain_adjoint``, C). First derivatives only; no gradient to the initial guess.
@@ -15,11 +15,11 @@ formulas), so the fast path and the reference path are one computation to torch:
 * ``tdcr::tendon_speeds(x, rx, ry, rdx, rdy) -> (|ṗ_n| (N, B, P), |v| (B, P))`` — the length
   integrands (C), backward in C.
 * ``tdcr::pose_chain(nodes, mids, h, R0) -> (Rs, ps)`` — Magnus steps, SE(3) exponentials and
-  their composition (:func:`tdcr_torch.robot.native.pose_chain`). Backward: the adjoint sweep of
+  their composition (:func:`tdcr_torch.robot._fused.native.pose_chain`). Backward: the adjoint sweep of
   the composition from the tip (``tdcr::pose_chain_adjoint``, C), then the exponential's and the
   Magnus step's vector–Jacobian products in closed form, in one C pass (``tdcr::pose_chain_backward``).
 
-Layouts are the kernels' (structure of arrays, see :mod:`tdcr_torch.robot.native`): strains
+Layouts are the kernels' (structure of arrays, see :mod:`tdcr_torch.robot._fused.native`): strains
 ``(6, B, P)``, tensions ``(B, N)``, routing components ``(N, B|1, P)``; pose-chain strains
 ``(6, K+1, B)`` at the nodes and ``(6, K, B)`` at the segment midpoints, ``h (B|1,)``,
 ``R0 (B, 3, 3)``; outputs ``Rs (B, K+1, 3, 3)``, ``ps (B, K+1, 3)``. CPU, float32/float64.
@@ -36,10 +36,9 @@ import torch
 from torch import Tensor
 
 from . import native
-from .statics import linear_strain_guess_soa
+from ..statics import linear_strain_guess_soa
 
-__all__ = ["strain_solve", "pose_chain", "routing", "tendon_speeds", "strain_adjoint", "pose_chain_backward",
-           "tendon_speeds_backward", "routing_backward"]
+__all__ = ["strain_solve", "pose_chain", "routing", "tendon_speeds"]  # called as torch.ops.tdcr.*
 
 
 def _routing_cotangents(grs: list[Tensor], rx: Tensor, B: int, want: bool) -> list[Tensor]:
@@ -204,7 +203,7 @@ def _(nodes, mids, h, R0):
 def pose_chain_backward(nodes: Tensor, mids: Tensor, h: Tensor, Rs: Tensor, ps: Tensor, gR: Optional[Tensor],
                         gp: Optional[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Cotangents of ``nodes``, ``mids``, ``h`` and ``R0`` from those of the node poses (``None``: zero)
-    (:func:`tdcr_torch.robot.native.pose_chain_backward`: the composition's reverse sweep and
+    (:func:`tdcr_torch.robot._fused.native.pose_chain_backward`: the composition's reverse sweep and
     each segment's exponential and Magnus step in closed form, one C pass)."""
     return native.pose_chain_backward(nodes, mids, h, Rs, ps, gR, gp)
 

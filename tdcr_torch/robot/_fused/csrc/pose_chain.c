@@ -143,7 +143,7 @@ void tdcr_pose_chain(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64
  *     gA_j = R_j^T GR,  gb_j = R_j^T Gp;   GR <- gR_j + GR A_j^T + Gp b_j^T,  Gp <- gp_j + Gp
  * (A_j = R_j^T R_{j+1}, b_j = R_j^T (p_{j+1} - p_j): the forward's own segment transforms), and
  * per segment the vector-Jacobian products of the SE(3) exponential and of the Magnus step in
- * closed form (tdcr_torch.robot.ops.segment_vjp is the same in torch; tests check both against
+ * closed form (tdcr_torch.robot._fused.ops.segment_vjp is the same in torch; tests check both against
  * finite differences):
  *     R = I + A phi^ + B phi^2, t = rho + B phi x rho + C phi x (phi x rho), A, B, C of th^2 = |phi|^2;
  *     rho = h/6 (v0 + 4 vm + v1) + h^2/12 (u0 x v1 - u1 x v0), phi = h/6 (u0 + 4 um + u1) + h^2/12 u0 x u1.

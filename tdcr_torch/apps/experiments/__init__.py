@@ -1,0 +1,46 @@
+"""``tdcr experiments table1|fig3|fig5|all [--quick]``: the paper's experiments on the persona
+demonstrations, scored by the authors' metrics (:mod:`tdcr_torch.evaluation.metrics`), with
+controls, several runs, and reports (CSV, PNG, markdown, per-context JSON) in ``reports/``.
+
+* **table1**: trajectory networks 2×16 … 3×128 on the eight, D = 50, fresh test contexts, with
+  the authors' recipe (Adam 0.01, batch 32, 3000 epochs, raw contexts) and this project's
+  (standardized contexts and waypoints, Adam 0.003, full batch, 400 epochs: the shipped config).
+* **fig3**: ridge, kernel ridge and the network against D ∈ {10, 20, 30, 40, 50} (nested subsets of
+  one pool of training demonstrations), with the human band.
+* **fig5**: the models on the double sphere and the anatomy (D = 20).
+* **robot** (not one of the paper's; not in ``all``): the trajectory network trained on the tip
+  MSE alone against the same network trained through the robot: ``mlp_config``
+  (+ L_config), ``mlp_exec`` (+ L_exec) and ``mlp_robot`` (both), with the λ's and IK settings of
+  the shipped ``configs/<task>/mlp_robot.yaml``, on the three tasks at D ∈ {10, 20, 50}. Each
+  run holds out the last fifth of its D demonstrations and keeps the epoch with the lowest
+  validation tip MSE (checked every 20 epochs), the same rule for every variant; scored by the
+  authors' metrics and the share of unreachable waypoints (executed IK error above 1 mm).
+
+Controls in every table: ``oracle`` (the ideal curve's keyframes, executed) and ``linear_ols``
+(unpenalized affine least squares), and ``gmr`` (Gaussian mixture regression of the waypoints on
+the context, the ``gmr`` package of the ``experiments`` extra; components chosen by 5-fold
+cross-validation on the training demonstrations; skipped with a note where not installed).
+Closed-form models see all D demonstrations (ridge α = 0.01, kernel ridge γ = 10, α = 0.01, the
+authors' values; nothing is selected on test contexts). Runs: every cell has one run per dataset
+seed (a fresh protocol each), and the networks two initialisations per seed; within a seed every
+model meets the same test contexts.
+
+The networks are trained by :func:`tdcr_torch.training.loop.train_network` (the same model class
+and objective as the Lightning loop), two at a time in worker processes of one thread each. Every
+cell's waypoints are executed in one batched IK call and scored by the task's metric
+(:meth:`~tdcr_torch.tasks.base.Task.metric`).
+
+The package: :mod:`.specs` (the experiments as data: tasks, models, the D rule, columns, report
+and figure; the budgets), :mod:`.data` (the cached protocols), :mod:`.controls` (the model zoo,
+the networks, GMR), :mod:`.cells` (one cell loop), :mod:`.report` (CSV, JSON, markdown, figures)
+and :mod:`.claims` (the paper's claims and the deviations, ``reports/README.md``).
+"""
+
+
+from .claims import DEVIATIONS, write_claims
+from .controls import robot_settings
+from .report import run_experiment
+from .specs import ARCHS, EXPERIMENTS, FULL, PAPER, QUICK, ROBOT_FULL, ROBOT_QUICK, SPECS, Budget, ExperimentSpec
+
+__all__ = ["run_experiment", "write_claims", "EXPERIMENTS", "PAPER", "SPECS", "ARCHS", "robot_settings", "Budget",
+           "ExperimentSpec", "FULL", "QUICK", "ROBOT_FULL", "ROBOT_QUICK", "DEVIATIONS"]

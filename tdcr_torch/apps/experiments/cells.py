@@ -1,0 +1,71 @@
+"""One cell loop for every experiment: per task, dataset seed and number of demonstrations D,
+the spec's runs are trained, executed on the robot in one batched IK call and scored by the
+task's metric; each yields one row per test context."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ...demos import load_dataset
+from ...evaluation.metrics import dense_execution, execute_from_rest, oracle_keyframes
+from ...robot import TendonRobot
+from .controls import UNREACHABLE_M, Run
+from .data import dataset, dataset_dir
+
+__all__ = ["cells"]
+
+
+def cells(spec, budget, cache: Path, pool=None, figures: list | None = None):
+    """Yields the result rows (dicts) of experiment ``spec`` under ``budget``; networks train in
+    ``pool`` (a process pool) when given; ``figures`` collects the 3-D execution panels."""
+    for task_name in spec.tasks:
+        robot = None
+        for seed in range(budget.seeds):
+            task, train, test = dataset(task_name, seed, budget, cache)
+            robot = robot or TendonRobot(task.robot)
+            d_list = spec.d_values(budget, task_name)
+            for D in d_list:
+                runs = spec.runs(task, train, D, seed, budget, pool, spec)
+                metric = task.metric(train.contexts[:D], train.keyframes[:D])
+                base = {"task": task_name, "n_demos": D, "dataset_seed": seed}
+                if spec.controls:
+                    oracle = oracle_keyframes(task, test.contexts, task.protocol.keyframes)
+                    runs.append(Run("oracle", "", 0, lambda x, o=oracle: o))
+                    # the human band: the demonstrations scored by the same metric
+                    for split, s in (metric.human_band(test.contexts, test.keyframes) or {}).items():
+                        for i, v in enumerate(s.tolist()):
+                            yield {"task": task_name, "model": f"human_{split}", "arch": "", "n_demos": D,
+                                   "run": seed, "dataset_seed": seed, "init": 0, "context_index": i, "score_m": v}
+                figure = None
+                if figures is not None and spec.figure_run is not None and seed == 0 and D == max(d_list):
+                    figure = (figures, dataset_dir(cache, task_name, seed, budget))
+                yield from _score(spec, budget, task, robot, metric, test, runs, base, figure)
+
+
+def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict, figure):
+    """Execute every run's waypoints for the test contexts in one batched IK call, score them and
+    yield a row per run and context."""
+    n = len(test.contexts)
+    W = torch.cat([r.predict(test.contexts) for r in runs])
+    q_all, E_all, err_all = execute_from_rest(robot, W)
+    s_all = metric(test.contexts.repeat(len(runs), 1), E_all, test.keyframes.repeat(len(runs), 1, 1))
+    for r_i, r in enumerate(runs):
+        sl = slice(r_i * n, (r_i + 1) * n)
+        s, E, err, q = s_all[sl], E_all[sl], err_all[sl], q_all[sl]
+        if figure is not None and (r.model, r.arch, r.init) == (*spec.figure_run, 0):
+            ds = load_dataset(figure[1])
+            dense = dense_execution(robot, task, test.contexts[:1], q[:1])["dense"][0]
+            figure[0].append({"task": task, "robot": robot, "context": test.contexts[0],
+                              "demo": ds.split("test")[0].tip, "q": q[0], "dense": dense,
+                              "label": f"{task.name}: network {r.arch} (project recipe), D = {base['n_demos']}, "
+                                       f"score {1e3 * float(s[0]):.1f} mm"})
+        for i in range(n):
+            row = {"task": base["task"], "model": r.model, "arch": r.arch, "n_demos": base["n_demos"],
+                   "run": base["dataset_seed"] * max(1, budget.inits) + r.init, "dataset_seed": base["dataset_seed"],
+                   "init": r.init, "context_index": i, "score_m": float(s[i]), "max_ik_error_m": float(err[i].max())}
+            extra = {"unreachable_share": float((err[i] > UNREACHABLE_M).double().mean()), **r.stats}
+            row.update({c: extra[c] for c in spec.columns})
+            row["executed"] = E[i].tolist()
+            yield row

@@ -1,0 +1,57 @@
+"""The experiments' data: a fresh protocol per task and dataset seed, generated once and cached."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ...demos import generate, load_dataset
+from ...tasks import load_task
+
+__all__ = ["Split", "dataset", "dataset_dir"]
+
+
+@dataclass
+class Split:
+    """Demonstrations of one split: ``contexts (n, k)``, ``keyframes (n, M, 3)`` (m) and the
+    recorded configurations at the keyframes ``q (n, M, n_q)`` (or ``None``)."""
+
+    contexts: torch.Tensor
+    keyframes: torch.Tensor
+    q: torch.Tensor | None = None
+
+    def rows(self, start: int, stop: int) -> "Split":
+        """Demonstrations ``start:stop`` (nested subsets of one pool: the first D)."""
+        sl = slice(start, stop)
+        return Split(self.contexts[sl], self.keyframes[sl], None if self.q is None else self.q[sl])
+
+
+def dataset_dir(cache: Path, task_name: str, seed: int, budget) -> Path:
+    """Where the protocol of ``task_name`` for dataset seed ``seed`` and ``budget`` is cached."""
+    return cache / f"{task_name}_seed{seed}_{budget.n_train[task_name]}_{budget.n_test[task_name]}"
+
+
+def dataset(task_name: str, seed: int, budget, cache: Path, progress: bool = False) -> tuple[Any, Split, Split]:
+    """The task and its training and test splits for dataset seed ``seed`` (``budget.n_train``,
+    ``budget.n_test`` demonstrations), generated into ``cache`` where missing."""
+    task = load_task(task_name)
+    out = dataset_dir(cache, task_name, seed, budget)
+    ds = load_dataset(out) if (out / "dataset.json").exists() else None
+    have = (len(ds.split("train")), len(ds.split("test"))) if ds else (0, 0)
+    if have[0] < budget.n_train[task_name]:
+        generate(task, n=budget.n_train[task_name] - have[0], seed=seed, out=out, split="train", progress=progress)
+    if have[1] < budget.n_test[task_name]:
+        generate(task, n=budget.n_test[task_name] - have[1], seed=seed, out=out, split="test", progress=progress)
+    ds = load_dataset(out)
+    M = task.protocol.keyframes
+    tr = [d for d in ds.split("train")][: budget.n_train[task_name]]
+    te = [d for d in ds.split("test")][: budget.n_test[task_name]]
+    rot = bool(ds.robot_spec().rotation)
+
+    def split(demos):
+        return Split(torch.stack([d.context for d in demos]), torch.stack([d.keyframes(M) for d in demos]),
+                     torch.stack([d.keyframe_q(M, rot) for d in demos]))
+    return task, split(tr), split(te)
