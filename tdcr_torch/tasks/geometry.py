@@ -7,7 +7,12 @@ Every surface answers, for points ``p (..., 3)`` (m):
   the cavity of an anatomy mesh, along the plane's normal);
 * :meth:`Surface.distance` -> unsigned distance ``(...)``;
 * :meth:`Surface.contains` -> ``(...)`` bool: inside the solid (sphere, behind the plane) or, for
-  an anatomy mesh, inside the cavity.
+  an anatomy mesh, inside the cavity;
+* :meth:`Surface.signed_depth` -> ``(...)``: the clearance query, how deep points are in the
+  *tissue* (m): positive behind the plane, inside a sphere, outside an anatomy's cavity;
+  negative on the robot's side (minus the distance to the surface); differentiable in ``p``
+  (the gradient is the unit normal into the tissue), and :meth:`Surface.penetration`
+  ``= max(0, signed_depth + radius)`` for a tube of ``radius`` about the points.
 
 Meshes use a brute-force point–triangle closest point (exact; a fused C kernel,
 ``csrc/closest_point.c``, built at first use by :mod:`tdcr_torch.utils.cbuild`, with the chunked
@@ -47,6 +52,17 @@ class Surface:
 
     def contains(self, p: Tensor) -> Tensor:
         raise NotImplementedError
+
+    def signed_depth(self, p: Tensor) -> Tensor:
+        """Depth ``(...)`` (m) of points ``p (..., 3)`` in the tissue: the distance to the surface,
+        positive on the tissue side, negative on the robot's side. Differentiable in ``p``."""
+        raise NotImplementedError
+
+    def penetration(self, p: Tensor, radius: float = 0.0) -> Tensor:
+        """How far ``(...)`` (m) a ball of ``radius`` (m) about each point reaches into the tissue:
+        ``max(0, signed_depth + radius)``; its gradient is the unit normal into the tissue where
+        it is positive, zero elsewhere."""
+        return (self.signed_depth(p) + radius).clamp_min(0.0)
 
     def project(self, p: Tensor) -> Tensor:
         """Closest surface points ``(..., 3)``."""
@@ -159,6 +175,10 @@ class Plane(Surface):
     def contains(self, p):
         return ((p - self.origin.to(p)) * self.normal.to(p)).sum(-1) < 0
 
+    def signed_depth(self, p):
+        """Behind the plane (against its normal) is tissue."""
+        return -((p - self.origin.to(p)) * self.normal.to(p)).sum(-1)
+
     def to_plane(self, p: Tensor) -> Tensor:
         """Coordinates ``(width, normal, height)`` of ``p`` relative to ``origin``. ``(..., 3)``."""
         d = p - self.origin.to(p)
@@ -200,6 +220,10 @@ class Sphere(Surface):
     def contains(self, p):
         return torch.linalg.vector_norm(p - self.center.to(p), dim=-1) < self.radius
 
+    def signed_depth(self, p):
+        """The solid sphere is tissue: ``radius − |p − center|``."""
+        return self.radius - torch.linalg.vector_norm(p - self.center.to(p), dim=-1)
+
 
 @dataclass
 class SphereUnion(Surface):
@@ -231,6 +255,12 @@ class SphereUnion(Surface):
         for s in self.spheres:
             out |= s.contains(p)
         return out
+
+    def signed_depth(self, p):
+        """The largest member depth: exact outside the union (minus the distance to it), and
+        inside it the depth into the deepest member sphere (a lower bound of the distance to the
+        union's boundary where two members overlap)."""
+        return torch.stack([s.signed_depth(p) for s in self.spheres]).amax(0)
 
 
 def parse_transform(spec) -> np.ndarray:
@@ -490,10 +520,19 @@ class TriangleMesh(Surface):
         n = wa[:, None] * vn[:, 0] + wb[:, None] * vn[:, 1] + wc[:, None] * vn[:, 2]
         return n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp_min(1e-300)
 
-    def winding_number(self, p: Tensor) -> Tensor:
-        """Generalized winding number ``(...)`` (1 inside a closed positively-wound mesh, 0 outside)."""
+    def winding_number(self, p: Tensor, native: bool = True) -> Tensor:
+        """Generalized winding number ``(...)`` (1 inside a closed positively-wound mesh, 0 outside).
+        ``native=False`` uses the chunked torch form (the reference) instead of the C kernel."""
         shape = p.shape[:-1]
         P = p.reshape(-1, 3).to(torch.float64)
+        fn = _kernel("tdcr_winding_number") if native and P.device.type == "cpu" else None
+        if fn is not None:
+            P = P.contiguous()
+            w = torch.empty(len(P), dtype=torch.float64)
+            a, b, c = self._corners_soa
+            fn(len(P), len(self.faces), P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), w.data_ptr(),
+               torch.get_num_threads())
+            return w.reshape(shape).to(p)
         step = max(1, self._chunk // len(self.faces))
         out = []
         for c in P.split(step):
@@ -509,10 +548,37 @@ class TriangleMesh(Surface):
     def contains(self, p):
         return self.winding_number(p).abs() > 0.5
 
+    def signed_depth(self, p, native: bool = True):
+        """Outside the cavity is tissue: the distance to the closest mesh point, positive where
+        the winding number is at most 1/2 (robust on an open or imperfect mesh), negative inside.
+        Gradient: the unit vector from the closest point, into the tissue (an autograd function;
+        ``native=False``: the torch reference for both queries)."""
+        return _MeshDepth.apply(p, self, native)
+
     @property
     def bounds(self) -> Tensor:
         """``(2, 3)``: min and max corner (m)."""
         return torch.stack((self.vertices.min(0).values, self.vertices.max(0).values))
+
+
+class _MeshDepth(torch.autograd.Function):
+    """Signed depth of points in a mesh's tissue, with the closest-point direction as gradient."""
+
+    @staticmethod
+    def forward(ctx, p, mesh, native):
+        with torch.no_grad():
+            q, _ = mesh.closest_point(p, native=native)
+            inside = mesh.winding_number(p, native=native).abs() > 0.5
+            e = p - q
+            d = torch.linalg.vector_norm(e, dim=-1)
+            sign = torch.where(inside, -torch.ones_like(d), torch.ones_like(d))
+            ctx.save_for_backward(sign[..., None] * e / d.clamp_min(1e-300)[..., None])
+        return sign * d
+
+    @staticmethod
+    def backward(ctx, g):
+        (direction,) = ctx.saved_tensors
+        return g[..., None] * direction, None, None
 
 
 _P, _I64, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
@@ -520,6 +586,7 @@ _KERNELS = {  # C kernels of csrc/closest_point.c: argument types
     "tdcr_closest_point": [_I64, _I64, _P, _P, _P, _P, _P, _P, ctypes.c_int],
     "tdcr_closest_point_near": [_I64, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
     "tdcr_follow": [_I64, _I64, _P, _P, _D, _P, _P, _P, _P, _P, _P, _P],
+    "tdcr_winding_number": [_I64, _I64, _P, _P, _P, _P, _P, ctypes.c_int],
 }
 
 

@@ -157,3 +157,31 @@ void tdcr_follow(int64_t P, int64_t F, const double *restrict p, const double *r
         idx[i] = near_one(F, x0, x1, x2, s[0], s[1], s[2], ri, a, b, c, fc, fr, q + 3 * i);
     }
 }
+
+/* Generalized winding number (Jacobson et al. 2013) of each query point with respect to the
+ * triangles: the solid angles (van Oosterom & Strackee 1983) summed over the triangles, / 4 pi.
+ * 1 inside a closed positively-wound mesh, 0 outside, about 1/2 on the surface; an open mesh
+ * gives a smooth fraction (> 1/2 counts as inside). The same arithmetic as
+ * tdcr_torch.tasks.geometry.TriangleMesh.winding_number(native=False). */
+void tdcr_winding_number(int64_t P, int64_t F, const double *restrict p, const double *restrict a,
+                         const double *restrict b, const double *restrict c, double *restrict out, int nthreads)
+{
+#pragma omp parallel for schedule(dynamic, 16) num_threads(nthreads)
+    for (int64_t i = 0; i < P; ++i) {
+        const double x0 = p[3 * i], x1 = p[3 * i + 1], x2 = p[3 * i + 2];
+        double sum = 0.0;
+#pragma omp simd reduction(+ : sum)
+        for (int64_t f = 0; f < F; ++f) {
+            const double ax = a[f] - x0, ay = a[F + f] - x1, az = a[2 * F + f] - x2;
+            const double bx = b[f] - x0, by = b[F + f] - x1, bz = b[2 * F + f] - x2;
+            const double cx = c[f] - x0, cy = c[F + f] - x1, cz = c[2 * F + f] - x2;
+            const double la = sqrt(ax * ax + ay * ay + az * az), lb = sqrt(bx * bx + by * by + bz * bz);
+            const double lc = sqrt(cx * cx + cy * cy + cz * cz);
+            const double num = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
+            const double den = la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (ax * cx + ay * cy + az * cz) * lb
+                               + (bx * cx + by * cy + bz * cz) * la;
+            sum += atan2(num, den);
+        }
+        out[i] = sum / 6.283185307179586; /* 2 pi: each atan2 is half a solid angle */
+    }
+}

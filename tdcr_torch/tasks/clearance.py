@@ -1,0 +1,199 @@
+"""The robot's body against the task's tissue: how deep the backbone reaches into it.
+
+The environment's clearance query (:meth:`~tdcr_torch.tasks.geometry.Surface.signed_depth`: the
+depth of a point in the tissue, positive behind the plane, inside a sphere, outside an anatomy's
+cavity) evaluated at the backbone nodes of FK, over the part of the body that must stay clear:
+from :attr:`BodyMargins.base` past the base (the entry port, where the body meets the tissue
+by design) to :attr:`BodyMargins.tip` before the tip (the tip works on the surface and may touch
+it). Two readings: the centerline's, and a tube of the spec's ``collision_radius`` (0 when
+unset) about it. Differentiable in ``q`` through the FK operators and the query's gradient.
+
+:func:`keep_clear` is the clearance term of a tracking IK (the planner's motion, the scripted
+demonstrator): the redundancy moves the body out of the tissue while the tip stays.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+__all__ = ["BodyMargins", "BodyPenetration", "body_penetration", "PENETRATION_LIMIT", "ClearanceSettings",
+           "body_depths", "keep_clear", "clearest_start"]
+
+PENETRATION_LIMIT = 5e-4  # m: a body deeper than this in the tissue counts as penetrating
+
+
+@dataclass(frozen=True)
+class BodyMargins:
+    """The ends of the body that are not checked (m of exposed arc length): ``base`` past the
+    base (default 1 cm, the entry port) and ``tip`` before the tip (default 5 mm: the tip may
+    touch the tissue it works on)."""
+
+    base: float = 0.01
+    tip: float = 0.005
+
+    def __post_init__(self):
+        for k in ("base", "tip"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and v >= 0 and v == v):
+                raise ValueError(f"margins.{k}: must be a length >= 0 (m), got {v!r}")
+
+
+@dataclass
+class BodyPenetration:
+    """``depth (..., S)``: signed depth of every backbone node in the tissue (m; negative: clear
+    by that much), ``checked (..., S)`` bool: the nodes within the margins, ``centerline (...)``
+    and ``tube (...)``: the largest penetration of the checked nodes (m, ≥ 0) for the centerline
+    and for a tube of ``radius`` (m) about it, ``s (..., S)``: the nodes' exposed arc length (m),
+    ``worst (...)`` int: the node of the centerline's largest depth."""
+
+    depth: Tensor
+    checked: Tensor
+    centerline: Tensor
+    tube: Tensor
+    radius: float
+    s: Tensor
+    worst: Tensor
+
+
+def body_penetration(robot, q: Tensor, env, *, radius: float | None = None, margins: BodyMargins = BodyMargins(),
+                     fk=None, n_nodes: int | None = None) -> BodyPenetration:
+    """The body's penetration into the tissue of ``env`` (a :class:`~tdcr_torch.tasks.geometry.Surface`)
+    for configurations ``q (..., n_q)``.
+
+    Args:
+        robot: the :class:`~tdcr_torch.robot.TendonRobot`.
+        q: configurations; with ``requires_grad`` the result is differentiable in them.
+        env: the task's environment for the context (``task.environment(kappa)``).
+        radius: the tube radius (m); default the spec's ``collision_radius``, 0 when unset.
+        margins: the ends of the body not checked (:class:`BodyMargins`).
+        fk: an :class:`~tdcr_torch.robot.FKResult` of ``q`` to reuse.
+        n_nodes: FK nodes (default: the spec's).
+    """
+    if radius is None:
+        radius = float(robot.spec.collision_radius or 0.0)
+    if not (radius >= 0):
+        raise ValueError(f"radius: must be >= 0 (m), got {radius!r}")
+    res = robot.fk(q, n_nodes=n_nodes, check_bounds=False) if fk is None else fk
+    depth = env.signed_depth(res.positions.double())  # (..., S)
+    s = res.s.double()
+    checked = (s >= margins.base) & (s <= s[..., -1:] - margins.tip)
+    masked = torch.where(checked, depth, torch.full_like(depth, -torch.inf))
+    top, worst = masked.max(-1)
+    none = ~checked.any(-1)
+    top = torch.where(none, torch.full_like(top, -torch.inf), top)
+    return BodyPenetration(depth=depth, checked=checked, centerline=top.clamp_min(0.0),
+                           tube=(top + radius).clamp_min(0.0), radius=radius, s=s, worst=worst)
+
+
+@dataclass(frozen=True)
+class ClearanceSettings:
+    """The clearance term of a tracking IK (:func:`keep_clear`).
+
+    Attributes:
+        barrier: the body is moved where its depth in the tissue (tube) exceeds ``−barrier`` (m):
+            it is kept at least this far clear where the redundancy allows.
+        iterations: null-space steps per motion step at most.
+        ik_iterations: LM iterations re-solving the tip after each null-space step.
+        margins: the ends of the body not checked (:class:`~tdcr_torch.tasks.clearance.BodyMargins`).
+        radius: the tube radius (m; ``None``: the spec's ``collision_radius``, 0 when unset).
+    """
+
+    barrier: float = 2e-4
+    iterations: int = 3
+    ik_iterations: int = 5
+    margins: BodyMargins = field(default_factory=BodyMargins)
+    radius: float | None = None
+
+
+def body_depths(robot, q: Tensor, envs: list, settings: ClearanceSettings):
+    """Centerline and tube penetration ``(B,)`` (m) and the tube's signed largest depth ``(B,)``
+    (m, negative: clear by that much) of configurations ``q (B, n_q)`` (differentiable), for one
+    environment per row ``envs`` (rows sharing an environment object are evaluated together)."""
+    B = q.shape[0]
+    cen = q.new_zeros(B)
+    tube = q.new_zeros(B)
+    top = q.new_zeros(B)
+    groups: dict[int, list[int]] = {}
+    for b, e in enumerate(envs):
+        groups.setdefault(id(e), []).append(b)
+    parts = []
+    for rows in groups.values():
+        r = torch.tensor(rows)
+        pen = body_penetration(robot, q[r], envs[rows[0]], radius=settings.radius, margins=settings.margins)
+        signed = torch.where(pen.checked, pen.depth, torch.full_like(pen.depth, -math.inf)).amax(-1) + pen.radius
+        parts.append((r, pen.centerline, pen.tube, signed))
+    for r, c, t, s in parts:
+        cen = cen.index_copy(0, r, c.to(q))
+        tube = tube.index_copy(0, r, t.to(q))
+        top = top.index_copy(0, r, s.to(q))
+    return cen, tube, top
+
+
+def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSettings, tol: float,
+               step_lim: Tensor) -> Tensor:
+    """The clearance term of an IK that tracks tips ``x (B, 3)`` (m) with configurations
+    ``q (B, n_q)``: the rows whose body (tube) comes within ``settings.barrier`` of the tissue of
+    ``envs`` (one surface per row) are moved in the null space of the tip Jacobian, scaled by each
+    variable's range (``robot.q_span``), by Gauss–Newton steps that bring the largest depth to
+    ``−barrier`` (the tip stays to first order; the redundancy moves the body), each step's
+    change at most ``step_lim (n_q,)``, then their tips are re-solved (``settings.ik_iterations``,
+    ``tol`` m, no restarts). Up to ``settings.iterations`` rounds; where the redundancy cannot
+    clear the body the configuration stays as close as the steps got; a step after which the tip
+    cannot be re-solved within ``10 tol`` is not taken (the tip comes first). Returns the new ``q``."""
+    from ..robot.ik import solve_ik
+    from ..robot.sensitivity import tip_jacobian_sensitivity
+
+    span = robot.q_span
+    for _ in range(settings.iterations):
+        qg = q.detach().requires_grad_(True)
+        with torch.enable_grad():
+            _, _, top = body_depths(robot, qg, envs, settings)
+            active = (top > -settings.barrier).detach()
+            if not bool(active.any()):
+                break
+            (g,) = torch.autograd.grad(top[active].sum(), qg)
+        a = active.nonzero()[:, 0]
+        g = g[a] * span  # (A, n_q), span-scaled
+        _, J = tip_jacobian_sensitivity(robot, q[a])
+        Js = J * span  # (A, 3, n_q)
+        JJt = Js @ Js.mT + 1e-12 * torch.eye(3, dtype=q.dtype, device=q.device)
+        d = g - (Js.mT @ torch.linalg.solve(JJt, Js @ g[..., None]))[..., 0]  # null-space part of the gradient
+        dd = (d * g).sum(-1).clamp_min(1e-18)
+        alpha = (top[a].detach() + settings.barrier) / dd
+        dq = -(alpha[:, None] * d) * span
+        scale = (dq.abs() / step_lim).amax(-1).clamp_min(1.0)
+        qa = robot.wrap_q(q[a] + dq / scale[:, None])
+        qa = torch.maximum(torch.minimum(qa, robot.q_upper), robot.q_lower)
+        res = solve_ik(robot, x[a], qa, tol=tol, max_iter=settings.ik_iterations, restarts=0)
+        keep = res.error <= 10 * tol  # the tip comes first: a step that loses it is not taken
+        if not bool(keep.any()):
+            break
+        q = q.clone()
+        q[a[keep]] = res.q[keep]
+    return q
+
+
+def clearest_start(robot, x: Tensor, q0: Tensor, err0: Tensor, envs: list, settings: ClearanceSettings, tol: float,
+                    restarts: int, seed: int) -> Tensor:
+    """Per row, the configuration reaching ``x (B, 3)`` (within ``10 tol``) whose body is clearest
+    of the tissue among ``q0 (B, n_q)`` (reaching it with error ``err0 (B,)``; kept when already
+    ``barrier`` clear) and ``restarts`` IK solutions from random configurations drawn from
+    ``seed``: where a tracking motion starts (the only place it takes random restarts)."""
+    from ..robot.ik import solve_ik
+
+    B, n = q0.shape
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = robot.q_lower, robot.q_upper
+    qr = lo + (hi - lo) * torch.rand(B * restarts, n, generator=g, dtype=q0.dtype).to(q0.device)
+    res = solve_ik(robot, x.repeat_interleave(restarts, 0), qr, tol=tol, restarts=0)
+    cand = torch.cat((q0[:, None], res.q.reshape(B, restarts, n)), 1)  # (B, R + 1, n)
+    err = torch.cat((err0[:, None], res.error.reshape(B, restarts)), 1)
+    _, _, top = body_depths(robot, cand.reshape(-1, n), [e for e in envs for _ in range(restarts + 1)], settings)
+    score = torch.where(err <= 10 * tol, top.reshape(B, restarts + 1), torch.full_like(err, float("inf")))
+    score[:, 0] = torch.where(score[:, 0] <= -settings.barrier, torch.full_like(score[:, 0], -float("inf")),
+                              score[:, 0])  # a clear given start is kept
+    return cand[torch.arange(B), score.argmin(1)]
