@@ -227,7 +227,7 @@ def _cmd_plan(args) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # reported in the JSON instead
         t = time.perf_counter()
-        plan = planner.plan(ctx)
+        plan = planner.plan(ctx, motion=not args.no_motion)
         dt = time.perf_counter() - t
     out = {"ckpt": str(args.ckpt), "model": planner.kind, "task": planner.task,
            "context_names": planner.context_names, **plan.to_dict(), "seconds": dt}
@@ -235,9 +235,13 @@ def _cmd_plan(args) -> dict:
         out["out"] = str(plan.save(args.out))
     for w in plan.warnings:
         print(f"tdcr: warning: {w}", file=sys.stderr)
+    where = f"(plan printed{' and written' if args.out else ''})"
     if out["unreached"]:
         raise _Unreached(out, f"waypoints {out['unreached']} not reached: max IK error {out['max_ik_error']:.3g} m "
-                              f"> {plan.tol:g} m (plan printed{' and written' if args.out else ''})")
+                              f"> {plan.tol:g} m {where}")
+    failed = plan.motion_failures()
+    if failed:
+        raise _Unreached(out, f"motion: {'; '.join(failed)} {where}")
     return out
 
 
@@ -330,6 +334,8 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) of any model type")
     pl.add_argument("--context", required=True, help="context vector, comma-separated (SI units, bias 1 last)")
     pl.add_argument("--out", default=None, help="also write plan.json or plan.csv")
+    pl.add_argument("--no-motion", action="store_true",
+                    help="execute the waypoints only, not the continuous motion between them")
     ev = sub.add_parser("evaluate", help="score a checkpoint on a dataset split by the paper's metric, the "
                                          "authors' way; full result JSON to --out")
     ev.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) of any model type")

@@ -203,3 +203,28 @@ def test_demonstrator_config_errors_name_the_field():
         DemonstratorConfig.from_dict({"pause_s": [0.5, 0.1]})
     with pytest.raises(ValueError, match="'demonstrator.rate_hz'"):
         DemonstratorConfig.from_dict({"rate_hz": "fast"})
+
+
+def test_demonstrator_keeps_the_body_out_where_it_can(plane):
+    """With ``clearance_barrier`` the demonstrator uses the redundancy against the tissue (the
+    term itself is tested on a case it can clear in test_motion.py): on the double sphere, whose
+    demonstrations put the last centimetres of the body into a sphere, the body goes less deep
+    (here 1.67 -> 1.59 mm: with the task's layout the redundancy cannot clear it, see the README),
+    and the recorded tip is still FK of the recorded q; on the eight, whose body never reaches
+    behind the plane, the recording is unchanged."""
+    from tdcr_torch.tasks.clearance import body_penetration
+
+    spheres = load_task("double_sphere")
+    k = spheres.sample_contexts(1, torch.Generator().manual_seed(3))
+    depth = {}
+    for barrier in (0.0, 2e-4):
+        dem = ScriptedDemonstrator(spheres, plane, DemonstratorConfig(clearance_barrier=barrier, **FAST))
+        r = dem.demonstrate(k, [7], progress=False)[0]
+        assert (plane.fk(r.q).tip - r.tip).abs().max() < 1e-12
+        depth[barrier] = float(body_penetration(plane, r.q, spheres.environment(k[0])).centerline.max())
+    assert depth[0.0] > 1e-3 and depth[2e-4] < depth[0.0] - 5e-5, depth
+    eight = load_task("eight")
+    ke = eight.sample_contexts(1, torch.Generator().manual_seed(0))
+    a, b = (ScriptedDemonstrator(eight, plane, DemonstratorConfig(clearance_barrier=v, **FAST)).demonstrate(
+        ke, [11], progress=False)[0] for v in (0.0, 2e-4))
+    assert torch.equal(a.q, b.q)

@@ -95,6 +95,17 @@ def test_tdcr_evaluate_end_to_end(tmp_path, capsys):
     assert abs(res["mean"] - sum(scores) / len(scores)) < 1e-15
     # ideal curves as demonstrations: the human band is the spread of their arc-length keyframes only
     assert res["human_band"]["train"]["n"] == 24 and res["human_band"]["train"]["mean"] < 2e-3
+    # the whole motion: per context its trajectory (FK of its q), its scores; the summary's means
+    for c in res["contexts"]:
+        tr = c["trajectory"]
+        assert len(tr["t"]) == len(tr["q"]) == len(tr["tip"]) > 9
+        tip = robot.fk(torch.tensor(tr["q"], dtype=torch.float64)).tip
+        assert float((tip - torch.tensor(tr["tip"], dtype=torch.float64)).abs().max()) < 1e-9
+        steps = torch.linalg.vector_norm(tip[1:] - tip[:-1], dim=-1).max()
+        assert abs(float(steps) - c["motion_max_tip_step_m"]) < 1e-9
+        assert c["body_penetration_m"] >= 0 and 0 <= c["motion_share_penetrating"] <= 1
+    for k in ("motion_frechet_to_demo_m", "motion_off_surface_m", "body_penetration_m", "body_penetration_tube_m"):
+        assert abs(res["motion"][k]["mean"] - sum(c[k] for c in res["contexts"]) / 6) < 1e-12, k
 
 
 def test_tdcr_evaluate_bad_input(tmp_path, capsys):

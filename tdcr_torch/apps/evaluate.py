@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..demos.dataset import load_dataset
-from ..evaluation.metrics import dense_execution, execute_from_rest
+from ..evaluation.metrics import dense_execution, execute_from_rest, motion_metrics
 from ..planning import load_planner
 from ..utils.io import check_output_file, write_json_atomic
 
@@ -37,7 +37,10 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
     solved from the previous solution (the first from rest); where that misses ``tol``, from up
     to ``restarts`` random starts: the authors' solver reached its waypoints, while a single local
     solve of this one from rest stalls at the zero-tension bound for about half the eights
-    (``restarts=0`` shows it)."""
+    (``restarts=0`` shows it). The waypoints are then executed as one continuous motion from the
+    first one's configuration (:func:`~tdcr_torch.planning.motion.execute_motion`, the body kept
+    out of the task's tissue), and :func:`~tdcr_torch.evaluation.metrics.motion_metrics` scores
+    it (``motion`` in the summary, the same names and the ``trajectory`` per context)."""
     check_output_file(out, "--out")
     if split not in ("train", "val", "test"):
         raise ValueError(f"--split: expected train, val or test, got {split!r}")
@@ -72,6 +75,12 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
     if oracle is not None:
         res["oracle_floor"] = _ms(oracle)
     res.update(_ms(scores))
+    from ..planning.motion import execute_motion
+
+    motion = execute_motion(planner.robot, W, q[:, 0], environment=[task.environment(k) for k in ctx], tol=tol)
+    mm = motion_metrics(task, ctx, motion, [d.tip for d in demos])
+    res["motion"] = {k: _ms(v) for k, v in mm.items()}
+    res["motion"]["steps"] = int(motion.tip.shape[1])
     dense = dense_execution(planner.robot, task, ctx, q)
     res["dense_frechet_to_ideal_m"] = _ms(dense["dense_frechet_m"])
     res["dense_off_surface_m"] = _ms(dense["off_surface_m"])
@@ -83,6 +92,9 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
                         "off_surface_m": float(of)}
                        for c, w, qq, e, ee, s, df, of in zip(ctx, W, q, E, err, scores, dense["dense_frechet_m"],
                                                              dense["off_surface_m"])]
+    for i, row in enumerate(res["contexts"]):
+        row.update({k: float(v[i]) for k, v in mm.items()})
+        row["trajectory"] = {"t": motion.t[i].tolist(), "q": motion.q[i].tolist(), "tip": motion.tip[i].tolist()}
     if oracle is not None:
         for row, o in zip(res["contexts"], oracle):
             row["oracle_floor"] = float(o)

@@ -25,6 +25,11 @@ mapping, the joint-rate limit) kept at ``level = 0`` and the random ones scaled 
 6. **tremor** (8–12 Hz, ``tremor_rms``) in the tangent plane, back onto the surface near the
    intended point, and a slow deviation along the normal (``normal_rms``, pressing/lifting).
 
+With ``clearance_barrier`` > 0 the demonstrator sees the scene: it starts from the clearest of
+its start configurations and, every step, the redundancy moves the body out of the task's tissue
+(:func:`~tdcr_torch.tasks.clearance.keep_clear`) while the tip stays. Off by default (the shipped
+protocols and checkpoints were recorded without it).
+
 Tracking is a local IK solve from the previous configuration (continuous motion); where that
 gets stuck more than ``10 ik_tol`` away (a local minimum or a tension bound), the step is solved
 again with random restarts and the better solution kept. A persona with ``device`` then has its
@@ -92,6 +97,7 @@ class DemonstratorConfig:
     rate_hz: float = 20.0
     ik_tol: float = 1e-5  # m
     ik_max_iter: int = 30
+    clearance_barrier: float = 0.0  # m: > 0 keeps the body this far out of the tissue (tasks.clearance); 0: off
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | None, source: str = "demonstrator") -> "DemonstratorConfig":
@@ -394,6 +400,16 @@ class ScriptedDemonstrator:
         # the robot starts at rest (home) and is brought to the start point, with random restarts
         start = solve_ik(robot, X[:, 0], robot.home((X.shape[0],)), tol=c.ik_tol, restarts=16)
         q = start.q
+        envs = settings = None
+        if c.clearance_barrier > 0:  # a surgeon who sees the scene keeps the body out of the tissue
+            from ..tasks.clearance import ClearanceSettings, clearest_start, keep_clear
+
+            envs = [self.task.environment(k) for k in contexts]
+            settings = ClearanceSettings(barrier=c.clearance_barrier)
+            q = clearest_start(robot, X[:, 0], q, start.error, envs, settings, c.ik_tol, 16, 0)
+            q = keep_clear(robot, q, X[:, 0], envs, settings, c.ik_tol, step_lim)
+            start.q, start.tip = q, robot.fk(q).tip
+            start.error = torch.linalg.vector_norm(start.tip - X[:, 0], dim=-1)
         Q, TIP, ERR = [q], [start.tip], [start.error]
 
         def record(b: int) -> Recording:
@@ -417,6 +433,13 @@ class ScriptedDemonstrator:
                 for f in ("q", "tip", "error"):
                     getattr(res, f)[sel] = getattr(again, f)[better]
                 local[sel] = False  # a jump to another IK branch (the recovery) is not slewed
+            if envs is not None:  # the redundancy moves the body out of the tissue, the tip stays
+                qc = keep_clear(robot, res.q, X[:, i], envs, settings, c.ik_tol, step_lim)
+                moved = (qc != res.q).any(-1).nonzero()[:, 0]
+                if moved.numel():
+                    res.q[moved] = qc[moved]
+                    res.tip[moved] = robot.fk(qc[moved]).tip
+                    res.error[moved] = torch.linalg.vector_norm(res.tip[moved] - X[moved, i], dim=-1)
             if bool(local.any()):  # a person cannot drive the joints faster than the robot moves
                 with threads_for(1):  # tiny reductions: other threads only stall on a busy core
                     dq = robot.q_difference(res.q, q)

@@ -24,6 +24,11 @@ secondary ones.
 * **Reference curve and spread** (:func:`reference_curve`, :func:`spread_to_ideal`): the paper's
   human band of a set of demonstrations (the eight's procedure on dense tips, resampled by arc
   length in the reference frame), and each demonstration's distance to its own ideal curve.
+* **The whole motion and the whole body** (this project's, :func:`motion_metrics`): the
+  continuous motion (:func:`tdcr_torch.planning.motion.execute_motion`) against the held-out
+  demonstration's whole recorded path (discrete Fréchet, both resampled by arc length), its
+  largest distance off the surface and largest tip step, and the body's penetration into the
+  tissue (centerline and tube, :mod:`tdcr_torch.tasks.clearance`).
 * **Dense executed curve** (this project's, :func:`dense_execution`): the configurations
   interpolated linearly between consecutive waypoints (``β`` along the shorter way round), FK
   at 20 points per segment; its Fréchet distance to the ideal curve and how far it leaves the
@@ -42,11 +47,12 @@ from ..robot import TendonRobot
 from dataclasses import dataclass
 
 from ..tasks.base import Task, resample_polyline
+from ..tasks.clearance import PENETRATION_LIMIT
 from .frechet import frechet
 
 __all__ = ["execute_from_rest", "reference_displacement", "eight_scores", "keyframe_scores", "oracle_keyframes",
            "dense_execution", "Metric", "KeyframeFrechet", "ReferenceDisplacement", "ReferenceCurve",
-           "reference_curve", "spread_to_ideal"]
+           "reference_curve", "spread_to_ideal", "motion_metrics", "PENETRATION_LIMIT"]
 
 
 def execute_from_rest(robot: TendonRobot, waypoints: Tensor, tol: float = 1e-5, restarts: int = 4):
@@ -244,3 +250,31 @@ def dense_execution(robot: TendonRobot, task: Task, contexts: Tensor, q: Tensor,
     arc = torch.stack([resample_polyline(d, P) for d in dense])
     off = torch.stack([task.environment(k).distance(d).max() for k, d in zip(contexts, dense)])
     return {"dense_frechet_m": frechet(arc, ideal), "off_surface_m": off, "dense": dense}
+
+
+def motion_metrics(task: Task, contexts: Tensor, motion, demo_paths: list[Tensor] | None = None,
+                   points: int = 200) -> dict[str, Tensor]:
+    """Per context ``(n,)`` (m unless said): ``motion_frechet_to_demo_m`` (the motion's executed tips
+    against the demonstration's recorded tip path ``demo_paths[i] (T_i, 3)``, both resampled to
+    ``points`` by arc length; absent without ``demo_paths``), ``motion_off_surface_m`` (largest
+    distance of an executed tip from the task's surface), ``motion_max_tip_step_m``,
+    ``motion_max_error_m`` (largest tracking error), ``body_penetration_m`` and
+    ``body_penetration_tube_m`` (the body's largest penetration into the tissue over the motion)
+    and ``motion_share_penetrating`` (the share of steps with the centerline deeper than
+    :data:`PENETRATION_LIMIT`), for a :class:`~tdcr_torch.planning.motion.Motion` of ``n`` rows
+    executed with the task's environments."""
+    contexts = task.check_context(contexts)
+    tips = motion.tip.double()
+    out: dict[str, Tensor] = {}
+    if demo_paths is not None:
+        A = torch.stack([resample_polyline(t, points) for t in tips])
+        B = torch.stack([resample_polyline(p.double(), points) for p in demo_paths])
+        out["motion_frechet_to_demo_m"] = frechet(A, B)
+    out["motion_off_surface_m"] = torch.stack([task.environment(k).distance(t).max() for k, t in zip(contexts, tips)])
+    out["motion_max_tip_step_m"] = motion.max_tip_step.double()
+    out["motion_max_error_m"] = motion.error.amax(-1).double()
+    if motion.penetration is not None:
+        out["body_penetration_m"] = motion.penetration.amax(-1).double()
+        out["body_penetration_tube_m"] = motion.tube.amax(-1).double()
+        out["motion_share_penetrating"] = (motion.penetration > PENETRATION_LIMIT).double().mean(-1)
+    return out

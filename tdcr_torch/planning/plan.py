@@ -27,6 +27,8 @@ from ..models.record import TaskInfo, checkpoint_meta
 from ..robot import TendonRobot, robot_from_dict
 from ..utils.io import write_text_atomic
 from .execute import execute_waypoints
+from ..tasks.clearance import PENETRATION_LIMIT
+from .motion import ClearanceSettings, Motion, execute_motion
 
 __all__ = ["Plan", "Planner", "load_planner"]
 
@@ -46,6 +48,26 @@ class Plan:
     q_names: list[str]
     warnings: list[str] = field(default_factory=list)
     tol: float = 1e-5  # the IK tolerance the plan was executed to (Planner.plan's tol)
+    motion: Motion | None = None  # the continuous motion (planning/motion.py), when executed
+
+    def motion_failures(self, penetration_limit: float = PENETRATION_LIMIT) -> list[str]:
+        """What went wrong in the motion, one phrase each: a step missed by more than ``tol``
+        (m), or the body deeper than ``penetration_limit`` (m) in the tissue (centerline);
+        empty when the motion is good or was not executed."""
+        m = self.motion
+        if m is None:
+            return []
+        out = []
+        bad = (m.error > self.tol).nonzero()[:, 0]
+        if bad.numel():
+            out.append(f"{bad.numel()} of {len(m.error)} motion steps missed by up to {float(m.error.max()):.3g} m "
+                       f"> {self.tol:g} m (first at t = {float(m.t[bad[0]]):.2f} s)")
+        if m.penetration is not None:
+            deep = (m.penetration > penetration_limit).nonzero()[:, 0]
+            if deep.numel():
+                out.append(f"the body enters the tissue by up to {float(m.penetration.max()):.3g} m "
+                           f"> {penetration_limit:g} m during {deep.numel()} of {len(m.error)} steps")
+        return out
 
     @property
     def unreached(self) -> list[int]:
@@ -53,10 +75,14 @@ class Plan:
         return (self.ik_error > self.tol).nonzero()[:, 0].tolist()
 
     def to_dict(self) -> dict:
-        return {"context": self.context.tolist(), "waypoints": self.waypoints.tolist(), "q_names": self.q_names,
-                "q": self.q.tolist(), "executed": self.executed.tolist(), "ik_error": self.ik_error.tolist(),
-                "max_ik_error": float(self.ik_error.max()), "ik_tol": self.tol, "unreached": self.unreached,
-                "warnings": self.warnings}
+        out = {"context": self.context.tolist(), "waypoints": self.waypoints.tolist(), "q_names": self.q_names,
+               "q": self.q.tolist(), "executed": self.executed.tolist(), "ik_error": self.ik_error.tolist(),
+               "max_ik_error": float(self.ik_error.max()), "ik_tol": self.tol, "unreached": self.unreached,
+               "warnings": self.warnings}
+        if self.motion is not None:
+            out["trajectory"] = self.motion.to_dict()
+            out["motion_failures"] = self.motion_failures()
+        return out
 
     def save(self, path: str | Path) -> Path:
         """``.json`` (everything) or ``.csv`` (one row per waypoint); written atomically."""
@@ -85,6 +111,19 @@ class Planner:
         self.info = TaskInfo.from_dict(task_info)
         self.kind = model.kind
         self.robot = TendonRobot(robot_from_dict(self.info.robot, "checkpoint"))
+        self._task = None
+
+    def task_model(self):
+        """The task the model was trained for, rebuilt from the checkpoint's task config (its
+        environment keeps the motion's body clear); ``None`` where the config no longer builds."""
+        if self._task is None and self.info.task_config:
+            from ..tasks import task_from_dict
+
+            try:
+                self._task = task_from_dict(self.info.task_config, "checkpoint task_config")
+            except ValueError:
+                self._task = None
+        return self._task
 
     @property
     def task(self) -> str:
@@ -130,9 +169,14 @@ class Planner:
         return self.model(self.check_context(context)).double()
 
     @torch.no_grad()
-    def plan(self, context, ik_restarts: int = 8, tol: float = 1e-5) -> Plan | list[Plan]:
-        """Predict, then execute by bounded IK (sequential, warm-started, position tolerance
-        ``tol`` in m); one :class:`Plan` per context (a single one for a ``(k,)`` context)."""
+    def plan(self, context, ik_restarts: int = 8, tol: float = 1e-5, motion: bool = True,
+             clearance: ClearanceSettings | None = ClearanceSettings(), step: float = 1e-3) -> Plan | list[Plan]:
+        """Predict, then execute: the waypoints by bounded IK (sequential, warm-started, position
+        tolerance ``tol`` in m; the paper's execution, what the waypoint scores see) and, with
+        ``motion``, the whole path as a continuous motion from the first waypoint's configuration
+        (:func:`~tdcr_torch.planning.motion.execute_motion`: steps of at most ``step`` m, the body
+        kept out of the task's tissue by ``clearance``). One :class:`Plan` per context (a single one
+        for a ``(k,)`` context)."""
         single = torch.as_tensor(context).ndim == 1
         k = self.check_context(context)
         warns = self.range_warnings(k)
@@ -140,8 +184,14 @@ class Planner:
             warnings.warn(w, stacklevel=2)
         W = self.model(k).double()
         q, tip, err = execute_waypoints(self.robot, W, first_restarts=ik_restarts, tol=tol)
+        mo = None
+        if motion:
+            task = self.task_model()
+            envs = None if task is None else [task.environment(kk) for kk in k]
+            mo = execute_motion(self.robot, W, q[:, 0], environment=envs, clearance=clearance, step=step, tol=tol)
         plans = [Plan(k[i], W[i], q[i], tip[i], err[i], list(self.robot.spec.q_names),
-                      [w for w in warns if w.startswith(f"context {i}:")], tol) for i in range(len(k))]
+                      [w for w in warns if w.startswith(f"context {i}:")], tol, None if mo is None else mo.index(i))
+                 for i in range(len(k))]
         return plans[0] if single else plans
 
 

@@ -1,0 +1,228 @@
+"""Executing a plan as one continuous motion, with the body kept out of the tissue.
+
+The paper scores the tips at the M waypoints (:func:`~tdcr_torch.planning.execute.execute_waypoints`,
+unchanged); a surgeon runs everything in between. :func:`execute_motion` drives the tip along the
+path through the waypoints:
+
+* **the path**: the polyline through the M waypoints (piecewise linear in the tip position),
+  each segment cut into the same number of equal steps for every trajectory of the batch, that
+  number the smallest giving steps of at most ``step`` (default 1 mm) for all of them; the
+  waypoints are steps of the motion;
+* **the start and the choice**: the motion starts at the given configuration at the first
+  waypoint and is tracked without the clearance term; where its body touches the tissue, two
+  more candidates are tracked in one batch with the clearance term: from that start, and from
+  the clearest of it and ``start_restarts`` IK solutions to the first waypoint from random
+  configurations (the only random restarts of the motion). Per trajectory the one with the body
+  clearest among those that follow the path within ``10 tol`` is kept, else the best tracked:
+  the clearance term never costs tracking;
+* **tracking**: every step a local IK solve warm-started from the previous step's configuration
+  (no random restarts mid-motion: the configuration stays on its branch), then the step's
+  joint change limited to ``max_joint_step`` of each joint's range;
+* **clearance**: where the body comes within ``clearance.barrier`` of the tissue, the
+  redundancy moves it out (:func:`~tdcr_torch.tasks.clearance.keep_clear`: null-space steps on
+  the body's depth, the tip re-solved);
+* **time**: each step takes the time the demonstrator's joint-rate and tip-speed limits allow
+  (:class:`~tdcr_torch.demos.demonstrator.DemonstratorConfig`: ``joint_rate`` of each range per
+  second, ``max_tip_speed``).
+
+Batch-first; one IK call per step for the whole batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..robot import TendonRobot
+from ..robot.ik import solve_ik
+from ..tasks.clearance import ClearanceSettings, body_depths, clearest_start, keep_clear
+
+__all__ = ["ClearanceSettings", "Motion", "motion_path", "execute_motion"]  # ClearanceSettings: tasks.clearance
+
+
+@dataclass
+class Motion:
+    """A continuous executed motion, ``T`` steps (``...``: the batch).
+
+    Attributes:
+        t: time of each step ``(..., T)`` (s, from 0 at the first waypoint).
+        q: configurations ``(..., T, n_q)``.
+        tip: executed tips ``(..., T, 3)`` (m), FK of ``q``.
+        target: the path's points ``(..., T, 3)`` (m).
+        error: ``‖tip − target‖`` ``(..., T)`` (m).
+        waypoint_steps: the steps that are the waypoints ``(M,)`` (the same for the batch).
+        penetration: the body's largest penetration at each step, centerline ``(..., T)`` (m),
+            ``None`` without an environment; ``tube``: the same for the collision tube.
+        clipped: steps whose joint change was limited ``(..., T)`` bool.
+    """
+
+    t: Tensor
+    q: Tensor
+    tip: Tensor
+    target: Tensor
+    error: Tensor
+    waypoint_steps: Tensor
+    penetration: Tensor | None = None
+    tube: Tensor | None = None
+    clipped: Tensor | None = None
+
+    @property
+    def max_tip_step(self) -> Tensor:
+        """Largest distance between consecutive executed tips ``(...)`` (m)."""
+        return torch.linalg.vector_norm(self.tip[..., 1:, :] - self.tip[..., :-1, :], dim=-1).amax(-1)
+
+    def index(self, i) -> "Motion":
+        """The motion of batch element ``i``."""
+        pick = lambda x: None if x is None else x[i]  # noqa: E731
+        return Motion(self.t[i], self.q[i], self.tip[i], self.target[i], self.error[i], self.waypoint_steps,
+                      pick(self.penetration), pick(self.tube), pick(self.clipped))
+
+    def to_dict(self) -> dict:
+        """Plain types (SI units) for JSON."""
+        out = {"t": self.t.tolist(), "q": self.q.tolist(), "tip": self.tip.tolist(), "target": self.target.tolist(),
+               "error": self.error.tolist(), "waypoint_steps": self.waypoint_steps.tolist(),
+               "max_tip_step": self.max_tip_step.tolist(), "max_error": self.error.amax(-1).tolist()}
+        if self.penetration is not None:
+            out["penetration"] = self.penetration.tolist()
+            out["tube_penetration"] = self.tube.tolist()
+        return out
+
+
+def motion_path(waypoints: Tensor, step: float = 1e-3) -> tuple[Tensor, Tensor]:
+    """The motion's targets ``(B, T, 3)`` along the polylines through ``waypoints (B, M, 3)``,
+    each segment cut into the same number of equal steps across the batch (the fewest with every
+    step ≤ ``step`` m), and the steps that are the waypoints ``(M,)``."""
+    if not step > 0:
+        raise ValueError(f"step: must be > 0 (m), got {step!r}")
+    seg = torch.linalg.vector_norm(waypoints[:, 1:] - waypoints[:, :-1], dim=-1)  # (B, M-1)
+    n = torch.clamp(torch.ceil(seg.amax(0) / step), min=1).long().tolist()  # steps per segment
+    pts, idx = [waypoints[:, :1]], [0]
+    for j, k in enumerate(n):
+        f = torch.arange(1, k + 1, dtype=waypoints.dtype, device=waypoints.device) / k
+        a, b = waypoints[:, j:j + 1], waypoints[:, j + 1:j + 2]
+        pts.append(a + f[None, :, None] * (b - a))
+        idx.append(idx[-1] + k)
+    path = torch.cat(pts, 1)
+    path[:, idx] = waypoints  # the waypoints exactly
+    return path, torch.tensor(idx)
+
+
+def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, tol: float, max_iter: int,
+           step_lim: Tensor, use: Tensor | None) -> tuple[Tensor, Tensor]:
+    """Track ``path (B, T, 3)`` from ``q (B, n_q)``: per step a local IK solve from the previous
+    configuration, the clearance term (with ``envs``, on the rows ``use (B,)``), the joint-step
+    limit. Returns the configurations ``(B, T, n_q)`` and the clipped steps ``(B, T)``."""
+    B = q.shape[0]
+    Q, clipped = [q], [torch.zeros(B, dtype=torch.bool)]
+    for i in range(1, path.shape[1]):
+        res = solve_ik(robot, path[:, i], q, tol=tol, max_iter=max_iter, restarts=0)
+        qn = res.q
+        if envs is not None:
+            r = use.nonzero()[:, 0]
+            qn = qn.clone()
+            qn[r] = keep_clear(robot, qn[r], path[r, i], [envs[j] for j in r.tolist()], settings, tol, step_lim)
+        dq = robot.q_difference(qn, q)
+        over = (dq.abs() / step_lim).amax(-1)
+        cut = over > 1
+        if bool(cut.any()):  # never a jump: the step is limited (its tip error then shows it)
+            qn = qn.clone()
+            qn[cut] = robot.wrap_q(q[cut] + dq[cut] / over[cut, None])
+        q = qn
+        Q.append(q)
+        clipped.append(cut.cpu())
+    return torch.stack(Q, 1), torch.stack(clipped, 1)
+
+
+def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings) -> tuple[Tensor, Tensor]:
+    """Centerline and tube penetration ``(B, T)`` of motions ``Qs (B, T, n_q)``."""
+    B, T = Qs.shape[:2]
+    cen, tb, _ = body_depths(robot, Qs.reshape(-1, robot.n_q), [e for e in envs for _ in range(T)], settings)
+    return cen.reshape(B, T), tb.reshape(B, T)
+
+
+@torch.no_grad()
+def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, environment=None, step: float = 1e-3,
+                   tol: float = 1e-5, max_iter: int = 20, max_joint_step: float = 0.05,
+                   clearance: ClearanceSettings | None = ClearanceSettings(), start_restarts: int = 16, seed: int = 0,
+                   joint_rate: float = 0.4, max_tip_speed: float = 0.05) -> Motion:
+    """Execute ``waypoints (B, M, 3)`` as a continuous motion from ``q_start (B, n_q)`` (the
+    configuration at the first waypoint).
+
+    Args:
+        environment: the tissue of each trajectory: one :class:`~tdcr_torch.tasks.geometry.Surface`
+            or a list of ``B``; ``None``: no clearance term and no penetration reading.
+        step: the largest step of the path (m).
+        tol, max_iter: each step's IK tolerance (m) and iteration limit.
+        max_joint_step: the largest change of a joint per step, as a fraction of its range.
+        clearance: the clearance term (:class:`ClearanceSettings`; ``None``: off, readings kept).
+        start_restarts, seed: the random start configurations tried at the first waypoint (with an
+            environment and a clearance term; drawn from ``seed``).
+        joint_rate, max_tip_speed: the time of a step (fraction of each joint's range per second;
+            m/s), the demonstrator's defaults.
+
+    Returns:
+        :class:`Motion` (batch ``B``).
+    """
+    W = waypoints.detach().to(dtype=robot.dtype, device=robot.device)
+    if W.ndim != 3 or W.shape[-1] != 3 or W.shape[1] < 1:
+        raise ValueError(f"waypoints: expected (B, M, 3), got {tuple(W.shape)}")
+    B = W.shape[0]
+    envs = None if environment is None else (list(environment) if isinstance(environment, (list, tuple))
+                                             else [environment] * B)
+    if envs is not None and len(envs) != B:
+        raise ValueError(f"environment: expected one surface or {B}, got {len(envs)}")
+    path, wsteps = motion_path(W, step)
+    span = robot.q_span
+    step_lim = max_joint_step * span
+    settings = clearance if clearance is not None else ClearanceSettings(iterations=0)
+    q = robot.wrap_q(q_start.detach().to(dtype=robot.dtype, device=robot.device))
+    first = solve_ik(robot, path[:, 0], q, tol=tol, max_iter=max_iter, restarts=0)
+    q = first.q
+    Qs, clipped = _track(robot, path, q, None, settings, tol, max_iter, step_lim, None)
+    tip = robot.fk(Qs, check_bounds=False).tip
+    err = torch.linalg.vector_norm(tip - path, dim=-1)
+    pen = tube = None
+    if envs is not None:
+        pen, tube = _readings(robot, Qs, envs, settings)
+        need = (tube.amax(-1) > 0).nonzero()[:, 0] if settings.iterations > 0 else torch.zeros(0, dtype=torch.long)
+        if need.numel():
+            # the body touches the tissue: two more candidates for those trajectories, tracked in one
+            # batch with the clearance term, from the given start and from the clearest of it and
+            # ``start_restarts`` random-start IK solutions; per trajectory the clearest of the three
+            # that follows the path within 10 tol is kept (the term never costs tracking)
+            n, nb = need.tolist(), len(need)
+            ev = [envs[j] for j in n]
+            starts = [q[need]]
+            if start_restarts > 0:
+                starts.append(clearest_start(robot, path[need, 0], q[need], first.error[need], ev, settings, tol,
+                                             start_restarts, seed))
+            qc = torch.cat(starts)
+            rows = ev * len(starts)
+            pc = path[need].repeat(len(starts), 1, 1)
+            qc = keep_clear(robot, qc, pc[:, 0], rows, settings, tol, step_lim)
+            use = torch.ones(len(qc), dtype=torch.bool)
+            Qc, cc = _track(robot, pc, qc, rows, settings, tol, max_iter, step_lim, use)
+            tc = robot.fk(Qc, check_bounds=False).tip
+            ec = torch.linalg.vector_norm(tc - pc, dim=-1)
+            pc_, tb_ = _readings(robot, Qc, rows, settings)
+            allQ = torch.cat((Qs[need][None], Qc.reshape(-1, nb, *Qc.shape[1:])))  # (1 + C, nb, T, n_q)
+            allE = torch.cat((err[need][None], ec.reshape(-1, nb, ec.shape[-1])))
+            allP = torch.cat((pen[need][None], pc_.reshape(-1, nb, pc_.shape[-1])))
+            allT = torch.cat((tube[need][None], tb_.reshape(-1, nb, tb_.shape[-1])))
+            allC = torch.cat((clipped[need][None], cc.reshape(-1, nb, cc.shape[-1])))
+            allX = torch.cat((tip[need][None], tc.reshape(-1, nb, *tc.shape[1:])))
+            ok = allE.amax(-1) <= 10 * tol
+            score = torch.where(ok, allP.amax(-1), allE.amax(-1) + 1.0)  # reached first
+            pick = score.argmin(0)
+            r = torch.arange(nb)
+            Qs, clipped, tip, err, pen, tube = (x.clone() for x in (Qs, clipped, tip, err, pen, tube))
+            Qs[need], clipped[need], tip[need] = allQ[pick, r], allC[pick, r], allX[pick, r]
+            err[need], pen[need], tube[need] = allE[pick, r], allP[pick, r], allT[pick, r]
+    # time: the slower of the joint-rate and tip-speed limits, per step
+    dqs = robot.q_difference(Qs[:, 1:], Qs[:, :-1]).abs() / (joint_rate * span)
+    dts = torch.maximum(dqs.amax(-1), torch.linalg.vector_norm(tip[:, 1:] - tip[:, :-1], dim=-1) / max_tip_speed)
+    t = torch.cat((torch.zeros(B, 1, dtype=tip.dtype, device=tip.device), torch.cumsum(dts, -1)), -1)
+    return Motion(t=t, q=Qs, tip=tip, target=path, error=err, waypoint_steps=wsteps, penetration=pen, tube=tube,
+                  clipped=clipped)

@@ -1,0 +1,72 @@
+"""The continuous motion (planning/motion.py): the path, tracking, the clearance term using the
+redundancy, the planner's trajectory and `tdcr plan`'s exit 3."""
+
+import json
+
+import pytest
+import torch
+
+from tdcr_torch.cli import main
+from tdcr_torch.planning.motion import ClearanceSettings, execute_motion, motion_path
+from tdcr_torch.robot import TendonRobot
+from tdcr_torch.tasks.clearance import body_penetration
+from tdcr_torch.tasks.geometry import Plane
+
+from conftest import ROOT
+
+D = dict(dtype=torch.float64)
+
+
+def test_path_steps_and_waypoints():
+    W = torch.tensor([[[0, 0, 0], [0.0105, 0, 0], [0.0105, 0.002, 0]],
+                      [[0, 0, 0], [0.002, 0, 0], [0.002, 0.0031, 0]]], **D)
+    path, steps = motion_path(W, 1e-3)
+    assert steps.tolist() == [0, 11, 15]  # 10.5 mm -> 11 steps, 3.1 mm -> 4 steps, for both rows
+    assert torch.equal(path[:, steps], W)
+    assert float(torch.linalg.vector_norm(path[:, 1:] - path[:, :-1], dim=-1).max()) <= 1e-3 + 1e-15
+    with pytest.raises(ValueError, match="step"):
+        motion_path(W, 0.0)
+
+
+def _wall():
+    """paper_plane at q_a = [6, 0, 0, 3, 0] N has its middle 3 mm deep behind this plane; a
+    configuration with the same tip (a null-space walk from q_a) keeps the body 1 mm clear."""
+    o = torch.tensor([0.002244703695799796, 0.013112490893088302, 0.09743721305338385], **D)
+    w = torch.tensor([0.029104139943340896, -0.9995763847941579, 0.0], **D)
+    h = torch.tensor([0.03295208889174306, 0.0009594486435653379, 0.9994564719366076], **D)
+    n = torch.linalg.cross(w, h)
+    return Plane(o - 0.002 * n / n.norm(), w, h)
+
+
+def test_motion_uses_the_redundancy_to_keep_clear():
+    robot = TendonRobot("paper_plane")
+    qa = torch.tensor([[6.0, 0.0, 0.0, 3.0, 0.0]], **D)
+    env = _wall()
+    assert float(body_penetration(robot, qa, env).centerline) > 2e-3  # the start is in the tissue
+    tip = robot.fk(qa).tip[0]
+    W = torch.stack((tip, tip + torch.tensor([0.0, 0.0, -0.002], **D), tip + torch.tensor([0.0, 0.002, -0.002], **D)))
+    plain = execute_motion(robot, W[None], qa, environment=env, clearance=None)
+    assert float(plain.penetration.max()) > 2e-3 and float(plain.error.max()) <= 1e-5
+    m = execute_motion(robot, W[None], qa, environment=env, clearance=ClearanceSettings())
+    assert float(m.penetration.max()) <= 5e-4, m.penetration
+    assert float(m.error.max()) <= 1e-5
+    assert float(m.max_tip_step) <= 1e-3 + 2e-5
+    assert torch.allclose(m.tip[0, m.waypoint_steps], W, atol=1e-5)
+    assert bool((m.t[0, 1:] >= m.t[0, :-1]).all()) and float(m.t[0, -1]) > 0
+
+
+def test_plan_has_the_motion_and_exit_3(tmp_path, capsys):
+    ck = ROOT / "checkpoints" / "eight_mlp.ckpt"
+    if not ck.exists():
+        pytest.skip("no shipped checkpoint")
+    out = tmp_path / "plan.json"
+    assert main(["plan", "--ckpt", str(ck), "--context", "0.094,0.0,0.125,0.02,0.02,1", "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    tr = d["trajectory"]
+    assert len(tr["t"]) == len(tr["q"]) == len(tr["tip"]) > len(d["waypoints"])
+    assert tr["max_tip_step"] <= 1e-3 + 2e-5 and d["motion_failures"] == []
+    # an unreachable context: the motion cannot be executed within tolerance -> one line, exit 3
+    capsys.readouterr()
+    code = main(["plan", "--ckpt", str(ck), "--context", "0.3,0.0,0.125,0.02,0.02,1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 3 and len([e for e in err if e.startswith("tdcr:") and "warning" not in e]) == 1
