@@ -83,8 +83,12 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
                     print(f"[demos] {task.name} {sp}: {min(b0 + batch, count)}/{count} saved to {out}",
                           file=sys.stderr)
     except KeyboardInterrupt:
+        # counted from the dataset on disk: Ctrl-C may land between a demonstration's (atomic) save
+        # and the counter's increment
+        held = len(load_dataset(out))
+        saved = held - len(existing)
         print(f"[demos] interrupted: {saved} demonstration{'s' if saved != 1 else ''} of this run saved to {out} "
-              f"(the dataset holds {len(load_dataset(out))}); run the same command again to add more",
+              f"(the dataset holds {held}); run the same command again to add more",
               file=sys.stderr, flush=True)
         raise
     return Path(out)
