@@ -87,7 +87,8 @@ def test_plan_unreached_exits_3_and_names_waypoints(tmp_path, tiny, capsys):
     out = tmp_path / "far.json"
     capsys.readouterr()
     # a start point 1 m away: the predicted waypoints leave the workspace
-    assert main(["plan", "--ckpt", str(ck), "--context", "1.0,0,1.0,0.02,0.02,1", "--out", str(out)]) == 3
+    assert main(["plan", "--ckpt", str(ck), "--context", "1.0,0,1.0,0.02,0.02,1", "--out", str(out),
+                 "--no-motion"]) == 3  # the waypoints' exit 3 (the motion's: tests/test_motion.py)
     d = json.loads(out.read_text())
     assert d["unreached"] and d["max_ik_error"] > 1e-4 and d["ik_tol"] == 1e-5
     assert all(d["ik_error"][i] > 1e-5 for i in d["unreached"])

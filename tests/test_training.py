@@ -133,7 +133,7 @@ def test_plan_cli_and_errors(tmp_path, tiny_eight, capsys):
     assert main(["plan", "--ckpt", str(tmp_path / "nope.ckpt"), "--context", ctx]) == 2
     # outside the training range: a warning in the output; 0.3 m out is beyond the 0.2 m robot's
     # reach, so the IK misses and the command exits 3 (the plan is still printed)
-    assert main(["plan", "--ckpt", str(ck), "--context", "0.3,0.0,0.125,0.02,0.02,1"]) == 3
+    assert main(["plan", "--ckpt", str(ck), "--context", "0.3,0.0,0.125,0.02,0.02,1", "--no-motion"]) == 3
     cap = capsys.readouterr()
     assert "outside the training range" in cap.out and json.loads(cap.out)["unreached"]
 
@@ -165,11 +165,13 @@ def test_shipped_checkpoints_plan(task_name):
     for kind in ("ridge", "kernel_ridge", "mlp"):
         planner = load_planner(ROOT / "checkpoints" / f"{task_name}_{kind}.ckpt")
         assert planner.kind == kind and planner.task == task_name
-        plan = planner.plan(k)
+        plan = planner.plan(k, motion=kind == "mlp")  # the motion once per task
         M = task.protocol.keyframes
         assert plan.waypoints.shape == (M, 3) and plan.ik_error.max() < 1e-4
         err = frechet(plan.executed, resample_polyline(task.ideal_curve(k, 400), M)).item()
         assert err < 0.03, (kind, err)
+        if plan.motion is not None:
+            assert float(plan.motion.max_tip_step) < 2e-3 and float(plan.motion.error.max()) < 1e-4
 
 
 def test_pipeline_main_job_end_to_end(tmp_path, tiny_eight):
