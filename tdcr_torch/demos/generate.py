@@ -61,7 +61,6 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
             else [(split, task.protocol.n_train if (n is None and split == "train") else
                    task.protocol.n_test if n is None else int(n))])
     existing = load_dataset(out)
-    saved = 0
     try:
         for sp, count in plan:
             if count <= 0:
@@ -78,7 +77,6 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
                                   extra={"persona": r.persona, "persona_style": PERSONAS[r.persona].to_dict(),
                                          "demonstrator": cfg.to_dict(), "max_ik_error_m": float(r.error.max()),
                                          "mean_ik_error_m": float(r.error.mean())})
-                    saved += 1
                 if progress:
                     print(f"[demos] {task.name} {sp}: {min(b0 + batch, count)}/{count} saved to {out}",
                           file=sys.stderr)

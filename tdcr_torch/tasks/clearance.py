@@ -14,7 +14,6 @@ demonstrator): the redundancy moves the body out of the tissue while the tip sta
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
@@ -57,6 +56,7 @@ class BodyPenetration:
     radius: float
     s: Tensor
     worst: Tensor
+    top: Tensor | None = None  # the checked nodes' largest signed depth (...) (m; -inf when none is checked)
 
 
 def body_penetration(robot, q: Tensor, env, *, radius: float | None = None, margins: BodyMargins = BodyMargins(),
@@ -86,7 +86,8 @@ def body_penetration(robot, q: Tensor, env, *, radius: float | None = None, marg
     none = ~checked.any(-1)
     top = torch.where(none, torch.full_like(top, -torch.inf), top)
     return BodyPenetration(depth=depth, checked=checked, centerline=top.clamp_min(0.0),
-                           tube=(top + radius).clamp_min(0.0), radius=radius, s=s, worst=worst)
+                           tube=(top + radius).clamp_min(0.0), radius=radius, s=s, worst=worst,
+                           top=top)
 
 
 @dataclass(frozen=True)
@@ -124,7 +125,7 @@ def body_depths(robot, q: Tensor, envs: list, settings: ClearanceSettings):
     for rows in groups.values():
         r = torch.tensor(rows)
         pen = body_penetration(robot, q[r], envs[rows[0]], radius=settings.radius, margins=settings.margins)
-        signed = torch.where(pen.checked, pen.depth, torch.full_like(pen.depth, -math.inf)).amax(-1) + pen.radius
+        signed = pen.top + pen.radius
         parts.append((r, pen.centerline, pen.tube, signed))
     for r, c, t, s in parts:
         cen = cen.index_copy(0, r, c.to(q))
