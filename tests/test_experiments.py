@@ -58,3 +58,84 @@ def test_bad_experiment_name(capsys, tmp_path):
     assert main(["experiments", "table9", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "experiment" in err[0]
+
+
+def test_a_run_scores_the_same_whatever_shares_its_cell():
+    """Issue 21: one model's scores in a cell do not depend on the other models executed in the
+    same batched IK call (the restarts are a function of each target, not of the batch)."""
+    from tdcr_torch.apps.experiments.cells import _score
+    from tdcr_torch.apps.experiments.controls import Run
+    from tdcr_torch.apps.experiments.specs import QUICK as budget
+    from tdcr_torch.apps.experiments.specs import SPECS
+    from tdcr_torch.evaluation.metrics import oracle_keyframes
+    from tdcr_torch.robot import TendonRobot
+    from tdcr_torch.tasks import load_task
+
+    task = load_task("eight")
+    robot = TendonRobot(task.robot)
+    g = torch.Generator().manual_seed(0)
+    ctx = task.sample_contexts(6, g)
+    kf = oracle_keyframes(task, ctx, task.protocol.keyframes)
+    # a run with waypoints off the reachable set: its misses take random restarts
+    off = kf + 0.03 * torch.randn(kf.shape, generator=g, dtype=torch.float64)
+    other = kf + 0.01 * torch.randn(kf.shape, generator=g, dtype=torch.float64)
+    test = type("Split", (), {"contexts": ctx, "keyframes": kf})()
+    metric = task.metric(ctx, kf)
+    base = {"task": "eight", "n_demos": 6, "dataset_seed": 0}
+    spec = SPECS["table1"]
+
+    def rows(runs):
+        return {(r["model"], r["context_index"]): r for r in _score(spec, budget, task, robot, metric, test, runs, base, None)}
+
+    alone = rows([Run("off", "", 0, lambda x: off)])
+    shared = rows([Run("other", "", 0, lambda x: other), Run("off", "", 0, lambda x: off)])
+    assert any(r["max_ik_error_m"] > 1e-5 for r in alone.values())  # misses: restarts were taken
+    for key, r in alone.items():
+        assert abs(r["score_m"] - shared[key]["score_m"]) <= 1e-9, key
+
+
+def test_paired_statistics_against_scipy():
+    """The claims' statistics (issue 21): Student-t quantiles, the paired interval (scipy's
+    ttest_rel), the trend's slope (numpy's polyfit) and verdicts that follow their intervals."""
+    import numpy as np
+    from scipy import stats as st
+
+    from tdcr_torch.apps.experiments.stats import Paired, equivalent, paired, t975, trend, verdict
+
+    for df in (1, 2, 4, 9, 29):
+        assert t975(df) == pytest.approx(st.t.ppf(0.975, df), abs=1e-3)
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(5, 1, 10), rng.normal(4, 1, 10)
+    p = paired(dict(enumerate(a)), dict(enumerate(b)))
+    ci = st.ttest_rel(a, b).confidence_interval(0.95)
+    assert p.n == 10 and p.mean == pytest.approx(float(np.mean(a - b)), abs=1e-12)
+    assert (p.lo, p.hi) == (pytest.approx(ci.low, abs=2e-3), pytest.approx(ci.high, abs=2e-3))
+    # seeds only one model has are left out of the pairing
+    assert paired({0: 1.0, 1: 2.0, 7: 9.0}, {0: 0.5, 1: 1.0}).n == 2
+    Ds = [10, 20, 40]
+    by = {D: {s: 3.0 - 0.5 * np.log2(D) + 0.01 * s for s in range(4)} for D in Ds}
+    t = trend(by)
+    assert t.mean == pytest.approx(-0.5, abs=1e-12) and t.hi < 0
+    assert t.mean == pytest.approx(np.polyfit(np.log2(Ds), [by[D][0] for D in Ds], 1)[0], abs=1e-12)
+    neg, pos, straddle = Paired(-1, -2, -0.5, 5), Paired(1, 0.5, 2, 5), Paired(0, -1, 1, 5)
+    assert verdict([neg, neg]) == "holds" and verdict([neg, pos]) == "does not hold"
+    assert verdict([neg, straddle]) == "inconclusive" and verdict([pos], below=False) == "holds"
+    assert equivalent(Paired(0, -0.1, 0.1, 5), 0.2) == "holds" and equivalent(pos, 0.3) == "does not hold"
+    assert equivalent(straddle, 0.5) == "inconclusive"
+
+
+def test_a_cached_protocol_of_another_task_config_is_made_again(tmp_path):
+    """The experiments' dataset cache is keyed by task, seed and size; a cached protocol recorded
+    under another task config (a changed layout or demonstrator) is not reused."""
+    from tdcr_torch.apps.experiments.data import dataset, dataset_dir
+    from tdcr_torch.apps.experiments.specs import Budget
+
+    b = Budget(1, 1, 1, 1, (2,), {"eight": 2}, {"eight": 1}, ((2, 16),))
+    _, tr, _ = dataset("eight", 0, b, tmp_path)
+    path = dataset_dir(tmp_path, "eight", 0, b) / "dataset.json"
+    head = json.loads(path.read_text())
+    head["task"]["config"]["demonstrator"] = {"level": 0.0}  # as if recorded under another config
+    path.write_text(json.dumps(head))
+    _, tr2, _ = dataset("eight", 0, b, tmp_path)
+    assert json.loads(path.read_text())["task"]["config"].get("demonstrator") != {"level": 0.0}
+    assert torch.equal(tr.keyframes, tr2.keyframes)  # made again, the same (seeded) demonstrations

@@ -7,7 +7,7 @@ from tdcr_torch.robot.ik import ik_unrolled, project_q, solve_ik, solve_ik_traje
 from tdcr_torch.robot.sensitivity import _simpson_weights, tip_jacobian_sensitivity
 
 
-@pytest.mark.parametrize("which, n", [("plane", 100), ("pleural", 60)])
+@pytest.mark.parametrize("which, n", [("plane", 100), ("pleural", 200)])  # >= 99 %: a sample where one miss is not all
 def test_round_trip_random_reachable(which, n, plane, pleural):
     rob = plane if which == "plane" else pleural
     q_true = random_q(rob, n, seed=11)
@@ -29,6 +29,21 @@ def test_unreachable_target_gives_closest_not_nan(plane):
     assert res.converged.tolist() == [False, False, True]
     assert res.error[0].item() == pytest.approx(0.3, abs=1e-6)  # straight robot is the closest it gets
     assert (res.q >= plane.q_lower).all() and (res.q <= plane.q_upper).all()
+
+
+def test_restarts_do_not_depend_on_the_batch(plane):
+    """A target's random restarts are a function of the target and the seed (issue 21): a row
+    solved in two different batches gives the same result."""
+    q_true = random_q(plane, 12, seed=7)
+    targets = plane.fk(q_true).tip
+    far = plane.q_upper.expand(12, -1).clone()  # a poor warm start: most rows need restarts
+    a = solve_ik(plane, targets[:8], far[:8], max_iter=8, restarts=3)
+    b = solve_ik(plane, torch.cat((targets[10:], targets[4:8], targets[:2])), far[:8], max_iter=8, restarts=3)
+    assert int((a.iterations > 8).sum()) >= 4  # restarts were taken
+    for ia, ib in ((4, 2), (5, 3), (6, 4), (7, 5), (0, 6), (1, 7)):
+        # the same restarts: equal up to the batched kernels' rounding (another restart's solution
+        # would differ by whole newtons), tips to 1e-12 m
+        assert (a.q[ia] - b.q[ib]).abs().max() <= 1e-10 and (a.tip[ia] - b.tip[ib]).abs().max() <= 1e-12
 
 
 def test_trajectory_warm_start(plane):

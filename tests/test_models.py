@@ -38,6 +38,26 @@ def test_kernel_ridge_equals_sklearn(alpha, gamma):
     assert np.abs(got - ref.predict(X[30:].numpy())).max() <= 1e-8
 
 
+def test_unpenalized_fit_with_dependent_context_columns_is_minimum_norm():
+    """p_ref on a plane makes [x, y, z, 1] linearly dependent: the alpha = 0 fit is the
+    minimum-norm least-squares solution (numpy's SVD lstsq), and its predictions do not depend
+    on the order of the training rows."""
+    g = torch.Generator().manual_seed(3)
+    n, M = 30, 9
+    a, b = torch.rand(n, generator=g, dtype=torch.float64), torch.rand(n, generator=g, dtype=torch.float64)
+    p = torch.tensor([0.1, 0.0, 0.05], dtype=torch.float64) + a[:, None] * torch.tensor([0.03, 0.01, 0.0], dtype=torch.float64) \
+        + b[:, None] * torch.tensor([0.0, 0.02, 0.04], dtype=torch.float64)
+    X = torch.cat((p, torch.rand(n, 2, generator=g, dtype=torch.float64) * 0.02, torch.ones(n, 1, dtype=torch.float64)), 1)
+    assert torch.linalg.matrix_rank(X) == 5  # six columns, rank five
+    T = (torch.sin(20 * X[:, :5] @ torch.randn(5, 3 * M, generator=g, dtype=torch.float64))).reshape(n, M, 3) * 0.01
+    m = LinearRidge(6, M, alpha=0.0).fit(X, T)
+    ref = np.linalg.lstsq(X.numpy(), T.reshape(n, -1).numpy(), rcond=None)[0]
+    assert np.abs(m.W.numpy() - ref).max() <= 1e-9
+    perm = torch.randperm(n, generator=g)
+    m2 = LinearRidge(6, M, alpha=0.0).fit(X[perm], T[perm])
+    assert (m2(X) - m(X)).abs().max() <= 1e-12
+
+
 def test_kernel_ridge_with_fewer_centres_is_primal_ridge_on_features():
     X, T = _data()
     m = RBFKernelRidge(6, 9, alpha=0.1, gamma=10.0, n_centers=8).fit(X, T)
@@ -58,7 +78,9 @@ def test_state_round_trip_and_shapes(kind, hp):
     assert y.shape == (40, 9, 3) and model_kind(m) == kind
     m2 = build_model(kind, **m.hparams())
     m2.load_state_dict(m.state_dict())
-    assert torch.equal(m2(X), y)
+    # the same computation on the same values; a tolerance, as the thread schedule may change
+    # a reduction's order (issue 21)
+    torch.testing.assert_close(m2(X), y, rtol=0, atol=1e-15)
     with pytest.raises(ValueError, match="context: expected shape"):
         m(X[:, :5])
 

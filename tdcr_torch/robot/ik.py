@@ -41,8 +41,8 @@ from .modes import BackwardMode, JacobianMode
 from .robot import TendonRobot
 from .sensitivity import tip_jacobian_sensitivity
 
-__all__ = ["implicit_sensitivity", "implicit_ik", "IKResult", "tip_jacobian", "project_q", "seed_table", "solve_ik", "solve_ik_trajectory",
-           "ik_unrolled"]
+__all__ = ["implicit_sensitivity", "implicit_ik", "IKResult", "tip_jacobian", "project_q", "seed_table", "restart_configs",
+           "solve_ik", "solve_ik_trajectory", "ik_unrolled"]
 
 
 @dataclass
@@ -196,6 +196,34 @@ def seed_table(robot: TendonRobot, n: int = 2048, seed: int = 0) -> tuple[Tensor
     return q, tip
 
 
+_M32 = 0xFFFFFFFF
+
+
+def _mix32(h: Tensor) -> Tensor:
+    """An integer finalizer on int64 tensors holding 32-bit values (products stay below 2^63)."""
+    h = h ^ (h >> 16)
+    h = (h * 0x45D9F3B) & _M32
+    h = h ^ (h >> 16)
+    h = (h * 0x45D9F3B) & _M32
+    return h ^ (h >> 16)
+
+
+def restart_configs(robot: TendonRobot, target: Tensor, seed: int, k: int) -> Tensor:
+    """Restart configurations ``(B, k, n_q)`` for targets ``(B, 3)``: uniform in the bounds, drawn
+    by a hash of each target's float64 bits, ``seed`` and the restart's index, so a target's
+    restarts are the same whatever else shares the batch (a score does not depend on which
+    other trajectories were solved beside it)."""
+    bits = target.detach().to(torch.float64).contiguous().view(torch.int64)  # (B, 3)
+    h = _mix32(torch.full(bits.shape[:-1], int(seed) & _M32, dtype=torch.int64, device=bits.device) + 0x9E3779B9)
+    for c in range(bits.shape[-1]):
+        for part in (bits[..., c] & _M32, (bits[..., c] >> 32) & _M32):
+            h = _mix32(h ^ part)
+    j = torch.arange(k * robot.n_q, dtype=torch.int64, device=bits.device) + 1
+    u = _mix32(h[..., None] ^ _mix32(j)).reshape(*h.shape, k, robot.n_q)
+    u = (u.to(torch.float64) + 0.5) / 2.0 ** 32
+    return robot.q_lower + (robot.q_upper - robot.q_lower) * u.to(robot.dtype)
+
+
 def solve_ik(
     robot: TendonRobot,
     target: Tensor,
@@ -223,7 +251,8 @@ def solve_ik(
         max_iter: iteration limit per target and start.
         lam0: initial damping (relative to ``diag(JᵀJ)``).
         restarts: targets not reached from ``q0`` are retried from up to this many random
-            configurations (uniform in the bounds, drawn from ``seed``); the best result is kept.
+            configurations (:func:`restart_configs`: uniform in the bounds, a function of the
+            target and ``seed`` alone, never of the rest of the batch); the best result is kept.
             ``0`` disables restarts (pure local solve from the warm start).
         n_nodes: FK discretization (default: the spec's).
         jacobian: ``"sensitivity"`` (default: forward sensitivities of the FK solution, no
@@ -279,15 +308,11 @@ def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, j
         q = project_q(robot, q.detach())
     q, tip, err, iters, J, fresh = _lm(robot, x, q.detach(), tol, max_iter, lam0, n_nodes, jacobian, start,
                                        want_jacobian)
-    gen = None
-    for _ in range(restarts):
+    for r in range(restarts):
         bad = (err > tol).nonzero()[:, 0]
         if bad.numel() == 0:
             break
-        if gen is None:
-            gen = torch.Generator(device="cpu").manual_seed(seed)
-        u = torch.rand(bad.numel(), robot.n_q, generator=gen, dtype=robot.dtype).to(robot.device)
-        qs = robot.q_lower + (robot.q_upper - robot.q_lower) * u
+        qs = restart_configs(robot, x[bad], seed, r + 1)[:, r]
         q2, tip2, err2, it2, J2, fresh2 = _lm(robot, x[bad], qs, tol, max_iter, lam0, n_nodes, jacobian,
                                               final_jacobian=want_jacobian)
         iters[bad] += it2

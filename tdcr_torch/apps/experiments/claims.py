@@ -7,8 +7,10 @@ import csv
 from pathlib import Path
 
 from ...utils.io import write_text_atomic
+import numpy as np
+
 from .specs import PAPER
-from .tables import summary
+from .stats import equivalent, paired, seed_means, trend, verdict
 
 __all__ = ["DEVIATIONS", "write_claims"]
 
@@ -23,14 +25,35 @@ DEVIATIONS = [
     ("eight test contexts", "`pure_test_eight_trajectory_r.py` repeats one fixed context 50 times; the training "
      "script draws 50 random ones", "fresh contexts from the task's sampler for every dataset seed",
      "a score over one context says nothing about generalisation"),
-    ("model selection", "the best of ten training runs, chosen on the test set", "every run reported (dataset seeds "
-     "× network initialisations), nothing chosen on test contexts", "selection on the test set flatters the result"),
-    ("network recipe", "Keras ReLU MLP, Adam 0.01, batch 32, 3000 epochs, raw contexts", "that recipe (`mlp_authors`) "
-     "and this project's (`mlp_project`: standardized, Adam 0.003, full batch, 400 epochs), both reported", ""),
+    ("model selection", "the best of ten training runs, chosen on the test set: continued training of one network, "
+     "saved whenever its mean score on the test contexts is the lowest so far (`pure_train_eight_trajectory_r.py`; "
+     "selection by epoch on the test set)", "every run reported (dataset seeds × network initialisations), nothing "
+     "chosen on test contexts", "selection on the test set flatters the result"),
+    ("network recipe", "Keras ReLU MLP, Adam 0.01, batch 32, 3000 epochs, raw contexts; the eight script's network "
+     "is 3×128 (three hidden layers), the paper says 2×128", "that recipe (`mlp_authors`, 2×128 in Fig. 3 and "
+     "every width in Table I) and this project's (`mlp_project`: standardized, Adam 0.003, full batch, 400 "
+     "epochs), both reported", ""),
+    ("context start", "κ holds each demonstration's *recorded* first keyframe (`obs[:3] = e_v[i*round_num]`), for "
+     "training and for the sphere / anatomy tests, so a test input carries the held-out demonstration's true start",
+     "κ holds the task's nominal start point p_ref (the context the demonstration was asked for)", "a planner is "
+     "asked for a task before it is demonstrated; the recorded start is not known at test time"),
+    ("ridge intercept", "`sklearn.linear_model.Ridge(alpha=0.01)`: `fit_intercept=True`, an unpenalized intercept "
+     "beside κ's constant 1", "the constant 1 in κ is the only intercept, penalized like every weight "
+     "(`fit_intercept=False`); `linear_ols` (α = 0, minimum-norm least squares) is the unpenalized control",
+     "the paper's formulation T' = κW; the control shows what the penalty costs"),
     ("human band", "the training demonstrations scored against their own mean (in-sample)", "that (`human_train`) and "
      "the held-out demonstrations (`human_held_out`)", "the held-out band is what a new demonstration scores"),
     ("eight plane", "the plane y = −0.12 m (x–z axes)", "a plane tilted 0.9 rad along the paper_plane robot's "
      "reachable shell; the reference map along its axes", "this robot model's workspace"),
+    ("double sphere layout", "spheres stacked on a table in front of the robot (layout not published)", "the "
+     "stacking axis turned −66° about the patch normal from this project's first layout (`tasks/double_sphere.py`)",
+     "in the first layout the robot could not reach the curve without the last 2–3.5 cm of its body inside sphere 2 "
+     "(best of 40 IK solutions per point 3–10 mm deep); in this one its body can clear both spheres along the whole "
+     "curve at every corner of the context box"),
+    ("demonstrator", "a person who sees the scene", "the scripted demonstrator of the double sphere and the anatomy "
+     "keeps the body ≥ 1 mm out of the tissue where the redundancy allows (`demonstrator.clearance_barrier` in the "
+     "task configs; the eight's plane is never reached by the body)", "a surgeon does not push the instrument's "
+     "body through tissue to place its tip"),
     ("anatomy", "a patient pleural mesh", "the stand-in anatomy (the real mesh works with `--mesh`, not used here)",
      "patient data is not shipped with the project"),
     ("D subsets (Fig. 3)", "the first D of the recorded demonstrations", "nested subsets of one pool per dataset seed",
@@ -38,69 +61,109 @@ DEVIATIONS = [
 ]
 
 
-def _means(path: Path) -> dict[tuple, dict]:
-    rows = list(csv.DictReader(path.open()))
-    return summary([{**r, "n_demos": int(r["n_demos"]), "run": int(r["run"]), "score_m": float(r["score_m"])}
-                    for r in rows])
+def _rows(path: Path) -> list[dict]:
+    return [{**r, "n_demos": int(r["n_demos"]), "run": int(r["run"]), "score_m": float(r["score_m"]),
+             "dataset_seed": int(r.get("dataset_seed") or r["run"])} for r in csv.DictReader(path.open())]
+
+
+#: the models of the paper (its three: linear ridge, RBF kernel ridge, the network in two recipes)
+#: and the controls beside them
+PAPER_MODELS = ("ridge", "kernel_ridge", "mlp_authors", "mlp_project")
+CONTROLS = ("linear_ols", "gmr")
+#: the equivalence margin of "RBF ≈ network": 10 % of the network's mean score
+EQUIVALENCE = 0.10
+
+
+def _arch(m: str) -> str:
+    return "2x128" if m.startswith("mlp") else ""
+
+
+def _claims(rows_by_report: dict[str, list[dict]]) -> list[tuple]:
+    """The claims as ``(claim, reading, verdict, statistic text, numbers)``: every claim read
+    among the paper's models and again with the controls, each a paired per-seed statistic with
+    its 95 % interval (:mod:`.stats`)."""
+    out = []
+    mm = lambda v: f"{1e3 * v:.1f}"  # noqa: E731
+    if "fig3" in rows_by_report:
+        rows = rows_by_report["fig3"]
+        Ds = sorted({r["n_demos"] for r in rows})
+        Dmax = Ds[-1]
+        sm = lambda m, D=Dmax: seed_means(rows, "eight", m, _arch(m), D)  # noqa: E731
+        have = [m for m in PAPER_MODELS + CONTROLS if sm(m)]
+        mean = lambda m, D=Dmax: float(np.mean(list(sm(m, D).values())))  # noqa: E731
+        nums = "; ".join(f"{m} {mm(mean(m))}" for m in have)
+        for reading, pool in (("paper's models", PAPER_MODELS), ("with the controls", PAPER_MODELS + CONTROLS)):
+            ps = {m: paired(sm("ridge"), sm(m)) for m in pool if m != "ridge" and m in have}
+            v = verdict(list(ps.values()), below=False)
+            out.append((f"linear (ridge) is worst (eight, D = {Dmax})", reading, v,
+                        "ridge − " + "; ridge − ".join(f"{m}: {p.text()}" for m, p in ps.items()), nums))
+        for recipe in ("mlp_project", "mlp_authors"):
+            p = paired(sm("kernel_ridge"), sm(recipe))
+            margin = EQUIVALENCE * mean(recipe)
+            out.append(("RBF ≈ network on the eight", f"{recipe} (margin ± {mm(margin)} mm, 10 %)",
+                        equivalent(p, margin), f"kernel_ridge − {recipe}: {p.text()}",
+                        f"kernel_ridge {mm(mean('kernel_ridge'))}; {recipe} {mm(mean(recipe))}"))
+        hb = [r["score_m"] for r in rows if r["model"] == "human_held_out" and r["n_demos"] == Dmax]
+        if hb:
+            band = float(np.mean(hb) + np.std(hb))
+            for recipe in ("mlp_authors", "mlp_project"):
+                p = paired(sm(recipe), sm("human_held_out"))
+                spread = float(np.std(hb))
+                out.append((f"the network at D = {Dmax} is within the human spread", recipe,
+                            verdict([p], below=True, margin=spread), f"{recipe} − held-out human: {p.text()} "
+                            f"(claimed below the human spread, {mm(spread)} mm)",
+                            f"{recipe} {mm(mean(recipe))}; held-out human {mm(float(np.mean(hb)))} ± "
+                            f"{mm(spread)} (mean + spread {mm(band)})"))
+        for reading, pool in (("paper's models", PAPER_MODELS), ("with the controls", PAPER_MODELS + CONTROLS)):
+            ts = {m: trend({D: sm(m, D) for D in Ds if sm(m, D)}) for m in pool if m in have}
+            out.append((f"error falls with D (D = {', '.join(map(str, Ds))})", reading,
+                        verdict(list(ts.values()), below=True),
+                        "; ".join(f"{m}: {t.text(unit='mm per doubling')}" for m, t in ts.items()),
+                        "; ".join(f"{m} {mm(mean(m, Ds[0]))} → {mm(mean(m))}" for m in ts)))
+    if "fig5" in rows_by_report:
+        rows = rows_by_report["fig5"]
+        for t in ("double_sphere", "pleural"):
+            Ds = sorted({r["n_demos"] for r in rows if r["task"] == t})
+            if not Ds:
+                continue
+            sm = lambda m, t=t, D=Ds[-1]: seed_means(rows, t, m, _arch(m), D)  # noqa: E731
+            have = [m for m in PAPER_MODELS + CONTROLS + ("oracle",) if sm(m)]
+            mean = lambda m: float(np.mean(list(sm(m).values())))  # noqa: E731
+            nums = "; ".join(f"{m} {mm(mean(m))}" for m in sorted(have, key=mean))
+            for recipe in ("mlp_authors", "mlp_project"):
+                for reading, pool in (("paper's models", PAPER_MODELS), ("with the controls", PAPER_MODELS + CONTROLS)):
+                    ps = {m: paired(sm(recipe), sm(m)) for m in pool if not m.startswith("mlp") and m in have}
+                    out.append((f"the network is best on the {t.replace('_', ' ')}", f"{recipe}, {reading}",
+                                verdict(list(ps.values()), below=True),
+                                "; ".join(f"{recipe} − {m}: {p.text()}" for m, p in ps.items()), nums))
+    return out
 
 
 def write_claims(out: str | Path = "reports") -> Path:
-    """``out/README.md``: the reports, the paper's claims with holds / does not hold and the
-    numbers, and the deviations from the paper and the authors' code."""
+    """``out/README.md``: the reports, the paper's claims with holds / does not hold /
+    inconclusive from paired per-seed intervals (:mod:`.stats`), and the deviations from the
+    paper and the authors' code."""
     out = Path(out)
-    mm = lambda s: f"{1e3 * s['mean']:.1f} ± {1e3 * s['std_runs']:.1f} mm"  # noqa: E731
     lines = ["# Reports: the paper's experiments on the persona demonstrations", "",
              "Made by `tdcr experiments all` (see each report for the commit and wall time). Scores in mm, "
-             "mean over contexts and runs ± std of the run means; the authors' metrics "
-             "(`tdcr_torch/evaluation/metrics.py`).", "",
+             "mean over contexts and runs; the authors' metrics (`tdcr_torch/evaluation/metrics.py`).", "",
              "- [Table I](table1.md): network architectures on the eight, D = 50",
              "- [Fig. 3](fig3.md): error against the number of demonstrations on the eight",
              "- [Fig. 5](fig5.md): the double sphere and the anatomy"] + (
              ["- [Training through the robot](robot.md) (`tdcr experiments robot`, not one of the paper's): tip MSE "
               "alone vs + L_config / L_exec"] if (out / "robot.md").exists() else []) + ["", "## Claims", "",
-             "| the paper's claim | here | numbers |", "|---|---|---|"]
-    have = {n: (out / f"{n}.csv").exists() for n in PAPER}
-    if have["fig3"]:
-        f3 = _means(out / "fig3.csv")
-        Dmax = max(k[3] for k in f3)
-        get = lambda m, D=Dmax: f3.get(("eight", m, "2x128" if m.startswith("mlp") else "", D))  # noqa: E731
-        lin = get("ridge")
-        others = {m: get(m) for m in ("kernel_ridge", "mlp_authors", "mlp_project")}
-        worst = all(lin["mean"] >= o["mean"] for o in others.values() if o)
-        lines.append(f"| linear (ridge) is worst (eight, D = {Dmax}) | {'holds' if worst else 'does not hold'} | ridge "
-                     f"{mm(lin)}; " + "; ".join(f"{m} {mm(o)}" for m, o in others.items() if o) + " |")
-        kr, mp = others["kernel_ridge"], others["mlp_project"]
-        close = abs(kr["mean"] - mp["mean"]) <= max(kr["std_runs"], mp["std_runs"], 0.1 * mp["mean"])
-        lines.append(f"| RBF ≈ network on the eight | {'holds' if close else 'does not hold'} | kernel ridge {mm(kr)}, "
-                     f"network (project recipe) {mm(mp)}, (authors' recipe) {mm(others['mlp_authors'])} |")
-        hb = get("human_held_out")
-        within = [m for m in ("mlp_authors", "mlp_project") if others[m]["mean"] <= hb["mean"] + hb["std_contexts"]]
-        lines.append(f"| the network at D = {Dmax} is within the human spread | "
-                     f"{'holds' if within else 'does not hold'} ({', '.join(within) or 'neither recipe'}) | held-out "
-                     f"human band {1e3 * hb['mean']:.1f} ± {1e3 * hb['std_contexts']:.1f} mm (over demonstrations); "
-                     f"network {mm(others['mlp_authors'])} (authors), {mm(others['mlp_project'])} (project) |")
-        trend = []
-        for m in ("ridge", "kernel_ridge", "mlp_authors", "mlp_project"):
-            ks = sorted((k for k in f3 if k[1] == m), key=lambda k: k[3])
-            ys = [f3[k]["mean"] for k in ks]
-            trend.append((m, ys[0] > ys[-1], ys[0], ys[-1], ks[0][3], ks[-1][3]))
-        falls = all(t[1] for t in trend)
-        lines.append(f"| error falls with D | {'holds' if falls else 'does not hold for ' + ', '.join(t[0] for t in trend if not t[1])} | "
-                     + "; ".join(f"{m} {1e3 * a:.1f} → {1e3 * b:.1f} mm (D {d0} → {d1})" for m, _, a, b, d0, d1 in trend)
-                     + " |")
-    if have["fig5"]:
-        f5 = _means(out / "fig5.csv")
-        for t in ("double_sphere", "pleural"):
-            cand = {k[1]: f5[k] for k in f5 if k[0] == t and k[1] in ("ridge", "kernel_ridge", "mlp_authors",
-                                                                        "mlp_project", "gmr", "linear_ols")}
-            if not cand:
-                continue
-            best = min(cand, key=lambda m: cand[m]["mean"])
-            ok = best.startswith("mlp")
-            orc = next((f5[k] for k in f5 if k[0] == t and k[1] == "oracle"), None)
-            lines.append(f"| the network is best on the {t.replace('_', ' ')} | {'holds' if ok else 'does not hold'} "
-                         f"(best: {best}) | " + "; ".join(f"{m} {mm(s)}" for m, s in sorted(cand.items(), key=lambda x: x[1]['mean']))
-                         + (f"; oracle floor {mm(orc)}" if orc else "") + " |")
+             "Each claim is a paired comparison over dataset seeds (the same demonstrations and test contexts): "
+             "per seed, each model's mean over test contexts and network initialisations (initialisations "
+             "averaged inside a seed, seeds the replicates), then the mean difference with its 95 % Student-t "
+             "interval over the seeds. A verdict holds when every interval lies on the claimed side, does not "
+             "hold when one lies wholly on the other side, and is inconclusive otherwise; \"error falls with "
+             "D\" is the per-seed least-squares slope against log2 D over every D. Each claim is read among the "
+             "paper's models (ridge, kernel ridge, the network) and again with the controls (`linear_ols`, the "
+             "unpenalized affine fit; `gmr`), which the paper did not run.", "",
+             "| the paper's claim | reading | verdict | paired statistic, 95 % CI over dataset seeds | means (mm) |",
+             "|---|---|---|---|---|"]
+    rows = {n: _rows(out / f"{n}.csv") for n in PAPER if (out / f"{n}.csv").exists()}
+    lines += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in _claims(rows)]
     lines += ["", "## Deviations from the paper and the authors' code", "",
               "| what | paper / authors' code | here | why |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in DEVIATIONS]

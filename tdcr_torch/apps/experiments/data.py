@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,10 @@ class Split:
         return Split(self.contexts[sl], self.keyframes[sl], None if self.q is None else self.q[sl])
 
 
+def _canonical(config) -> str:
+    return json.dumps(json.loads(json.dumps(config, default=str)), sort_keys=True)
+
+
 def dataset_dir(cache: Path, task_name: str, seed: int, budget) -> Path:
     """Where the protocol of ``task_name`` for dataset seed ``seed`` and ``budget`` is cached."""
     return cache / f"{task_name}_seed{seed}_{budget.n_train[task_name]}_{budget.n_test[task_name]}"
@@ -40,6 +46,9 @@ def dataset(task_name: str, seed: int, budget, cache: Path, progress: bool = Fal
     task = load_task(task_name)
     out = dataset_dir(cache, task_name, seed, budget)
     ds = load_dataset(out) if (out / "dataset.json").exists() else None
+    if ds is not None and _canonical(ds.header["task"].get("config")) != _canonical(task.config):
+        shutil.rmtree(out)  # recorded for another task config (layout, demonstrator): a stale cache
+        ds = None
     have = (len(ds.split("train")), len(ds.split("test"))) if ds else (0, 0)
     if have[0] < budget.n_train[task_name]:
         generate(task, n=budget.n_train[task_name] - have[0], seed=seed, out=out, split="train", progress=progress)

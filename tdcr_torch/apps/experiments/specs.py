@@ -30,7 +30,7 @@ class Budget:
     archs: tuple
 
 
-FULL = Budget(5, 2, 3000, 400, (10, 20, 30, 40, 50), {"eight": 50, "double_sphere": 20, "pleural": 20},
+FULL = Budget(10, 1, 3000, 400, (10, 20, 30, 40, 50), {"eight": 50, "double_sphere": 20, "pleural": 20},
               {"eight": 50, "double_sphere": 10, "pleural": 10}, ARCHS)
 QUICK = Budget(2, 1, 150, 60, (10, 20), {"eight": 20, "double_sphere": 12, "pleural": 12},
                {"eight": 8, "double_sphere": 4, "pleural": 4}, ((2, 16), (2, 128)))

@@ -9,28 +9,41 @@ __all__ = ["summary", "score_table", "robot_table"]
 
 
 def summary(rows) -> dict:
-    """(task, model, arch, n_demos) -> mean and std over contexts (pooled) and of the run means (m)."""
+    """(task, model, arch, n_demos) -> mean, median and std over contexts (pooled), std of the
+    run means (m), and ``ik_misses``: the executions with a waypoint missed by more than
+    :data:`~.controls.UNREACHABLE_M` (of ``contexts``; rows without an IK error count as none)."""
+    from .controls import UNREACHABLE_M
+
     groups: dict[tuple, dict[int, list]] = {}
+    misses: dict[tuple, int] = {}
     for r in rows:
-        groups.setdefault((r["task"], r["model"], r["arch"], r["n_demos"]), {}).setdefault(r["run"], []).append(
-            r["score_m"])
+        key = (r["task"], r["model"], r["arch"], r["n_demos"])
+        groups.setdefault(key, {}).setdefault(r["run"], []).append(r["score_m"])
+        e = r.get("max_ik_error_m")
+        misses[key] = misses.get(key, 0) + int(e not in (None, "") and float(e) > UNREACHABLE_M)
     out = {}
     for key, runs in groups.items():
         allv = np.concatenate([np.asarray(v) for v in runs.values()])
         means = np.array([np.mean(v) for v in runs.values()])
-        out[key] = {"mean": float(allv.mean()), "std_contexts": float(allv.std()), "std_runs": float(means.std()),
-                    "runs": len(runs), "contexts": int(allv.size)}
+        out[key] = {"mean": float(allv.mean()), "median": float(np.median(allv)), "std_contexts": float(allv.std()),
+                    "std_runs": float(means.std()), "runs": len(runs), "contexts": int(allv.size),
+                    "ik_misses": misses[key]}
     return out
 
 
 def score_table(spec, rows, summ, budget, png, shots) -> list[str]:
     """The paper's experiments: a row per (task, model, arch, D), the figures, how it is scored."""
-    lines = ["| task | model | arch | D | mean (mm) | std over contexts (mm) | std of run means (mm) | runs |",
-             "|---|---|---|---|---|---|---|---|"]
+    from .controls import UNREACHABLE_M
+
+    lines = ["| task | model | arch | D | mean (mm) | median (mm) | std over contexts (mm) | std of run means (mm) | "
+             "runs | IK misses |", "|---|---|---|---|---|---|---|---|---|---|"]
     for k in sorted(summ, key=lambda k: (k[0], k[3], summ[k]["mean"])):
         s = summ[k]
-        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {1e3 * s['mean']:.2f} | {1e3 * s['std_contexts']:.2f} | "
-                     f"{1e3 * s['std_runs']:.2f} | {s['runs']} |")
+        miss = "–" if k[1].startswith("human") else f"{s['ik_misses']} / {s['contexts']}"
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {1e3 * s['mean']:.2f} | {1e3 * s['median']:.2f} | "
+                     f"{1e3 * s['std_contexts']:.2f} | {1e3 * s['std_runs']:.2f} | {s['runs']} | {miss} |")
+    lines += ["", f"IK misses: executions (of all contexts × runs) with a waypoint the IK missed by more than "
+              f"{1e3 * UNREACHABLE_M:g} mm; runs: dataset seeds × initialisations."]
     return lines + ["", f"![{spec.name}]({png.name})", ""] + (
         [f"![{spec.name}: executed]({shots.name})", ""] if shots else []) + [
         "Scores: the authors' metrics (`tdcr_torch/evaluation/metrics.py`); eight: Fréchet of the executed "
