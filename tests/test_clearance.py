@@ -69,6 +69,30 @@ def test_mesh_kernels_match_the_torch_reference():
     assert float((box.signed_depth(p) - box.signed_depth(p, native=False)).abs().max()) < 1e-15
 
 
+def test_clustered_mesh_queries_match_the_exact_ones():
+    """The clustered C kernels behind signed_depth on the stand-in pleural anatomy (4708
+    triangles): the closest point exactly the brute-force one, the far-field winding number within
+    0.02 of the exact sum and on the same side of 1/2 for every point off the surface, and the
+    signed depth equal to the torch reference's."""
+    from tdcr_torch.tasks import load_task
+
+    m = load_task("pleural").anatomy(1.0)
+    lo, hi = m.bounds
+    g = torch.Generator().manual_seed(0)
+    p = lo + (hi - lo) * (torch.rand(3000, 3, generator=g, **D) * 1.4 - 0.2)
+    fast = m._clustered(p)
+    if fast is None:
+        pytest.skip("no C compiler: the torch path is the only one")
+    q1, f1, w1 = fast
+    q0, f0 = m.closest_point(p)
+    w0 = m.winding_number(p)
+    assert float(((q0 - p).norm(dim=-1) - (q1 - p).norm(dim=-1)).abs().max()) < 1e-15
+    assert float((w0 - w1).abs().max()) < 0.02
+    assert torch.equal(w0.abs() > 0.5, w1.abs() > 0.5)
+    sub = p[:300]
+    assert float((m.signed_depth(sub) - m.signed_depth(sub, native=False)).abs().max()) < 1e-15
+
+
 @pytest.mark.parametrize("make", ["plane", "sphere", "union", "mesh"])
 def test_gradient_is_the_normal_into_the_tissue(make):
     """The gradient matches central differences, is a unit vector, and penetration's is zero where
@@ -122,3 +146,45 @@ def test_body_penetration_margins_and_radius():
     with pytest.raises(ValueError, match="margins.tip"):
         BodyMargins(tip=-1.0)
     assert math.isfinite(float(pen.centerline[0]))
+
+
+def test_depth_bound_is_exact_and_spares_queries():
+    """The Lipschitz bound of a tracking IK (DepthBound): a row it calls clear is clear by the
+    barrier (checked against the query), keep_clear gives the same configurations with and without
+    it, and along a slow motion most steps need no query of the environment."""
+    from tdcr_torch.tasks.clearance import ClearanceSettings, DepthBound, _near_rows, body_depths, keep_clear
+
+    robot = TendonRobot("paper_plane")
+    trimesh = pytest.importorskip("trimesh")
+    b = trimesh.creation.box(extents=[0.24, 0.24, 0.3])
+    box = TriangleMesh(np.asarray(b.vertices) + [0.0, 0.0, 0.1], np.asarray(b.faces), name="box")  # a cavity
+    g = torch.Generator().manual_seed(2)
+    q0 = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(6, robot.n_q, generator=g, **D) * 0.6
+    q1 = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(6, robot.n_q, generator=g, **D) * 0.6
+    envs = [box] * 6
+    settings = ClearanceSettings(barrier=1e-3)
+    bound = DepthBound(6)
+    calls = {"n": 0}
+    real = box.signed_depth
+
+    def counted(p, *a, **k):
+        calls["n"] += p.shape[0]  # rows queried
+        return real(p, *a, **k)
+
+    steps = 40
+    for i in range(steps + 1):
+        q = q0 + (q1 - q0) * (i / steps)
+        box.signed_depth = counted
+        near, top = _near_rows(robot, q, envs, settings, bound, None)
+        box.signed_depth = real
+        _, _, full = body_depths(robot, q, envs, settings)
+        want = (full > -settings.barrier).nonzero()[:, 0]
+        assert near.tolist() == want.tolist()  # the same rows as the full query
+        assert torch.allclose(top, full[want], atol=1e-12)
+    assert int((full > -settings.barrier).sum()) < 6  # some rows are clear ...
+    assert calls["n"] < 0.5 * 6 * (steps + 1), calls  # ... and most of their steps asked nothing
+    x = robot.fk(q1).tip
+    lim = 0.05 * robot.q_span
+    a = keep_clear(robot, q1, x, envs, settings, 1e-5, lim)
+    b = keep_clear(robot, q1, x, envs, settings, 1e-5, lim, DepthBound(6))
+    assert torch.equal(a, b)

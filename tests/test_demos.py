@@ -207,22 +207,23 @@ def test_demonstrator_config_errors_name_the_field():
 
 def test_demonstrator_keeps_the_body_out_where_it_can(plane):
     """With ``clearance_barrier`` the demonstrator uses the redundancy against the tissue (the
-    term itself is tested on a case it can clear in test_motion.py): on the double sphere, whose
-    demonstrations put the last centimetres of the body into a sphere, the body goes less deep
-    (here 1.67 -> 1.59 mm: with the task's layout the redundancy cannot clear it, see the README),
-    and the recorded tip is still FK of the recorded q; on the eight, whose body never reaches
-    behind the plane, the recording is unchanged."""
-    from tdcr_torch.tasks.clearance import body_penetration
+    term itself is tested on a case it can clear in test_motion.py): on the double sphere a
+    demonstration whose body would pass 1.3 mm into a sphere without it stays within the 0.5 mm
+    limit with the 1 mm barrier of the task config (here 0: the layout lets the body clear both
+    spheres), and the recorded tip is still FK of the recorded q; on the eight, whose body never
+    reaches behind the plane, the recording is unchanged."""
+    from tdcr_torch.tasks.clearance import PENETRATION_LIMIT, body_penetration
 
     spheres = load_task("double_sphere")
-    k = spheres.sample_contexts(1, torch.Generator().manual_seed(3))
+    assert spheres.config["demonstrator"]["clearance_barrier"] == 1e-3
+    k = spheres.sample_contexts(1, torch.Generator().manual_seed(5))
     depth = {}
-    for barrier in (0.0, 2e-4):
+    for barrier in (0.0, 1e-3):
         dem = ScriptedDemonstrator(spheres, plane, DemonstratorConfig(clearance_barrier=barrier, **FAST))
         r = dem.demonstrate(k, [7], progress=False)[0]
         assert (plane.fk(r.q).tip - r.tip).abs().max() < 1e-12
         depth[barrier] = float(body_penetration(plane, r.q, spheres.environment(k[0])).centerline.max())
-    assert depth[0.0] > 1e-3 and depth[2e-4] < depth[0.0] - 5e-5, depth
+    assert depth[0.0] > 1e-3 and depth[1e-3] <= PENETRATION_LIMIT, depth
     eight = load_task("eight")
     ke = eight.sample_contexts(1, torch.Generator().manual_seed(0))
     a, b = (ScriptedDemonstrator(eight, plane, DemonstratorConfig(clearance_barrier=v, **FAST)).demonstrate(

@@ -342,3 +342,33 @@ def test_second_browser_and_a_disconnect_lose_nothing(tmp_path):
     assert len(ds) == 1 and ds[0].meta["source"] == "teleoperated" and len(ds[0].t) >= 5
     assert float(ds[0].tip[-1, 2] - ds[0].tip[0, 2]) > 4e-3  # the five 2 mm nudges along +z
     assert session.state.context_index == 2
+
+
+def test_session_keeps_the_body_out_and_reports_it(tmp_path):
+    """On the double sphere the session uses the scripted demonstrator's clearance term (the task
+    config's barrier): tracing the ideal curve of a context whose body goes 0.95 mm into a sphere
+    without it, the body stays out with it while the tip follows the handle; the reported
+    penetration is the body's (body_penetration), and the red nodes are the ones deeper than the
+    limit."""
+    from tdcr_torch.tasks.clearance import PENETRATION_LIMIT, body_penetration
+
+    worst = {}
+    for clear in (False, True):
+        s = TeleopSession(load_task("double_sphere"), tmp_path / f"d{clear}", n=1, seed=2)
+        assert s.clearance is not None and s.clearance.barrier == 1e-3
+        if not clear:
+            s.clearance = None
+        w = 0.0
+        for i, p in enumerate(s.ideal_curve(100)):
+            s.set_handle(p)
+            s.tick(now=0.05 * i)
+            s.update_body()
+            pen = body_penetration(s.robot, s.q, s.environment)
+            assert abs(float(pen.centerline) - s.state.penetration_m) < 1e-12
+            assert s.state.tracking_error_m < 1e-4
+            red = s.penetrating_nodes()
+            want = pen.checked & (pen.depth > PENETRATION_LIMIT)
+            assert red.shape[0] == int(want.sum())
+            w = max(w, s.state.penetration_m)
+        worst[clear] = w
+    assert worst[False] > PENETRATION_LIMIT and worst[True] <= PENETRATION_LIMIT, worst

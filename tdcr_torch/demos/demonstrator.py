@@ -27,8 +27,10 @@ mapping, the joint-rate limit) kept at ``level = 0`` and the random ones scaled 
 
 With ``clearance_barrier`` > 0 the demonstrator sees the scene: it starts from the clearest of
 its start configurations and, every step, the redundancy moves the body out of the task's tissue
-(:func:`~tdcr_torch.tasks.clearance.keep_clear`) while the tip stays. Off by default (the shipped
-protocols and checkpoints were recorded without it).
+(:func:`~tdcr_torch.tasks.clearance.keep_clear`, querying the environment only where a
+:class:`~tdcr_torch.tasks.clearance.DepthBound` cannot tell the body is clear) while the tip
+stays. 0 (off) in the dataclass; the task configs set it where the body can reach the tissue
+(``configs/tasks/double_sphere.yaml``: 1 mm, ``pleural.yaml``: 2 mm).
 
 Tracking is a local IK solve from the previous configuration (continuous motion); where that
 gets stuck more than ``10 ik_tol`` away (a local minimum or a tension bound), the step is solved
@@ -66,6 +68,9 @@ __all__ = ["DemonstratorConfig", "Recording", "ScriptedDemonstrator", "DEFAULT_M
 
 DEFAULT_MIX = {"careful": 1.0, "average": 1.0, "hasty": 1.0}
 _FINE_DT = 0.01  # s: the hand's path is computed at 100 Hz
+#: null-space rounds of the clearance term per step (a person corrects until the body is clear; with
+#: the motion's 3, one double-sphere demonstration of the seed-0 protocol kept 0.9 mm in a sphere, 0.3 with 8)
+_CLEARANCE_ROUNDS = 8
 
 
 @dataclass(frozen=True)
@@ -402,12 +407,13 @@ class ScriptedDemonstrator:
         q = start.q
         envs = settings = None
         if c.clearance_barrier > 0:  # a surgeon who sees the scene keeps the body out of the tissue
-            from ..tasks.clearance import ClearanceSettings, clearest_start, keep_clear
+            from ..tasks.clearance import ClearanceSettings, DepthBound, clearest_start, keep_clear
 
             envs = [self.task.environment(k) for k in contexts]
-            settings = ClearanceSettings(barrier=c.clearance_barrier)
+            settings = ClearanceSettings(barrier=c.clearance_barrier, iterations=_CLEARANCE_ROUNDS)
             q = clearest_start(robot, X[:, 0], q, start.error, envs, settings, c.ik_tol, 16, 0)
-            q = keep_clear(robot, q, X[:, 0], envs, settings, c.ik_tol, step_lim)
+            bound = DepthBound(len(seeds))  # the environments' queries only where the body may be near
+            q = keep_clear(robot, q, X[:, 0], envs, settings, c.ik_tol, step_lim, bound)
             start.q, start.tip = q, robot.fk(q).tip
             start.error = torch.linalg.vector_norm(start.tip - X[:, 0], dim=-1)
         Q, TIP, ERR = [q], [start.tip], [start.error]
@@ -434,7 +440,7 @@ class ScriptedDemonstrator:
                     getattr(res, f)[sel] = getattr(again, f)[better]
                 local[sel] = False  # a jump to another IK branch (the recovery) is not slewed
             if envs is not None:  # the redundancy moves the body out of the tissue, the tip stays
-                qc = keep_clear(robot, res.q, X[:, i], envs, settings, c.ik_tol, step_lim)
+                qc = keep_clear(robot, res.q, X[:, i], envs, settings, c.ik_tol, step_lim, bound)
                 moved = (qc != res.q).any(-1).nonzero()[:, 0]
                 if moved.numel():
                     res.q[moved] = qc[moved]

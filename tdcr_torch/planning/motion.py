@@ -37,7 +37,7 @@ from torch import Tensor
 
 from ..robot import TendonRobot
 from ..robot.ik import solve_ik
-from ..tasks.clearance import ClearanceSettings, body_depths, clearest_start, keep_clear
+from ..tasks.clearance import ClearanceSettings, DepthBound, body_depths, clearest_start, keep_clear
 
 __all__ = ["ClearanceSettings", "Motion", "motion_path", "execute_motion"]  # ClearanceSettings: tasks.clearance
 
@@ -116,13 +116,15 @@ def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, to
     limit. Returns the configurations ``(B, T, n_q)`` and the clipped steps ``(B, T)``."""
     B = q.shape[0]
     Q, clipped = [q], [torch.zeros(B, dtype=torch.bool)]
+    bound = DepthBound(B)  # the environments' queries only where a body may be near the tissue
     for i in range(1, path.shape[1]):
         res = solve_ik(robot, path[:, i], q, tol=tol, max_iter=max_iter, restarts=0)
         qn = res.q
         if envs is not None:
             r = use.nonzero()[:, 0]
             qn = qn.clone()
-            qn[r] = keep_clear(robot, qn[r], path[r, i], [envs[j] for j in r.tolist()], settings, tol, step_lim)
+            qn[r] = keep_clear(robot, qn[r], path[r, i], [envs[j] for j in r.tolist()], settings, tol, step_lim,
+                               bound, r)
         dq = robot.q_difference(qn, q)
         over = (dq.abs() / step_lim).amax(-1)
         cut = over > 1

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["BodyMargins", "BodyPenetration", "body_penetration", "PENETRATION_LIMIT", "ClearanceSettings",
-           "body_depths", "keep_clear", "clearest_start"]
+           "body_depths", "DepthBound", "keep_clear", "clearest_start"]
 
 PENETRATION_LIMIT = 5e-4  # m: a body deeper than this in the tissue counts as penetrating
 
@@ -134,47 +134,139 @@ def body_depths(robot, q: Tensor, envs: list, settings: ClearanceSettings):
     return cen, tube, top
 
 
+class DepthBound:
+    """An upper bound on the body's depth in the tissue that spares a tracking IK the
+    environment's query where the body is known to be clear.
+
+    A signed distance is 1-Lipschitz: a node whose depth was ``d`` (m) at position ``p`` has
+    depth at most ``d + |p' − p|`` at ``p'``. The bound keeps, per row, the nodes' positions and
+    depths of the row's last query; a row whose bound stays at or below ``−barrier`` on every
+    checked node is clear without a query (exact, not an approximation; on an open mesh, as the
+    pleural cavity at its entry, the winding number's sign is Lipschitz away from the opening,
+    which the base margin excludes). Rows are the tracking IK's rows, in a fixed order.
+    """
+
+    def __init__(self, n_rows: int):
+        self.positions: Tensor | None = None  # (B, S, 3) m, of each row's last query
+        self.depth: Tensor | None = None  # (B, S) m, signed
+        self.known = torch.zeros(n_rows, dtype=torch.bool)
+
+    def clear_rows(self, ids: Tensor, positions: Tensor, checked: Tensor, barrier: float) -> Tensor:
+        """``(R,)`` bool: which rows ``ids (R,)``, now with nodes at ``positions (R, S, 3)``, are
+        certainly at least ``barrier`` (m) clear on their ``checked (R, S)`` nodes."""
+        if self.positions is None or self.positions.shape[1:] != positions.shape[1:]:
+            return torch.zeros(len(ids), dtype=torch.bool)
+        bound = self.depth[ids] + torch.linalg.vector_norm(positions - self.positions[ids], dim=-1)
+        bound = torch.where(checked, bound, torch.full_like(bound, -torch.inf))
+        return self.known[ids] & (bound.amax(-1) <= -barrier).cpu()
+
+    def update(self, rows: Tensor, positions: Tensor, depth: Tensor) -> None:
+        """Record the query of ``rows (R,)``: their nodes ``positions (R, S, 3)`` and signed
+        ``depth (R, S)``."""
+        if self.positions is None or self.positions.shape[1:] != positions.shape[1:]:
+            B = self.known.shape[0]
+            self.positions = positions.new_zeros(B, *positions.shape[1:])
+            self.depth = depth.new_zeros(B, depth.shape[-1])
+            self.known[:] = False
+        rows = rows.cpu()
+        self.positions[rows] = positions.detach()
+        self.depth[rows] = depth.detach()
+        self.known[rows] = True
+
+
+def _near_rows(robot, q: Tensor, envs: list, settings: ClearanceSettings, bound: DepthBound | None,
+               rows: Tensor | None) -> tuple[Tensor, Tensor]:
+    """The rows of ``q (B, n_q)`` whose body comes within ``settings.barrier`` of the tissue and
+    their tube's signed largest depth (m), querying the environment only where ``bound`` (the
+    rows' :class:`DepthBound`, indexed by ``rows (B,)``) cannot tell the row is clear."""
+    if bound is None:
+        _, _, top = body_depths(robot, q, envs, settings)
+        a = (top > -settings.barrier).nonzero()[:, 0]
+        return a, top[a]
+    res = robot.fk(q, check_bounds=False)
+    radius = float(robot.spec.collision_radius or 0.0) if settings.radius is None else settings.radius
+    s = res.s.double()
+    checked = (s >= settings.margins.base) & (s <= s[..., -1:] - settings.margins.tip)
+    checked = checked.expand(q.shape[0], -1)
+    ids = torch.arange(q.shape[0]) if rows is None else rows.cpu()
+    sure = bound.clear_rows(ids, res.positions.double(), checked, settings.barrier + radius)
+    ask = (~sure).nonzero()[:, 0]
+    if ask.numel() == 0:
+        return ask, q.new_zeros(0)
+    pos = res.positions.double()[ask]
+    depth = torch.empty(pos.shape[:2], dtype=torch.float64, device=pos.device)
+    groups: dict[int, list[int]] = {}
+    for j, b in enumerate(ask.tolist()):
+        groups.setdefault(id(envs[b]), []).append(j)
+    for js in groups.values():
+        jt = torch.tensor(js)
+        depth[jt] = envs[int(ask[js[0]])].signed_depth(pos[jt])
+    bound.update(ids[ask], pos, depth)
+    top = torch.where(checked[ask], depth, torch.full_like(depth, -torch.inf)).amax(-1) + radius
+    near = top > -settings.barrier
+    return ask[near], top[near].to(q)
+
+
 def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSettings, tol: float,
-               step_lim: Tensor) -> Tensor:
+               step_lim: Tensor, bound: DepthBound | None = None, rows: Tensor | None = None) -> Tensor:
     """The clearance term of an IK that tracks tips ``x (B, 3)`` (m) with configurations
     ``q (B, n_q)``: the rows whose body (tube) comes within ``settings.barrier`` of the tissue of
     ``envs`` (one surface per row) are moved in the null space of the tip Jacobian, scaled by each
     variable's range (``robot.q_span``), by Gauss–Newton steps that bring the largest depth to
     ``−barrier`` (the tip stays to first order; the redundancy moves the body), each step's
-    change at most ``step_lim (n_q,)``, then their tips are re-solved (``settings.ik_iterations``,
+    change at most ``step_lim (n_q,)`` (0: unlimited), then their tips are re-solved (``settings.ik_iterations``,
     ``tol`` m, no restarts). Up to ``settings.iterations`` rounds; where the redundancy cannot
     clear the body the configuration stays as close as the steps got; a step after which the tip
-    cannot be re-solved within ``10 tol`` is not taken (the tip comes first). Returns the new ``q``."""
+    cannot be re-solved within ``10 tol`` is not taken (the tip comes first) and the row's next
+    round tries a quarter of it; a variable on a bound that the step would push outwards is held
+    (the null space of the remaining ones is used); a row whose last full step gained less than
+    1 µm of depth is left as it is. With a ``bound``
+    (a :class:`DepthBound` over the tracking's rows; ``rows (B,)``: which of them ``q`` holds,
+    default all) the environment is queried only where the body may be within the barrier.
+    Returns the new ``q``."""
     from ..robot.ik import solve_ik
     from ..robot.sensitivity import tip_jacobian_sensitivity
 
     span = robot.q_span
+    step_lim = torch.where(step_lim > 0, step_lim, torch.full_like(step_lim, torch.inf))  # 0: no limit
+    frac = torch.ones(q.shape[0], dtype=q.dtype, device=q.device)  # per row: the step's share (backtracking)
+    last = torch.full((q.shape[0],), torch.inf, dtype=q.dtype, device=q.device)  # the row's depth last round
+    eye = 1e-12 * torch.eye(3, dtype=q.dtype, device=q.device)
     for _ in range(settings.iterations):
-        qg = q.detach().requires_grad_(True)
+        with torch.no_grad():  # the rows near the tissue, without a graph (most rows are clear)
+            a, top = _near_rows(robot, q, envs, settings, bound, rows)
+        stalled = top > last[a] - 1e-6  # a taken step that gained less than a micrometre: done for now
+        frac[a[stalled & (frac[a] == 1)]] = 0.0
+        last[a] = top
+        a = a[frac[a] > 1e-3]
+        if a.numel() == 0:
+            break
+        qg = q[a].detach().requires_grad_(True)
         with torch.enable_grad():
-            _, _, top = body_depths(robot, qg, envs, settings)
-            active = (top > -settings.barrier).detach()
-            if not bool(active.any()):
-                break
-            (g,) = torch.autograd.grad(top[active].sum(), qg)
-        a = active.nonzero()[:, 0]
-        g = g[a] * span  # (A, n_q), span-scaled
+            _, _, top_a = body_depths(robot, qg, [envs[i] for i in a.tolist()], settings)
+            (g,) = torch.autograd.grad(top_a.sum(), qg)
+        g = g * span  # (A, n_q), span-scaled
         _, J = tip_jacobian_sensitivity(robot, q[a])
         Js = J * span  # (A, 3, n_q)
-        JJt = Js @ Js.mT + 1e-12 * torch.eye(3, dtype=q.dtype, device=q.device)
-        d = g - (Js.mT @ torch.linalg.solve(JJt, Js @ g[..., None]))[..., 0]  # null-space part of the gradient
+        lo, hi = q[a] <= robot.q_lower, q[a] >= robot.q_upper
+        free = torch.ones_like(g, dtype=torch.bool)
+        for _pass in range(2):  # a variable on a bound that the step would push outwards is held
+            Jf, gf = Js * free[:, None], g * free
+            d = gf - (Jf.mT @ torch.linalg.solve(Jf @ Jf.mT + eye, Jf @ gf[..., None]))[..., 0]  # null-space part
+            free = free & ~((lo & (d > 0)) | (hi & (d < 0)))  # the step is -alpha d
         dd = (d * g).sum(-1).clamp_min(1e-18)
-        alpha = (top[a].detach() + settings.barrier) / dd
-        dq = -(alpha[:, None] * d) * span
+        alpha = (top_a.detach() + settings.barrier) / dd
+        dq = -(alpha[:, None] * d) * span * frac[a, None]
         scale = (dq.abs() / step_lim).amax(-1).clamp_min(1.0)
         qa = robot.wrap_q(q[a] + dq / scale[:, None])
         qa = torch.maximum(torch.minimum(qa, robot.q_upper), robot.q_lower)
         res = solve_ik(robot, x[a], qa, tol=tol, max_iter=settings.ik_iterations, restarts=0)
-        keep = res.error <= 10 * tol  # the tip comes first: a step that loses it is not taken
-        if not bool(keep.any()):
-            break
-        q = q.clone()
-        q[a[keep]] = res.q[keep]
+        keep = res.error <= 10 * tol  # the tip comes first: a step that loses it is not taken ...
+        frac[a[~keep]] *= 0.25  # ... but a shorter one is tried in the next round
+        last[a[~keep]] = torch.inf
+        if bool(keep.any()):
+            q = q.clone()
+            q[a[keep]] = res.q[keep]
     return q
 
 
@@ -182,14 +274,13 @@ def clearest_start(robot, x: Tensor, q0: Tensor, err0: Tensor, envs: list, setti
                     restarts: int, seed: int) -> Tensor:
     """Per row, the configuration reaching ``x (B, 3)`` (within ``10 tol``) whose body is clearest
     of the tissue among ``q0 (B, n_q)`` (reaching it with error ``err0 (B,)``; kept when already
-    ``barrier`` clear) and ``restarts`` IK solutions from random configurations drawn from
-    ``seed``: where a tracking motion starts (the only place it takes random restarts)."""
-    from ..robot.ik import solve_ik
+    ``barrier`` clear) and ``restarts`` IK solutions from random configurations
+    (:func:`~tdcr_torch.robot.ik.restart_configs` of the row's target and ``seed``): where a
+    tracking motion starts (the only place it takes random restarts)."""
+    from ..robot.ik import restart_configs, solve_ik
 
     B, n = q0.shape
-    g = torch.Generator().manual_seed(seed)
-    lo, hi = robot.q_lower, robot.q_upper
-    qr = lo + (hi - lo) * torch.rand(B * restarts, n, generator=g, dtype=q0.dtype).to(q0.device)
+    qr = restart_configs(robot, x, seed, restarts).reshape(B * restarts, n).to(q0.dtype)
     res = solve_ik(robot, x.repeat_interleave(restarts, 0), qr, tol=tol, restarts=0)
     cand = torch.cat((q0[:, None], res.q.reshape(B, restarts, n)), 1)  # (B, R + 1, n)
     err = torch.cat((err0[:, None], res.error.reshape(B, restarts)), 1)

@@ -21,7 +21,15 @@ Placement: the paper_plane robot's reachable set is a shell about 0.04 m thick, 
 spheres force the curve through the contact point, ``r1 cos el0`` behind ``p_ref``. The shape
 angles above and the patch were chosen (by an IK search over placements) so that every corner
 of the context box — radii at 0.01/0.03 m, ``p_ref`` at the patch corners — is reached along
-the whole curve (``tests/test_tasks.py``).
+the whole curve (``tests/test_tasks.py``), and (issue 19) so that the robot can do it with its
+body out of both spheres: in the first layout (the stacking axis ``h`` in the plane of the base
+axis) the last 2–3.5 cm of the body came down through sphere 2, which sat across the body's
+approach, at every context (the best of 40 IK solutions per point still 3–10 mm deep). Turning
+the patch by −66° about its facing normal puts the stacking axis across the approach, so that
+at the contact point the body can come in along the gap between the spheres; the best
+configuration then clears both spheres along the whole curve at every corner of the context box
+(by ≥ 0.2 mm; ``reports/README.md``, deviations). The robot's base frame is the user's: this is
+the same scene with the robot mounted rolled about its approach.
 """
 
 from __future__ import annotations
@@ -37,9 +45,21 @@ from .geometry import Plane, Sphere, SphereUnion
 
 __all__ = ["DoubleSphereTask"]
 
-_ANG = 0.9
-DEFAULT_PATCH = dict(origin=[0.11069, 0.0, 0.09954], width=[0.0, -1.0, 0.0],
-                     height=[-math.cos(_ANG), 0.0, math.sin(_ANG)])
+
+def _default_patch() -> dict:
+    """The layout: the issue-10 patch (origin ``[0.11069, 0, 0.09954]``, width ``−y``, height
+    ``[−cos 0.9, 0, sin 0.9]``) turned by −66° about its facing normal and moved 7.5 mm along the
+    new width and −12.5 mm along the new height (see the module docstring)."""
+    a, psi = 0.9, math.radians(-66.0)
+    w0 = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64)
+    h0 = torch.tensor([-math.cos(a), 0.0, math.sin(a)], dtype=torch.float64)
+    h = math.cos(psi) * h0 + math.sin(psi) * w0
+    w = math.cos(psi) * w0 - math.sin(psi) * h0
+    o = torch.tensor([0.11069, 0.0, 0.09954], dtype=torch.float64) + 0.0075 * w - 0.0125 * h
+    return dict(origin=o.tolist(), width=w.tolist(), height=h.tolist())
+
+
+DEFAULT_PATCH = _default_patch()
 
 
 @dataclass

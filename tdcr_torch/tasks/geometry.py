@@ -548,11 +548,79 @@ class TriangleMesh(Surface):
     def contains(self, p):
         return self.winding_number(p).abs() > 0.5
 
+    #: triangles per leaf of :attr:`_clusters`, and the distance (in leaf radii) beyond which a
+    #: leaf enters the clustered winding number by its dipole term
+    LEAF_SIZE = 16
+    FAR_FIELD = 3.0
+
+    @property
+    def _clusters(self):
+        """The triangles grouped into spatial leaves by a median split along the longest axis
+        (built once): ``(order (F,), start (L + 1,), a, b, c (3, F) in that order, centre (3, L),
+        radius (L,), vector area (3, L))``; each leaf's sphere holds its corners, its centre is
+        its area-weighted centroid."""
+        cl = getattr(self, "_cluster_cache", None)
+        if cl is not None:
+            return cl
+        cen = self.triangles.mean(1).numpy()
+        leaves: list[np.ndarray] = []
+        stack = [np.arange(len(cen))]
+        while stack:
+            idx = stack.pop()
+            if len(idx) <= self.LEAF_SIZE:
+                leaves.append(idx)
+                continue
+            pts = cen[idx]
+            ax = int(np.argmax(pts.max(0) - pts.min(0)))
+            o = idx[np.argsort(pts[:, ax], kind="stable")]
+            stack += [o[len(o) // 2:], o[: len(o) // 2]]
+        order = torch.as_tensor(np.concatenate(leaves))
+        start = torch.as_tensor(np.cumsum([0] + [len(x) for x in leaves]), dtype=torch.int64)
+        tri = self.triangles[order]  # (F, 3, 3)
+        va = 0.5 * torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (F, 3)
+        area = torch.linalg.vector_norm(va, dim=-1)
+        L = len(leaves)
+        seg = torch.repeat_interleave(torch.arange(L), start.diff())
+        A = torch.zeros(L, 3, dtype=torch.float64).index_add_(0, seg, va)
+        w = torch.zeros(L, dtype=torch.float64).index_add_(0, seg, area)
+        c = torch.zeros(L, 3, dtype=torch.float64).index_add_(0, seg, area[:, None] * tri.mean(1))
+        plain = torch.zeros(L, 3, dtype=torch.float64).index_add_(0, seg, tri.mean(1)) / start.diff()[:, None]
+        c = torch.where(w[:, None] > 0, c / w.clamp_min(1e-300)[:, None], plain)
+        r = torch.zeros(L, dtype=torch.float64).scatter_reduce_(
+            0, seg, torch.linalg.vector_norm(tri - c[seg][:, None], dim=-1).amax(-1), "amax")
+        cl = (order, start, *[tri[:, k].T.contiguous() for k in range(3)], c.T.contiguous(), r.contiguous(),
+              A.T.contiguous())
+        self._cluster_cache = cl
+        return cl
+
+    def _clustered(self, p: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
+        """Closest points ``(P, 3)``, their triangles ``(P,)`` (original indices) and the
+        winding numbers ``(P,)`` of points ``p (P, 3)`` (float64, CPU) by the clustered C
+        kernels, or ``None`` where they are not built."""
+        fq, fw = _kernel("tdcr_closest_point_clustered"), _kernel("tdcr_winding_number_clustered")
+        if fq is None or fw is None:
+            return None
+        order, start, a, b, c, lc, lr, lA = self._clusters
+        P = p.contiguous()
+        q = torch.empty_like(P)
+        fi = torch.empty(len(P), dtype=torch.int64)
+        w = torch.empty(len(P), dtype=torch.float64)
+        F, L, nt = len(self.faces), len(lr), torch.get_num_threads()
+        fq(len(P), F, P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), L, start.data_ptr(), lc.data_ptr(),
+           lr.data_ptr(), q.data_ptr(), fi.data_ptr(), nt)
+        fw(len(P), F, P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), L, start.data_ptr(), lc.data_ptr(),
+           lr.data_ptr(), lA.data_ptr(), float(self.FAR_FIELD), w.data_ptr(), nt)
+        return q, order[fi], w
+
     def signed_depth(self, p, native: bool = True):
         """Outside the cavity is tissue: the distance to the closest mesh point, positive where
         the winding number is at most 1/2 (robust on an open or imperfect mesh), negative inside.
-        Gradient: the unit vector from the closest point, into the tissue (an autograd function;
-        ``native=False``: the torch reference for both queries)."""
+        Gradient: the unit vector from the closest point, into the tissue (an autograd function).
+        The C path clusters the triangles (:attr:`_clusters`): the closest point exactly (leaves
+        that cannot hold a closer triangle skipped), the winding number with leaves farther than
+        :attr:`FAR_FIELD` radii by their dipole term (Barill et al. 2018), which decides the side
+        as the exact sum does except on the surface itself (``tests/test_clearance.py``);
+        ``native=False``: the torch reference for both queries (exact)."""
         return _MeshDepth.apply(p, self, native)
 
     @property
@@ -567,8 +635,14 @@ class _MeshDepth(torch.autograd.Function):
     @staticmethod
     def forward(ctx, p, mesh, native):
         with torch.no_grad():
-            q, _ = mesh.closest_point(p, native=native)
-            inside = mesh.winding_number(p, native=native).abs() > 0.5
+            P = p.reshape(-1, 3).to(torch.float64)
+            fast = mesh._clustered(P) if native and P.device.type == "cpu" else None
+            if fast is not None:
+                q, _, w = fast
+                q, inside = q.reshape(p.shape).to(p), (w.abs() > 0.5).reshape(p.shape[:-1])
+            else:
+                q, _ = mesh.closest_point(p, native=native)
+                inside = mesh.winding_number(p, native=native).abs() > 0.5
             e = p - q
             d = torch.linalg.vector_norm(e, dim=-1)
             sign = torch.where(inside, -torch.ones_like(d), torch.ones_like(d))
@@ -587,6 +661,8 @@ _KERNELS = {  # C kernels of csrc/closest_point.c: argument types
     "tdcr_closest_point_near": [_I64, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
     "tdcr_follow": [_I64, _I64, _P, _P, _D, _P, _P, _P, _P, _P, _P, _P],
     "tdcr_winding_number": [_I64, _I64, _P, _P, _P, _P, _P, ctypes.c_int],
+    "tdcr_closest_point_clustered": [_I64, _I64, _P, _P, _P, _P, _I64, _P, _P, _P, _P, _P, ctypes.c_int],
+    "tdcr_winding_number_clustered": [_I64, _I64, _P, _P, _P, _P, _I64, _P, _P, _P, _P, _D, _P, ctypes.c_int],
 }
 
 

@@ -3,10 +3,11 @@
 The web app (viser ships its browser client; nothing is fetched at run time) shows the robot's
 backbone as a tube, updated live by IK; the environment of the current context (the plane with
 the start mark and the box the ideal eight spans; the two spheres; the anatomy mesh); ``p_ref``;
-the ideal curve, faintly (toggle); and the trace recorded so far. The handle is a draggable gizmo
-(the virtual haptic device); buttons record, stop, discard and skip to the next context, nudge
-the handle by 2 mm along each axis; the panel shows k of n, the live IK rate and the tracking
-error, and the count of malformed datagrams.
+the ideal curve, faintly (toggle); the trace recorded so far; and, in red, the backbone nodes that
+are in the tissue (:meth:`~tdcr_torch.teleop.session.TeleopSession.penetrating_nodes`). The handle
+is a draggable gizmo (the virtual haptic device); buttons record, stop, discard and skip to the
+next context, nudge the handle by 2 mm along each axis; the panel shows k of n, the live IK rate,
+the tracking error, the body's penetration and the count of malformed datagrams.
 
 Machine-readable events go to stdout, one JSON object per line (everything else goes to stderr):
 ``{"event": "ready", "url": ..., "udp": [host, port]}`` once serving, ``context`` for each new
@@ -153,6 +154,8 @@ class TeleopApp:
                 self.session.set_handle(np.asarray(self.gizmo.position, dtype=np.float64))
 
         self.trace = None
+        self.red = None  # the penetrating nodes
+        self._body_t = -1.0
         self._ideal = None
         self._env_nodes: list = []
         self._refresh_env()
@@ -217,6 +220,17 @@ class TeleopApp:
         if self._dirty_env:
             self._refresh_env()
         self.tube.points = _np(s.robot.fk(s.q).positions)
+        now = time.perf_counter()
+        if self._clients > 0 and now - self._body_t >= 0.1:  # the body against the tissue, at 10 Hz
+            self._body_t = now
+            s.update_body()
+            if self.red is not None:
+                self.red.remove()
+                self.red = None
+            bad = s.penetrating_nodes()
+            if len(bad):  # the body in the tissue, in red
+                self.red = self.server.scene.add_point_cloud("/robot/penetrating", points=_np(bad).astype(np.float32),
+                                                             colors=(220, 30, 30), point_size=self._tube_thickness * 1.3)
         pts = [p[2] for p in s._trace]
         if self.trace is not None:
             self.trace.remove()
@@ -228,7 +242,8 @@ class TeleopApp:
         rec = "**recording**" if st.recording else "idle"
         self.status.content = (f"**{s.task.name}** — {st.saved} of {st.n} saved, context {st.context_index} — {rec} "
                                f"({st.samples} samples)  \nIK {st.ik_rate_hz:.0f} Hz, tracking "
-                               f"{1e3 * st.tracking_error_m:.2f} mm  \nUDP {self.udp.host}:{self.udp.port}, "
+                               f"{1e3 * st.tracking_error_m:.2f} mm, body in tissue "
+                               f"{1e3 * st.penetration_m:.1f} mm  \nUDP {self.udp.host}:{self.udp.port}, "
                                f"{self.udp.received} datagrams, {self.udp.malformed} malformed")
 
     # ------------------------------------------------------------------ loop

@@ -14,6 +14,14 @@ from tests.
   ``stop`` saves the trace as one demonstration (``source: "teleoperated"``, atomically, by
   :class:`~tdcr_torch.demos.DatasetWriter`) and moves to the next context from the task's
   sampler; ``discard`` drops the trace; ``next`` skips the context.
+* **The body.** Where the task config's demonstrator has a ``clearance_barrier`` (the double
+  sphere), each tick's IK is followed by the scripted demonstrator's clearance term
+  (:func:`~tdcr_torch.tasks.clearance.keep_clear`: the redundancy moves the body out of the
+  tissue while the tip stays). :meth:`update_body` reads the body's signed depth per node
+  (:attr:`body_depth`, queried only where a :class:`~tdcr_torch.tasks.clearance.DepthBound`
+  cannot tell it is clear) and its centerline penetration (``SessionState.penetration_m``); the
+  app calls it at up to 10 Hz while a browser is connected and draws the nodes deeper than
+  :data:`~tdcr_torch.tasks.clearance.PENETRATION_LIMIT` in red (the tick itself stays an IK).
 * **Events.** ``on_event`` receives plain dicts (``context``, ``record``, ``saved``,
   ``discarded``, ``done``); the CLI prints them as JSON lines.
 """
@@ -31,6 +39,7 @@ from ..demos.dataset import DatasetWriter, load_dataset
 from ..robot import TendonRobot
 from ..robot.ik import solve_ik
 from ..tasks.base import Task
+from ..tasks.clearance import PENETRATION_LIMIT, BodyMargins, ClearanceSettings, DepthBound, keep_clear
 from .protocol import Mapping, Message
 
 __all__ = ["TeleopSession", "SessionState"]
@@ -39,7 +48,8 @@ __all__ = ["TeleopSession", "SessionState"]
 @dataclass
 class SessionState:
     """What the UI shows: ``k`` saved of ``n``, whether recording, the live IK rate (Hz), the
-    tracking error (m), samples in the current trace and the malformed-datagram count."""
+    tracking error (m), samples in the current trace, the malformed-datagram count and the
+    body's penetration (m)."""
 
     saved: int = 0
     n: int = 0
@@ -49,6 +59,7 @@ class SessionState:
     samples: int = 0
     malformed: int = 0
     context_index: int = 0
+    penetration_m: float = 0.0  # the body's centerline penetration into the tissue now (m)
 
 
 @dataclass
@@ -90,6 +101,9 @@ class TeleopSession:
         self.q = self.robot.home()
         self.tip = self.robot.fk(self.q).tip
         self.handle = self.tip.clone()
+        barrier = float((self.task.config.get("demonstrator") or {}).get("clearance_barrier", 0.0) or 0.0)
+        self.clearance = ClearanceSettings(barrier=barrier) if barrier > 0 else None
+        self._step_lim = 0.05 * self.robot.q_span  # the clearance term's joint step per tick at most
         self.next_context()
 
     # ------------------------------------------------------------------ context
@@ -105,6 +119,9 @@ class TeleopSession:
         sol = solve_ik(self.robot, start, self.robot.home(), restarts=8)
         self.q, self.tip = sol.q, sol.tip
         self.handle = self.tip.clone()
+        self.environment = self.task.environment(self.kappa)
+        self._bound = DepthBound(1)
+        self.update_body()
         self._trace = []
         self.state.recording = False
         self.state.samples = 0
@@ -155,12 +172,43 @@ class TeleopSession:
         if self._solves >= 10:  # the rate over the last window of solves
             self.state.ik_rate_hz = self._solves / max(self._solve_time, 1e-9)
             self._solve_time, self._solves = 0.0, 0
-        self.q, self.tip = sol.q, sol.tip
-        self.state.tracking_error_m = float(sol.error)
+        q = sol.q
+        if self.clearance is not None:
+            q = keep_clear(self.robot, q[None], self.handle[None], [self.environment], self.clearance, 1e-5,
+                           self._step_lim, self._bound)[0]
+        self.q = q
+        self.tip = sol.tip if q is sol.q else self.robot.fk(q).tip
+        self.state.tracking_error_m = float((self.tip - self.handle).norm())
         if self.state.recording:
             now = time.perf_counter() if now is None else now
             self._trace.append((now - self._t0, self.q.clone(), self.tip.clone(), self.handle.clone()))
             self.state.samples = len(self._trace)
+
+    def update_body(self) -> None:
+        """The body's signed depth per node (:attr:`body_depth`, m; where the body is clear, the
+        :class:`~tdcr_torch.tasks.clearance.DepthBound`'s upper bound) and its centerline
+        penetration."""
+        res = self.robot.fk(self.q[None], check_bounds=False)
+        s = res.s.double()
+        m = BodyMargins()
+        checked = ((s >= m.base) & (s <= s[..., -1:] - m.tip)).reshape(1, -1)
+        pos = res.positions.double()
+        ids = torch.zeros(1, dtype=torch.long)
+        if bool(self._bound.clear_rows(ids, pos, checked, 0.0)[0]):  # clear: the bound (≤ 0) suffices
+            self.body_depth = self._bound.depth[0] + torch.linalg.vector_norm(pos[0] - self._bound.positions[0], dim=-1)
+        else:
+            depth = self.environment.signed_depth(pos)
+            self._bound.update(ids, pos, depth)
+            self.body_depth = depth[0]
+        self.body_checked = checked[0]
+        top = torch.where(self.body_checked, self.body_depth, torch.full_like(self.body_depth, -torch.inf)).max()
+        self.state.penetration_m = max(0.0, float(top))
+
+    def penetrating_nodes(self) -> torch.Tensor:
+        """Backbone nodes ``(P, 3)`` (m) within the checked margins whose depth in the tissue
+        exceeds :data:`~tdcr_torch.tasks.clearance.PENETRATION_LIMIT` (drawn red by the app)."""
+        pos = self.robot.fk(self.q[None], check_bounds=False).positions[0]
+        return pos[self.body_checked & (self.body_depth > PENETRATION_LIMIT)]
 
     def record(self, now: float | None = None) -> None:
         if self.done or self.state.recording:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -13,7 +14,7 @@ import torch
 from ...demos import generate, load_dataset
 from ...tasks import load_task
 
-__all__ = ["Split", "dataset", "dataset_dir"]
+__all__ = ["Split", "dataset", "dataset_dir", "prefetch"]
 
 
 @dataclass
@@ -64,3 +65,24 @@ def dataset(task_name: str, seed: int, budget, cache: Path, progress: bool = Fal
         return Split(torch.stack([d.context for d in demos]), torch.stack([d.keyframes(M) for d in demos]),
                      torch.stack([d.keyframe_q(M, rot) for d in demos]))
     return task, split(tr), split(te)
+
+
+def _make(task_name: str, seed: int, budget, cache: Path) -> None:
+    """A worker-process job: make (or check) one cached protocol (one thread: the demonstrator's
+    batches are small, and two such jobs run side by side on the two cores)."""
+    torch.set_num_threads(1)
+    dataset(task_name, seed, budget, cache)
+
+
+def prefetch(task_names, budget, cache: Path, pool, progress: bool = False) -> None:
+    """Make every protocol the experiment will read (each task, each dataset seed) in ``pool``
+    (a process pool) before the cells run, two at a time; the demonstrations are the same as made
+    one by one (each is seeded by itself)."""
+    from concurrent.futures import as_completed
+
+    from tqdm.auto import tqdm
+
+    jobs = [pool.submit(_make, t, s, budget, cache) for t in task_names for s in range(budget.seeds)]
+    for j in tqdm(as_completed(jobs), total=len(jobs), desc="protocols", file=sys.stderr, disable=not progress,
+                  leave=False):
+        j.result()

@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 
 from ...utils.io import write_text_atomic
 from .cells import cells
+from .data import prefetch
 from .specs import EXPERIMENTS, SPECS
 from .tables import summary
 
@@ -60,6 +61,7 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
+        prefetch(spec.tasks, budget, cache, pool, progress)
         for r in cells(spec, budget, cache, pool, figures):
             rows.append(r)
             bar.update()

@@ -4,9 +4,11 @@ task: double_sphere
 robot: paper_plane
 protocol: {n_train: 20, n_test: 10, keyframes: 5}
 patch:                       # p_ref is drawn from this 0.04 m x 0.04 m patch; its normal faces the robot
-  origin: [0.11069, 0.0, 0.09954]
-  width: [0.0, -1.0, 0.0]
-  height: [-0.6216099682706644, 0.0, 0.7833269096274834]   # "vertical": sphere 2 sits on sphere 1 along this
+  # the issue-10 patch turned -66 deg about its normal and moved (7.5, -12.5) mm, so the body can
+  # clear both spheres (tasks/double_sphere.py, reports/README.md deviations)
+  origin: [0.1095914, -0.0144698, 0.1009244]
+  width: [-0.5678690, -0.4067366, 0.7156047]
+  height: [-0.2528316, 0.9135455, 0.3186078]   # "vertical": sphere 2 sits on sphere 1 along this
 patch_size: [0.04, 0.04]
 radius_range: [0.01, 0.03]
 start_elevation: 45.0        # deg: p_ref's elevation on sphere 1
@@ -15,4 +17,6 @@ end_elevation: -15.0         # deg: the curve ends on sphere 2 at this elevation
 end_azimuth: 90.0            # deg: ... and this azimuth (round its side)
 # demonstrators are drawn from this persona mix (tdcr_torch/demos/human.py); other fields: see
 # tdcr_torch/demos/demonstrator.py (DemonstratorConfig)
-demonstrator: {personas: {careful: 1, average: 1, hasty: 1}}
+# clearance_barrier: the demonstrator keeps the body 1 mm out of the spheres where the redundancy
+# allows, as a person who sees the scene would (tdcr_torch/tasks/clearance.py)
+demonstrator: {personas: {careful: 1, average: 1, hasty: 1}, clearance_barrier: 0.001}

@@ -15,4 +15,7 @@ start_noise: 0.01            # m, per axis, before projecting onto the surface
 half_diagonals: [0.015, 0.012]
 # demonstrators are drawn from this persona mix (tdcr_torch/demos/human.py); other fields: see
 # tdcr_torch/demos/demonstrator.py (DemonstratorConfig)
-demonstrator: {personas: {careful: 1, average: 1, hasty: 1}}
+# clearance_barrier: the demonstrator keeps the body 2 mm from the cavity wall where the redundancy
+# allows (tdcr_torch/tasks/clearance.py); with 1 mm, one seed-0 demonstration at the joint-rate
+# limit went 0.84 mm out of the cavity, with 2 mm none
+demonstrator: {personas: {careful: 1, average: 1, hasty: 1}, clearance_barrier: 0.002}

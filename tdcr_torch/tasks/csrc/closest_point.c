@@ -185,3 +185,94 @@ void tdcr_winding_number(int64_t P, int64_t F, const double *restrict p, const d
         out[i] = sum / 6.283185307179586; /* 2 pi: each atan2 is half a solid angle */
     }
 }
+
+/* The two queries on a mesh whose triangles are grouped into spatial clusters (leaves of a
+ * median split, tdcr_torch.tasks.geometry.TriangleMesh._clusters): leaf l holds the triangles
+ * start[l] .. start[l + 1] - 1 (corners a, b, c in that order), inside the sphere of centre lc
+ * (3, L, component-major) and radius lr (L); lA (3, L) is the leaf's vector area (half the sum of
+ * (b - a) x (c - a)).
+ *
+ * Closest point, exact: a leaf whose sphere lies farther than the best distance so far cannot hold
+ * a closer triangle and is skipped; the search starts at the leaf nearest the point. The same
+ * closest distance as tdcr_closest_point (ties between triangles at exactly the same distance may
+ * pick another of them); idx is the triangle's position in the clustered order. */
+void tdcr_closest_point_clustered(int64_t P, int64_t F, const double *restrict p, const double *restrict a,
+                                  const double *restrict b, const double *restrict c, int64_t L,
+                                  const int64_t *restrict start, const double *restrict lc,
+                                  const double *restrict lr, double *restrict q, int64_t *restrict idx,
+                                  int nthreads)
+{
+#pragma omp parallel num_threads(nthreads)
+    {
+        double *lb = malloc((size_t)L * sizeof(double));
+#pragma omp for schedule(dynamic, 8)
+        for (int64_t i = 0; i < P; ++i) {
+            const double x0 = p[3 * i], x1 = p[3 * i + 1], x2 = p[3 * i + 2];
+            int64_t first = 0;
+            double lbmin = INFINITY;
+            for (int64_t l = 0; l < L; ++l) {
+                const double e0 = lc[l] - x0, e1 = lc[L + l] - x1, e2 = lc[2 * L + l] - x2;
+                double d = sqrt(e0 * e0 + e1 * e1 + e2 * e2) - lr[l];
+                d = d > 0 ? d : 0;
+                if (lb) lb[l] = d;
+                if (d < lbmin) { lbmin = d; first = l; }
+            }
+            double bd = INFINITY;
+            int64_t best = 0;
+            for (int64_t k = -1; k < L; ++k) {
+                const int64_t l = k < 0 ? first : k;
+                if (k == first) continue;
+                if (lb && lb[l] > bd) continue;
+                for (int64_t f = start[l]; f < start[l + 1]; ++f) {
+                    CANDIDATE(f)
+                    const double e0 = q0 - x0, e1 = q1 - x1, e2 = q2 - x2;
+                    const double d = sqrt(e0 * e0 + e1 * e1 + e2 * e2);
+                    if (d < bd || (d == bd && f < best)) { bd = d; best = f; }
+                }
+            }
+            {
+                CANDIDATE(best)
+                q[3 * i] = q0; q[3 * i + 1] = q1; q[3 * i + 2] = q2;
+            }
+            idx[i] = best;
+        }
+        free(lb);
+    }
+}
+
+/* Generalized winding number with far leaves by their dipole term (Barill et al. 2018, "Fast
+ * winding numbers for soups and clouds", first order): a leaf whose centre lies farther than
+ * beta times its radius contributes lA . (lc - x) / (4 pi |lc - x|^3); nearer leaves are summed
+ * exactly, triangle by triangle, as in tdcr_winding_number. */
+void tdcr_winding_number_clustered(int64_t P, int64_t F, const double *restrict p, const double *restrict a,
+                                   const double *restrict b, const double *restrict c, int64_t L,
+                                   const int64_t *restrict start, const double *restrict lc,
+                                   const double *restrict lr, const double *restrict lA, double beta,
+                                   double *restrict out, int nthreads)
+{
+#pragma omp parallel for schedule(dynamic, 8) num_threads(nthreads)
+    for (int64_t i = 0; i < P; ++i) {
+        const double x0 = p[3 * i], x1 = p[3 * i + 1], x2 = p[3 * i + 2];
+        double far = 0.0, sum = 0.0;
+        for (int64_t l = 0; l < L; ++l) {
+            const double e0 = lc[l] - x0, e1 = lc[L + l] - x1, e2 = lc[2 * L + l] - x2;
+            const double d2 = e0 * e0 + e1 * e1 + e2 * e2, d = sqrt(d2);
+            if (d > beta * lr[l]) {
+                far += (lA[l] * e0 + lA[L + l] * e1 + lA[2 * L + l] * e2) / (d2 * d);
+                continue;
+            }
+            for (int64_t f = start[l]; f < start[l + 1]; ++f) {
+                const double ax = a[f] - x0, ay = a[F + f] - x1, az = a[2 * F + f] - x2;
+                const double bx = b[f] - x0, by = b[F + f] - x1, bz = b[2 * F + f] - x2;
+                const double cx = c[f] - x0, cy = c[F + f] - x1, cz = c[2 * F + f] - x2;
+                const double la = sqrt(ax * ax + ay * ay + az * az), lb = sqrt(bx * bx + by * by + bz * bz);
+                const double lcn = sqrt(cx * cx + cy * cy + cz * cz);
+                const double num = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
+                const double den = la * lb * lcn + (ax * bx + ay * by + az * bz) * lcn
+                                   + (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la;
+                sum += atan2(num, den);
+            }
+        }
+        out[i] = sum / 6.283185307179586 + far / 12.566370614359172; /* 2 pi per atan2; 4 pi per solid angle */
+    }
+}
