@@ -45,14 +45,37 @@ def test_motion_uses_the_redundancy_to_keep_clear():
     assert float(body_penetration(robot, qa, env).centerline) > 2e-3  # the start is in the tissue
     tip = robot.fk(qa).tip[0]
     W = torch.stack((tip, tip + torch.tensor([0.0, 0.0, -0.002], **D), tip + torch.tensor([0.0, 0.002, -0.002], **D)))
-    plain = execute_motion(robot, W[None], qa, environment=env, clearance=None)
+    # a path in free space beside the wall (not a trace on it): the straight polyline
+    plain = execute_motion(robot, W[None], qa, environment=env, clearance=None, follow_surface=False)
     assert float(plain.penetration.max()) > 2e-3 and float(plain.error.max()) <= 1e-5
-    m = execute_motion(robot, W[None], qa, environment=env, clearance=ClearanceSettings())
+    m = execute_motion(robot, W[None], qa, environment=env, clearance=ClearanceSettings(), follow_surface=False)
     assert float(m.penetration.max()) <= 5e-4, m.penetration
     assert float(m.error.max()) <= 1e-5
     assert float(m.max_tip_step) <= 1e-3 + 2e-5
     assert torch.allclose(m.tip[0, m.waypoint_steps], W, atol=1e-5)
     assert bool((m.t[0, 1:] >= m.t[0, :-1]).all()) and float(m.t[0, -1]) > 0
+
+
+def test_the_motion_traces_the_surface_between_waypoints():
+    """With an environment the path lies on the surface: chords between waypoints on a sphere
+    become arcs over it (off the surface by 0, not by the chord's sagitta), each waypoint is
+    touched at its foot point; a path on a plane through points on it is unchanged."""
+    from tdcr_torch.planning.motion import motion_path, surface_path
+    from tdcr_torch.tasks.geometry import Plane, Sphere
+
+    sph = Sphere(torch.tensor([0.12, 0.0, 0.12], **D), 0.02)
+    ang = torch.linspace(-1.2, 1.2, 5, **D)
+    W = sph.center + 0.02 * torch.stack((-torch.cos(ang), torch.sin(ang), torch.zeros_like(ang)), -1)  # on it
+    W[2] = sph.center + 0.025 * (W[2] - sph.center) / 0.02  # a waypoint 5 mm off it
+    path, idx = motion_path(W[None], 1e-3)
+    assert float(sph.distance(path[0]).max()) > 1.5e-3  # the chords cut in
+    on = surface_path(path, idx, [sph], 1e-3)
+    assert float(sph.distance(on[0]).max()) < 1e-12
+    assert torch.allclose(on[0, idx[2]], sph.project(W[2:3])[0], atol=1e-12)
+    plane = Plane([0.1, 0.0, 0.1], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0])
+    Wp = plane.from_plane(torch.tensor([[0.0, 0.0, 0.0], [0.01, 0.0, 0.02], [0.03, 0.0, 0.0]], **D))
+    pp, ip = motion_path(Wp[None], 1e-3)
+    assert torch.allclose(surface_path(pp, ip, [plane], 1e-3), pp, atol=1e-12)
 
 
 def test_plan_has_the_motion_and_exit_3(tmp_path, capsys):

@@ -7,7 +7,11 @@ path through the waypoints:
 * **the path**: the polyline through the M waypoints (piecewise linear in the tip position),
   each segment cut into the same number of equal steps for every trajectory of the batch, that
   number the smallest giving steps of at most ``step`` (default 1 mm) for all of them; the
-  waypoints are steps of the motion;
+  waypoints are steps of the motion. With an environment (and ``follow_surface``, the default)
+  the path lies on the tissue's surface (:func:`surface_path`: every point projected onto it,
+  continuously), so the tip traces over the anatomy through the waypoints' foot points instead
+  of cutting chords through a sphere (a waypoint the model put 5 mm inside a sphere is touched
+  at the surface); the steps are refined once so that none exceeds ``step``;
 * **the start and the choice**: the motion starts at the given configuration at the first
   waypoint and is tracked without the clearance term; where its body touches the tissue, two
   more candidates are tracked in one batch with the clearance term: from that start, and from
@@ -39,7 +43,7 @@ from ..robot import TendonRobot
 from ..robot.ik import solve_ik
 from ..tasks.clearance import ClearanceSettings, DepthBound, body_depths, clearest_start, keep_clear
 
-__all__ = ["ClearanceSettings", "Motion", "motion_path", "execute_motion"]  # ClearanceSettings: tasks.clearance
+__all__ = ["ClearanceSettings", "Motion", "motion_path", "surface_path", "execute_motion"]  # ClearanceSettings: tasks.clearance
 
 
 @dataclass
@@ -109,6 +113,28 @@ def motion_path(waypoints: Tensor, step: float = 1e-3) -> tuple[Tensor, Tensor]:
     return path, torch.tensor(idx)
 
 
+def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) -> Tensor:
+    """The motion's targets ``path (B, T, 3)`` (:func:`motion_path`) on the surfaces ``envs``
+    (one per row): every point, the waypoints included, replaced by its continuous foot point on
+    the surface (:meth:`~tdcr_torch.tasks.geometry.Surface.follow`), so the tip traces over the
+    tissue through the waypoints' foot points instead of cutting chords through it. A segment
+    whose foot points jump (a step longer than ``2 step`` m: the straight segment runs through a
+    gap of the surface, as between two spheres) keeps the straight line between its end points'
+    feet. A path on a plane through points on it is unchanged. One query per environment."""
+    idx = waypoint_steps.tolist()
+    out = path.clone()
+    for b, env in enumerate(envs):
+        feet = env.follow(path[b])[0].to(path)
+        for j in range(len(idx) - 1):
+            lo, hi = idx[j], idx[j + 1]
+            seg = feet[lo:hi + 1]
+            if hi > lo and float(torch.linalg.vector_norm(seg[1:] - seg[:-1], dim=-1).max()) > 2 * step:
+                f = torch.arange(hi - lo + 1, dtype=path.dtype, device=path.device)[:, None] / (hi - lo)
+                feet[lo:hi + 1] = feet[lo] + f * (feet[hi] - feet[lo])
+        out[b] = feet
+    return out
+
+
 def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, tol: float, max_iter: int,
            step_lim: Tensor, use: Tensor | None) -> tuple[Tensor, Tensor]:
     """Track ``path (B, T, 3)`` from ``q (B, n_q)``: per step a local IK solve from the previous
@@ -148,7 +174,7 @@ def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings) -> tup
 def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, environment=None, step: float = 1e-3,
                    tol: float = 1e-5, max_iter: int = 20, max_joint_step: float = 0.05,
                    clearance: ClearanceSettings | None = ClearanceSettings(), start_restarts: int = 16, seed: int = 0,
-                   joint_rate: float = 0.4, max_tip_speed: float = 0.05) -> Motion:
+                   joint_rate: float = 0.4, max_tip_speed: float = 0.05, follow_surface: bool = True) -> Motion:
     """Execute ``waypoints (B, M, 3)`` as a continuous motion from ``q_start (B, n_q)`` (the
     configuration at the first waypoint).
 
@@ -163,6 +189,8 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
             environment and a clearance term; drawn from ``seed``).
         joint_rate, max_tip_speed: the time of a step (fraction of each joint's range per second;
             m/s), the demonstrator's defaults.
+        follow_surface: with an environment, the path lies on its surface (:func:`surface_path`);
+            ``False``: the straight polyline through the waypoints themselves.
 
     Returns:
         :class:`Motion` (batch ``B``).
@@ -176,6 +204,12 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
     if envs is not None and len(envs) != B:
         raise ValueError(f"environment: expected one surface or {B}, got {len(envs)}")
     path, wsteps = motion_path(W, step)
+    if envs is not None and follow_surface:
+        path = surface_path(path, wsteps, envs, step)
+        longest = float(torch.linalg.vector_norm(path[:, 1:] - path[:, :-1], dim=-1).max()) if path.shape[1] > 1 else 0.0
+        if longest > step:  # the surface is longer than its chords: finer steps, once
+            fine, wsteps = motion_path(W, step * step / longest / 1.02)
+            path = surface_path(fine, wsteps, envs, step)
     span = robot.q_span
     step_lim = max_joint_step * span
     settings = clearance if clearance is not None else ClearanceSettings(iterations=0)
