@@ -76,8 +76,9 @@ def test_a_run_scores_the_same_whatever_shares_its_cell():
     g = torch.Generator().manual_seed(0)
     ctx = task.sample_contexts(6, g)
     kf = oracle_keyframes(task, ctx, task.protocol.keyframes)
-    # a run with waypoints off the reachable set: its misses take random restarts
-    off = kf + 0.03 * torch.randn(kf.shape, generator=g, dtype=torch.float64)
+    # reachable waypoints executed from rest, where about half the first solves stall at the
+    # zero-tension bound and take random restarts
+    off = kf + 0.002 * torch.randn(kf.shape, generator=g, dtype=torch.float64)
     other = kf + 0.01 * torch.randn(kf.shape, generator=g, dtype=torch.float64)
     test = type("Split", (), {"contexts": ctx, "keyframes": kf})()
     metric = task.metric(ctx, kf)
@@ -89,7 +90,10 @@ def test_a_run_scores_the_same_whatever_shares_its_cell():
 
     alone = rows([Run("off", "", 0, lambda x: off)])
     shared = rows([Run("other", "", 0, lambda x: other), Run("off", "", 0, lambda x: off)])
-    assert any(r["max_ik_error_m"] > 1e-5 for r in alone.values())  # misses: restarts were taken
+    from tdcr_torch.evaluation.metrics import execute_from_rest
+
+    _, _, err0 = execute_from_rest(robot, off, restarts=0)
+    assert bool((err0 > 1e-5).any())  # without restarts some solves miss: the restarts were taken
     for key, r in alone.items():
         assert abs(r["score_m"] - shared[key]["score_m"]) <= 1e-9, key
 

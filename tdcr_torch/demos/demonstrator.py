@@ -30,7 +30,7 @@ its start configurations and, every step, the redundancy moves the body out of t
 (:func:`~tdcr_torch.tasks.clearance.keep_clear`, querying the environment only where a
 :class:`~tdcr_torch.tasks.clearance.DepthBound` cannot tell the body is clear) while the tip
 stays. 0 (off) in the dataclass; the task configs set it where the body can reach the tissue
-(``configs/tasks/double_sphere.yaml``: 1 mm, ``pleural.yaml``: 2 mm).
+(``configs/tasks/double_sphere.yaml``: 1 mm; ``pleural.yaml`` leaves it off, see there).
 
 Tracking is a local IK solve from the previous configuration (continuous motion); where that
 gets stuck more than ``10 ik_tol`` away (a local minimum or a tension bound), the step is solved

@@ -208,12 +208,17 @@ def _mix32(h: Tensor) -> Tensor:
     return h ^ (h >> 16)
 
 
+#: the grid (m) targets are rounded to before their restarts are hashed: targets that differ by
+#: rounding (the same scene in another frame, mapped back) draw the same restarts
+RESTART_GRID = 1e-6
+
+
 def restart_configs(robot: TendonRobot, target: Tensor, seed: int, k: int) -> Tensor:
     """Restart configurations ``(B, k, n_q)`` for targets ``(B, 3)``: uniform in the bounds, drawn
-    by a hash of each target's float64 bits, ``seed`` and the restart's index, so a target's
-    restarts are the same whatever else shares the batch (a score does not depend on which
-    other trajectories were solved beside it)."""
-    bits = target.detach().to(torch.float64).contiguous().view(torch.int64)  # (B, 3)
+    by a hash of each target (rounded to :data:`RESTART_GRID`), ``seed`` and the restart's
+    index, so a target's restarts are the same whatever else shares the batch (a score does not
+    depend on which other trajectories were solved beside it)."""
+    bits = torch.round(target.detach().to(torch.float64) / RESTART_GRID).to(torch.int64)  # (B, 3)
     h = _mix32(torch.full(bits.shape[:-1], int(seed) & _M32, dtype=torch.int64, device=bits.device) + 0x9E3779B9)
     for c in range(bits.shape[-1]):
         for part in (bits[..., c] & _M32, (bits[..., c] >> 32) & _M32):

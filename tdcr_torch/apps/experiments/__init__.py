@@ -22,8 +22,10 @@ the context, the ``gmr`` package of the ``experiments`` extra; components chosen
 cross-validation on the training demonstrations; skipped with a note where not installed).
 Closed-form models see all D demonstrations (ridge α = 0.01, kernel ridge γ = 10, α = 0.01, the
 authors' values; nothing is selected on test contexts). Runs: every cell has one run per dataset
-seed (a fresh protocol each), and the networks two initialisations per seed; within a seed every
-model meets the same test contexts.
+seed (a fresh protocol each; every protocol is made first, two at a time), and the networks
+``Budget.inits`` initialisations per seed (1 in the full budget: the seeds are the replicates of
+the claims' paired intervals, :mod:`.stats`); within a seed every model meets the same test
+contexts.
 
 The networks are trained by :func:`tdcr_torch.training.loop.train_network` (the same model class
 and objective as the Lightning loop), two at a time in worker processes of one thread each. Every
@@ -33,7 +35,8 @@ cell's waypoints are executed in one batched IK call and scored by the task's me
 The package: :mod:`.specs` (the experiments as data: tasks, models, the D rule, columns, report
 and figure; the budgets), :mod:`.data` (the cached protocols), :mod:`.controls` (the model zoo,
 the networks, GMR), :mod:`.cells` (one cell loop), :mod:`.report` (CSV, JSON, markdown, figures)
-and :mod:`.claims` (the paper's claims and the deviations, ``reports/README.md``).
+and :mod:`.claims` (the paper's claims and the deviations, ``reports/README.md``), :mod:`.stats`
+(paired per-seed differences, their intervals and verdicts).
 """
 
 
