@@ -158,6 +158,21 @@ void tdcr_follow(int64_t P, int64_t F, const double *restrict p, const double *r
     }
 }
 
+/* Half the solid angle of triangle f seen from x (van Oosterom & Strackee 1983). */
+static inline double half_solid_angle(int64_t F, int64_t f, const double *restrict a, const double *restrict b,
+                                      const double *restrict c, double x0, double x1, double x2)
+{
+    const double ax = a[f] - x0, ay = a[F + f] - x1, az = a[2 * F + f] - x2;
+    const double bx = b[f] - x0, by = b[F + f] - x1, bz = b[2 * F + f] - x2;
+    const double cx = c[f] - x0, cy = c[F + f] - x1, cz = c[2 * F + f] - x2;
+    const double la = sqrt(ax * ax + ay * ay + az * az), lb = sqrt(bx * bx + by * by + bz * bz);
+    const double lc = sqrt(cx * cx + cy * cy + cz * cz);
+    const double num = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
+    const double den = la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (ax * cx + ay * cy + az * cz) * lb
+                       + (bx * cx + by * cy + bz * cz) * la;
+    return atan2(num, den);
+}
+
 /* Generalized winding number (Jacobson et al. 2013) of each query point with respect to the
  * triangles: the solid angles (van Oosterom & Strackee 1983) summed over the triangles, / 4 pi.
  * 1 inside a closed positively-wound mesh, 0 outside, about 1/2 on the surface; an open mesh
@@ -172,15 +187,7 @@ void tdcr_winding_number(int64_t P, int64_t F, const double *restrict p, const d
         double sum = 0.0;
 #pragma omp simd reduction(+ : sum)
         for (int64_t f = 0; f < F; ++f) {
-            const double ax = a[f] - x0, ay = a[F + f] - x1, az = a[2 * F + f] - x2;
-            const double bx = b[f] - x0, by = b[F + f] - x1, bz = b[2 * F + f] - x2;
-            const double cx = c[f] - x0, cy = c[F + f] - x1, cz = c[2 * F + f] - x2;
-            const double la = sqrt(ax * ax + ay * ay + az * az), lb = sqrt(bx * bx + by * by + bz * bz);
-            const double lc = sqrt(cx * cx + cy * cy + cz * cz);
-            const double num = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
-            const double den = la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (ax * cx + ay * cy + az * cz) * lb
-                               + (bx * cx + by * cy + bz * cz) * la;
-            sum += atan2(num, den);
+            sum += half_solid_angle(F, f, a, b, c, x0, x1, x2);
         }
         out[i] = sum / 6.283185307179586; /* 2 pi: each atan2 is half a solid angle */
     }
@@ -262,15 +269,7 @@ void tdcr_winding_number_clustered(int64_t P, int64_t F, const double *restrict 
                 continue;
             }
             for (int64_t f = start[l]; f < start[l + 1]; ++f) {
-                const double ax = a[f] - x0, ay = a[F + f] - x1, az = a[2 * F + f] - x2;
-                const double bx = b[f] - x0, by = b[F + f] - x1, bz = b[2 * F + f] - x2;
-                const double cx = c[f] - x0, cy = c[F + f] - x1, cz = c[2 * F + f] - x2;
-                const double la = sqrt(ax * ax + ay * ay + az * az), lb = sqrt(bx * bx + by * by + bz * bz);
-                const double lcn = sqrt(cx * cx + cy * cy + cz * cz);
-                const double num = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
-                const double den = la * lb * lcn + (ax * bx + ay * by + az * bz) * lcn
-                                   + (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la;
-                sum += atan2(num, den);
+                sum += half_solid_angle(F, f, a, b, c, x0, x1, x2);
             }
         }
         out[i] = sum / 6.283185307179586 + far / 12.566370614359172; /* 2 pi per atan2; 4 pi per solid angle */
