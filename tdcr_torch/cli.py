@@ -11,8 +11,8 @@
     tdcr plan --ckpt PATH --context k1,k2,... [--out plan.json|plan.csv]
     tdcr evaluate --ckpt PATH --data DIR [--split test] --out eval.json   # the paper's metric, the authors' way
     tdcr teleop --task eight --out data/mine --n 20 [--headless] [--udp-port 9870]  # record in the browser / UDP
-    tdcr experiments table1|fig3|fig5|all|robot [--quick] [--out reports]  # the paper's experiments (all), with
-                                                                          # controls; robot: training through the robot
+    tdcr experiments table1|fig3|fig5|all|robot|nonlinear [--quick] [--out reports]  # the paper's experiments
+                             # (all), with controls; robot: training through the robot; nonlinear: the ablation line
     tdcr pipeline [--task eight] [--out runs/pipeline]   # the main job: demos -> 3 models -> test -> plan
     tdcr sweep --data data/eight --model all [--out sweep.csv]   # hyperparameter grids, validation selection
 
@@ -347,12 +347,13 @@ def _parser() -> argparse.ArgumentParser:
                     help="random IK restarts where a waypoint is missed from its warm start (default 4; 0: a single "
                          "local solve, which from rest stalls at the zero-tension bound for about half the eights)")
     ex = sub.add_parser("experiments", help="the paper's experiments with controls and repeated runs; reports/")
-    ex.add_argument("name", help="table1 | fig3 | fig5 | all (the three) | robot (tip MSE vs training through the robot)")
+    ex.add_argument("name", help="table1 | fig3 | fig5 | all (the three) | robot (tip MSE vs training through the "
+                                 "robot) | nonlinear (the ablation line, a task whose context acts nonlinearly)")
     ex.add_argument("--quick", action="store_true", help="a small version (CI): 2 seeds, fewer epochs and contexts")
     ex.add_argument("--out", default="reports", help="report folder (default reports)")
     ex.add_argument("--quiet", action="store_true")
     tp = sub.add_parser("teleop", help="record demonstrations in the browser (viser) or from a device over UDP")
-    tp.add_argument("--task", required=True, help="eight | double_sphere | pleural | a task YAML file")
+    tp.add_argument("--task", required=True, help="eight | double_sphere | pleural | ablation | a task YAML file")
     tp.add_argument("--robot", default=None, help="robot file (default: the task's)")
     tp.add_argument("--mesh", default=None, help="pleural task: anatomy mesh (STL/OBJ/PLY)")
     tp.add_argument("--mesh-scale", type=float, default=1.0, help="mesh units to metres (3D Slicer mm: 0.001)")
@@ -371,7 +372,7 @@ def _parser() -> argparse.ArgumentParser:
     dm = sub.add_parser("demos", help="scripted demonstrations: generate and inspect datasets")
     dsub = dm.add_subparsers(dest="demos_cmd", required=True)
     g = dsub.add_parser("generate", help="record scripted demonstrations into a dataset folder")
-    g.add_argument("--task", required=True, help="eight | double_sphere | pleural | a task YAML file")
+    g.add_argument("--task", required=True, help="eight | double_sphere | pleural | ablation | a task YAML file")
     g.add_argument("--n", type=int, default=None, help="demonstrations (default: the paper protocol's count)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--out", required=True, help="dataset folder (appended to if it exists)")

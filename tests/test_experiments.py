@@ -18,7 +18,12 @@ def test_table1_quick_end_to_end(tmp_path):
     models = {(r["model"], r["arch"]) for r in rows}
     for recipe in ("mlp_authors", "mlp_project"):
         assert {(recipe, f"{d}x{w}") for d, w in QUICK.archs} <= models
-    assert {("oracle", ""), ("linear_ols", ""), ("human_train", ""), ("human_held_out", "")} <= models
+    # the eight's ideal-curve row is a reference, not a floor (issue 21)
+    assert {("reference", ""), ("linear_ols", ""), ("human_train", ""), ("human_held_out", "")} <= models
+    assert ("oracle", "") not in models
+    # the position-aware score beside the paper's: the keyframe Fréchet in the robot frame
+    scored = [r for r in rows if not r["model"].startswith("human")]
+    assert all(0 < float(r["position_m"]) < 0.2 for r in scored)
     pytest.importorskip("gmr")
     assert ("gmr", "") in models
     # every model meets the same test contexts within a dataset seed, and every run is reported
@@ -31,7 +36,8 @@ def test_table1_quick_end_to_end(tmp_path):
     per = json.loads((tmp_path / "rep" / "table1_contexts.json").read_text())
     assert len(per[0]["executed"]) == 9 and all(len(p) == 3 for p in per[0]["executed"])
     md = (tmp_path / "rep" / "table1.md").read_text()
-    assert "| eight | oracle |" in md and "table1.png" in md and "best of ten" in md
+    assert "| eight | reference |" in md and "table1.png" in md and "best of ten" in md
+    assert "position score (mm)" in md
     assert (tmp_path / "rep" / "table1.png").stat().st_size > 10_000
     assert res["rows"] == len(rows)
 
@@ -80,7 +86,9 @@ def test_a_run_scores_the_same_whatever_shares_its_cell():
     # zero-tension bound and take random restarts
     off = kf + 0.002 * torch.randn(kf.shape, generator=g, dtype=torch.float64)
     other = kf + 0.01 * torch.randn(kf.shape, generator=g, dtype=torch.float64)
-    test = type("Split", (), {"contexts": ctx, "keyframes": kf})()
+    from tdcr_torch.apps.experiments.data import Split
+
+    test = Split(ctx, kf)
     metric = task.metric(ctx, kf)
     base = {"task": "eight", "n_demos": 6, "dataset_seed": 0}
     spec = SPECS["table1"]
@@ -96,6 +104,7 @@ def test_a_run_scores_the_same_whatever_shares_its_cell():
     assert bool((err0 > 1e-5).any())  # without restarts some solves miss: the restarts were taken
     for key, r in alone.items():
         assert abs(r["score_m"] - shared[key]["score_m"]) <= 1e-9, key
+        assert abs(r["position_m"] - shared[key]["position_m"]) <= 1e-9, key
 
 
 def test_paired_statistics_against_scipy():
@@ -143,3 +152,32 @@ def test_a_cached_protocol_of_another_task_config_is_made_again(tmp_path):
     _, tr2, _ = dataset("eight", 0, b, tmp_path)
     assert json.loads(path.read_text())["task"]["config"].get("demonstrator") != {"level": 0.0}
     assert torch.equal(tr.keyframes, tr2.keyframes)  # made again, the same (seeded) demonstrations
+
+
+def test_recorded_context_start_beside_the_nominal(tmp_path, monkeypatch):
+    """The authors' context variant (issue 21): a model trained and tested with each
+    demonstration's recorded first keyframe as κ's start, reported beside the nominal one."""
+    import dataclasses
+
+    from tdcr_torch.apps.experiments import specs
+    from tdcr_torch.apps.experiments.data import dataset
+
+    task, train, test = dataset("eight", 0, QUICK, tmp_path / "cache")
+    assert torch.equal(train.recorded[:, :3], train.keyframes[:, 0])
+    assert torch.equal(train.recorded[:, 3:], train.contexts[:, 3:])
+    assert not torch.equal(train.recorded, train.contexts)
+    assert torch.equal(test.inputs("recorded"), test.recorded) and test.inputs("nominal") is test.contexts
+    with pytest.raises(ValueError, match="context_start"):
+        test.inputs("measured")
+    spec = dataclasses.replace(specs.SPECS["table1"], models=("linear_ols", "mlp_project"),
+                               context_starts=("nominal", "recorded"))
+    monkeypatch.setitem(specs.SPECS, "table1", spec)
+    run_experiment("table1", tmp_path / "rep", quick=True, progress=False, cache=tmp_path / "cache")
+    rows = list(csv.DictReader((tmp_path / "rep" / "table1.csv").open()))
+    models = {r["model"] for r in rows}
+    assert {"linear_ols", "linear_ols (recorded start)", "mlp_project", "mlp_project (recorded start)"} <= models
+    by = {(r["model"], r["arch"], r["dataset_seed"], r["context_index"]): float(r["score_m"]) for r in rows}
+    diff = [abs(by[("linear_ols (recorded start)", "", s, i)] - by[("linear_ols", "", s, i)])
+            for (m, a, s, i) in by if m == "linear_ols"]
+    assert max(diff) > 1e-4  # the start the model sees changes what it plans
+    assert "(recorded start)" in (tmp_path / "rep" / "table1.md").read_text()

@@ -16,7 +16,7 @@ from tdcr_torch.tasks.anatomy import default_pleural_mesh
 
 @pytest.fixture(scope="module")
 def tasks():
-    return {n: load_task(n) for n in ("eight", "double_sphere", "pleural")}
+    return {n: load_task(n) for n in ("eight", "double_sphere", "pleural", "ablation")}
 
 
 def _gen(seed=0):
@@ -64,7 +64,7 @@ def test_eight_curve_shape(tasks):
     assert (c[200] - k[:3]).norm() < 1e-12
 
 
-@pytest.mark.parametrize("name", ["eight", "double_sphere", "pleural"])
+@pytest.mark.parametrize("name", ["eight", "double_sphere", "pleural", "ablation"])
 def test_ideal_curves_lie_on_their_surfaces(tasks, name):
     t = tasks[name]
     k = t.sample_contexts(5, _gen(1))
@@ -260,3 +260,80 @@ def test_reference_frame_normalizes_size(tasks):
         assert (d - disp[0]).abs().max() < 1e-15
     pc = e.plane.to_plane(disp[0] + e.plane.origin) - e.plane.to_plane(e.plane.origin)
     assert pc[:, 2].max() - pc[:, 2].min() == pytest.approx(1 / 40, abs=1e-12)  # h / (40 h)
+
+
+def test_ablation_line_geometry(tasks):
+    """The ablation line: starts spread over the wall's square about the nominal start, the line
+    3 cm long on the wall, leaving p_ref along its heading θ in the tangent frame."""
+    a = tasks["ablation"]
+    k = a.sample_contexts(40, _gen(6))
+    assert k.shape == (40, 5) and a.context_names == ["p_ref.x", "p_ref.y", "p_ref.z", "theta", "bias"]
+    assert k[:, 3].min() >= -math.pi and k[:, 3].max() <= math.pi and k[:, 3].max() - k[:, 3].min() > 5.0
+    p0 = torch.tensor(a.start_point, dtype=torch.float64)
+    assert a.mesh.distance(k[:, :3]).max() < 1e-12
+    spread = (k[:, :3] - p0).norm(dim=-1)
+    assert spread.max() < 0.03 and spread.max() > 0.012  # several cm of the wall
+    for kk in k[:4]:
+        c = a.ideal_curve(kk, 400)
+        length = float((c[1:] - c[:-1]).norm(dim=-1).sum())
+        assert length == pytest.approx(0.03, rel=0.02)
+        p, e1, e2, n = a.tangent_frame(kk)
+        d = c[20] - c[0]
+        d = d - (d @ n) * n
+        heading = math.atan2(float(d @ e2), float(d @ e1))
+        assert abs(math.remainder(heading - float(kk[3]), 2 * math.pi)) < 0.05
+
+
+def test_ablation_context_acts_nonlinearly():
+    """Issue 21's gate, on a small protocol: the ideal keyframes' affine residual in κ is at
+    least three times the demonstrations' own spread (the experiments report it on every seed)."""
+    from tdcr_torch.demos import generate, load_dataset
+    from tdcr_torch.evaluation.metrics import nonlinearity
+    import tempfile
+    from pathlib import Path
+
+    task = load_task("ablation")
+    with tempfile.TemporaryDirectory() as d:
+        generate(task, n=24, seed=0, out=Path(d), split="train")
+        demos = load_dataset(Path(d)).split("train")
+    K = torch.stack([x.context for x in demos])
+    T = torch.stack([x.keyframes(9) for x in demos])
+    g = nonlinearity(task, K, T)
+    assert 0.001 < g["demo_spread_m"] < 0.006, g
+    assert g["ratio"] >= 3.0, g
+    # the same statistic is two orders of magnitude smaller for the eight, whose curve is affine in
+    # its context (what is left, 0.07 mm, is the arc-length resampling of the keyframes)
+    e = load_task("eight")
+    Ke = e.sample_contexts(24, _gen(7))
+    from tdcr_torch.evaluation.metrics import oracle_keyframes
+
+    ge = nonlinearity(e, Ke, oracle_keyframes(e, Ke, 9))
+    assert ge["affine_residual_m"] < 0.01 * g["affine_residual_m"], (ge, g)
+
+
+@pytest.mark.slow
+def test_ablation_placements_reachable(tasks):
+    """The corners of the start square, each with the line in four headings, and random
+    contexts: the whole line is reached by IK to 1e-4 m."""
+    a = tasks["ablation"]
+    p0 = torch.tensor(a.start_point, dtype=torch.float64)
+    _, e1, e2, _ = a.tangent_frame(torch.cat((p0, torch.tensor([0.0, 1.0], dtype=torch.float64))))
+    ks = []
+    for u, v in ((-0.015, -0.015), (0.015, 0.015), (-0.015, 0.015), (0.015, -0.015)):
+        q = a.mesh.project((p0 + u * e1 + v * e2)[None])[0]
+        for th in (0.0, math.pi / 2, math.pi, -math.pi / 2):
+            ks.append(torch.cat((q, torch.tensor([th, 1.0], dtype=torch.float64))))
+    ks = torch.cat((torch.stack(ks), a.sample_contexts(4, _gen(8))))
+    err = _reach(a, ks, 13)
+    assert err.max() < 1e-4, err.max(1).values
+
+
+@pytest.mark.parametrize("mutate, field", [
+    (lambda d: d.update(theta_range=[1.0, 0.5]), "theta_range"),
+    (lambda d: d.update(length=-0.01), "length"),
+    (lambda d: d.update(location_spread=[0.03]), "location_spread"),
+    (lambda d: d.update(scale_range=[0.5, 1.5]), "scale_range"),
+])
+def test_ablation_config_errors_name_field_and_file(tmp_path, mutate, field):
+    d = yaml.safe_load((ROOT / "configs/tasks/ablation.yaml").read_text())
+    assert_yaml_error_names(tmp_path, d, mutate, field, load_task, "bad_task.yaml")

@@ -192,3 +192,38 @@ def test_pipeline_main_job_end_to_end(tmp_path, tiny_eight):
     assert (out / "report.md").read_text().startswith("# tdcr pipeline: eight")
     assert (out / "pipeline.png").stat().st_size > 10_000
     assert json.loads((out / "summary.json").read_text())["task"] == "eight"
+
+
+@pytest.mark.parametrize("standardize,batch", [(True, None), (False, 32)])
+def test_ensemble_equals_separate_loops(standardize, batch):
+    """train_ensemble (the experiments' stacked networks) trains each member as train_network
+    would alone: same initialisation, batch order and Adam; equal up to float32 rounding."""
+    from tdcr_torch.models import TrajectoryNetwork
+    from tdcr_torch.training.loop import train_ensemble, train_network
+
+    g = torch.Generator().manual_seed(1)
+    E = 3
+    K = torch.rand(E, 50, 6, generator=g, dtype=torch.float64)
+    K[..., -1] = 1
+    T = 0.05 * torch.rand(E, 50, 9, 3, generator=g, dtype=torch.float64)
+
+    def make(e):
+        torch.manual_seed(100 + e)
+        net = TrajectoryNetwork(6, 9, 2, 32, standardize=standardize)
+        net.set_scaling(K[e], T[e])
+        return net
+
+    sep = [train_network(make(e), K[e].float(), T[e].float(), lr=0.01, epochs=20, batch_size=batch, seed=7 + e)
+           for e in range(E)]
+    ens = train_ensemble([make(e) for e in range(E)], K.float(), T.float(), lr=0.01, epochs=20, batch_size=batch,
+                         seeds=[7 + e for e in range(E)])
+    moved = 0.0
+    for e in range(E):
+        init = make(e).state_dict()
+        for k, v in sep[e].state.items():
+            if v.is_floating_point():
+                torch.testing.assert_close(ens[e].state[k], v, atol=2e-6, rtol=0)
+                moved = max(moved, float((v - init[k]).abs().max()))
+    assert moved > 1e-2  # they trained
+    with pytest.raises(ValueError, match="train_ensemble"):
+        train_ensemble([make(0)], K.float(), T.float(), lr=0.01, epochs=1, seeds=[0])

@@ -51,7 +51,7 @@ from ..tasks.clearance import PENETRATION_LIMIT
 from .frechet import frechet
 
 __all__ = ["execute_from_rest", "reference_displacement", "eight_scores", "keyframe_scores", "oracle_keyframes",
-           "dense_execution", "Metric", "KeyframeFrechet", "ReferenceDisplacement", "ReferenceCurve",
+           "nonlinearity", "dense_execution", "Metric", "KeyframeFrechet", "ReferenceDisplacement", "ReferenceCurve",
            "reference_curve", "spread_to_ideal", "motion_metrics", "PENETRATION_LIMIT"]
 
 
@@ -120,6 +120,24 @@ def spread_to_ideal(task: Task, contexts: Tensor, tips: list[Tensor], m: int = 1
     return frechet(A, B)
 
 
+def nonlinearity(task: Task, contexts: Tensor, keyframes: Tensor) -> dict[str, float]:
+    """How nonlinearly a task's context acts, against how precisely people trace it, on
+    demonstrations ``contexts (n, k)`` with ``keyframes (n, M, 3)`` (m):
+
+    * ``affine_residual_m``: the RMS distance of the ideal curve's M keyframes to their best
+      affine fit in κ (minimum-norm least squares, so dependent context columns are harmless),
+    * ``demo_spread_m``: the RMS distance of the demonstrations' keyframes to the ideal ones,
+    * ``ratio``: the first over the second (≥ 3: the context's nonlinearity stands well above
+      the demonstrations' own noise; issue 21's gate for the ablation line)."""
+    K = task.check_context(contexts)
+    ideal = oracle_keyframes(task, K, keyframes.shape[-2])
+    Y = ideal.reshape(len(K), -1)
+    fit = K @ (torch.linalg.pinv(K, rtol=1e-10) @ Y)
+    res = float((Y - fit).reshape(ideal.shape).norm(dim=-1).pow(2).mean().sqrt())
+    spread = float((keyframes.double() - ideal).norm(dim=-1).pow(2).mean().sqrt())
+    return {"affine_residual_m": res, "demo_spread_m": spread, "ratio": res / spread if spread > 0 else float("inf")}
+
+
 def reference_displacement(task: Task, contexts: Tensor, keyframes: Tensor) -> Tensor:
     """``d̄ (M, 3)``: the mean displacement from the first keyframe, in the reference frame, of
     training keyframes ``(n, M, 3)`` with contexts ``(n, k)``."""
@@ -155,6 +173,9 @@ class Metric:
 
     name = "metric"
     needs_training = False
+    #: what the executed ideal curve's keyframes are under this metric, the name of their row in
+    #: the experiments: ``oracle`` where they are a floor, ``reference`` where not
+    ideal_label = "oracle"
 
     def __init__(self, task: Task, train_contexts: Tensor | None = None, train_keyframes: Tensor | None = None):
         self.task = task
@@ -165,6 +186,10 @@ class Metric:
         demonstrations' keyframes) for ``contexts (n, k)`` against the held-out demonstrations'
         ``keyframes (n, M, 3)``."""
         raise NotImplementedError
+
+    def secondary(self, contexts: Tensor, tips: Tensor, keyframes: Tensor) -> dict[str, Tensor]:
+        """Scores reported beside the paper's (column name -> ``(n,)``, m); none by default."""
+        return {}
 
     def human_band(self, contexts: Tensor, keyframes: Tensor) -> dict[str, Tensor] | None:
         """The demonstrations' own scores, ``{"train": (n_train,), "held_out": (n,)}``, where the
@@ -203,10 +228,17 @@ class KeyframeFrechet(Metric):
 class ReferenceDisplacement(Metric):
     """The authors' eight score (:func:`eight_scores`) against the reference displacement ``d̄`` of
     the training demonstrations (:func:`reference_displacement`); the human band is the
-    demonstrations' own score, training and held out."""
+    demonstrations' own score, training and held out.
+
+    It scores the shape of the displacement from the executed start only, so it cannot see where
+    the eight is drawn, and the ideal curve is no floor under it (a model's eight can match the
+    training demonstrations' mean displacement better than the ideal eight does): its row is the
+    ``reference``. Beside it, :meth:`secondary` gives the position-aware score: the keyframe
+    Fréchet distance to the held-out demonstration in the robot frame (``position_m``)."""
 
     name = "eight_reference_frechet"
     needs_training = True
+    ideal_label = "reference"
 
     @property
     def displacement(self) -> Tensor:
@@ -219,6 +251,9 @@ class ReferenceDisplacement(Metric):
 
     def __call__(self, contexts, tips, keyframes=None):
         return eight_scores(self.task, contexts, tips, self.displacement)
+
+    def secondary(self, contexts, tips, keyframes):
+        return {"position_m": keyframe_scores(tips, keyframes)}
 
     def human_band(self, contexts, keyframes):
         return {"train": self(self.train_contexts, self.train_keyframes), "held_out": self(contexts, keyframes)}

@@ -246,7 +246,7 @@ def plot_scores_against_d(summary: dict, path: str | Path, title: str, models=No
                           dashed=(), panel_size=(5.5, 4.2)) -> Path:
     """Scores against the number of training demonstrations D, one panel per task, a line per
     model (``models``, in that order; default every model, sorted): the mean with ± the std of
-    the run means. ``summary``: ``(task, model, arch, D) -> {"mean", "std_runs", ...}`` (m);
+    the dataset seeds' means. ``summary``: ``(task, model, arch, D) -> {"mean", "std_seeds", ...}`` (m);
     models in ``dashed`` (or starting with ``human``) are drawn dashed (controls and bands)."""
     plt = _plt()
     tasks = sorted({k[0] for k in summary})
@@ -259,7 +259,7 @@ def plot_scores_against_d(summary: dict, path: str | Path, title: str, models=No
                 continue
             style = dict(ls="--") if m.startswith("human") or m in dashed else {}
             ax.errorbar([k[3] for k in ks], [1e3 * summary[k]["mean"] for k in ks],
-                        yerr=[1e3 * summary[k]["std_runs"] for k in ks], marker="o", capsize=3, label=m, **style)
+                        yerr=[1e3 * summary[k]["std_seeds"] for k in ks], marker="o", capsize=3, label=m, **style)
         ax.set_xlabel("training demonstrations D")
         ax.set_ylabel(ylabel)
         ax.set_title(t, fontsize=9)
@@ -271,7 +271,7 @@ def plot_scores_against_d(summary: dict, path: str | Path, title: str, models=No
 
 def plot_score_bars(summary: dict, path: str | Path, title: str) -> Path:
     """Horizontal bars of the scores, one panel per task, a bar per (model, architecture): the
-    mean with ± the std of the run means (``summary`` as in :func:`plot_scores_against_d`)."""
+    mean with ± the std of the dataset seeds' means (``summary`` as in :func:`plot_scores_against_d`)."""
     plt = _plt()
     tasks = sorted({k[0] for k in summary})
     fig, axes = plt.subplots(1, len(tasks), figsize=(7 * len(tasks), 4.5), squeeze=False)
@@ -279,7 +279,7 @@ def plot_score_bars(summary: dict, path: str | Path, title: str) -> Path:
         ks = sorted((k for k in summary if k[0] == t), key=lambda k: (k[1], k[2]))
         labels = [f"{k[1]} {k[2]}".strip() for k in ks]
         y = np.array([summary[k]["mean"] for k in ks]) * 1e3
-        e = np.array([summary[k]["std_runs"] for k in ks]) * 1e3
+        e = np.array([summary[k]["std_seeds"] for k in ks]) * 1e3
         ax.barh(range(len(ks)), y, xerr=e, color="tab:blue", alpha=0.7)
         ax.set_yticks(range(len(ks)))
         ax.set_yticklabels(labels, fontsize=7)

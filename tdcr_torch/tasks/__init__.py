@@ -13,6 +13,7 @@ from typing import Any, Mapping
 
 import yaml
 
+from .ablation import AblationTask
 from .base import ContextField, Protocol, Task, polyline_length, resample_polyline
 from .double_sphere import DoubleSphereTask
 from .eight import EightTask
@@ -20,11 +21,11 @@ from .config import fail
 from .geometry import Plane, Sphere, SphereUnion, Surface, TriangleMesh, parse_transform
 from .pleural import PleuralTask
 
-__all__ = ["Task", "ContextField", "Protocol", "EightTask", "DoubleSphereTask", "PleuralTask", "TASKS",
+__all__ = ["Task", "ContextField", "Protocol", "EightTask", "DoubleSphereTask", "PleuralTask", "AblationTask", "TASKS",
            "load_task", "task_from_dict", "Plane", "Sphere", "SphereUnion", "Surface", "TriangleMesh",
            "resample_polyline", "polyline_length", "parse_transform"]
 
-TASKS = {"eight": EightTask, "double_sphere": DoubleSphereTask, "pleural": PleuralTask}
+TASKS = {"eight": EightTask, "double_sphere": DoubleSphereTask, "pleural": PleuralTask, "ablation": AblationTask}
 
 
 def task_from_dict(d: Mapping[str, Any], source: str = "<task config>", base_dir: Path | None = None) -> Task:

@@ -268,6 +268,15 @@ class Task:
         """Start point ``p_ref (3,)`` of a context."""
         return self.check_context(kappa)[..., :3]
 
+    def recorded_context(self, kappa: Tensor, first: Tensor) -> Tensor:
+        """The authors' context variant: ``kappa (..., k)`` with its start ``p_ref`` replaced by
+        the demonstration's recorded first keyframe ``first (..., 3)`` (m; their
+        ``obs[:3] = e_v[i*round_num]``). Tasks whose context does not begin with the start
+        override this."""
+        k = self.check_context(kappa).clone()
+        k[..., :3] = first.to(k)
+        return k
+
     def to_reference(self, kappa: Tensor, p: Tensor) -> Tensor:
         """Map points ``(..., P, 3)`` of a demonstration under ``kappa`` into the task's
         reference frame (the identity unless a task defines a normalization)."""

@@ -189,10 +189,16 @@ class PleuralTask(Task):
         curve[0] = curve[-1] = dense[0]
         return curve
 
+    def start_probes(self, p, e1, e2):
+        """Where a nominal start ``p`` (with its tangent axes) must reach to be usable: the
+        diamond's other corners (at s = 1). ``(P, 3)``."""
+        a, b = self.half_diagonals
+        return torch.stack((p + a * e1 + b * e2, p + 2 * a * e1, p + a * e1 - b * e2))
+
     def choose_start(self, n_candidates: int = 96, seed: int = 0) -> torch.Tensor:
         """A reachable nominal start on the (unscaled) mesh: IK from rest to a spread of
-        surface points (face centroids, inward side); among those reached to 1e-4 m whose diamond
-        corners are reached too, the one nearest the centroid of the reached set."""
+        surface points (face centroids, inward side); among those reached to 1e-4 m whose
+        :meth:`start_probes` (the diamond's corners) are reached too, the one nearest the centroid of the reached set."""
         from ..robot import TendonRobot
         from ..robot.ik import solve_ik
 
@@ -211,9 +217,7 @@ class PleuralTask(Task):
         good = []
         for p, q0 in zip(pts, res.q[ok]):
             _, n, e1, e2 = self._frame(m, p)
-            a, b = self.half_diagonals
-            corners = torch.stack((p + a * e1 + b * e2, p + 2 * a * e1, p + a * e1 - b * e2))
-            corners = m.project(corners)
+            corners = m.project(self.start_probes(p, e1, e2))
             r2 = solve_ik(robot, corners, q0, restarts=1, seed=seed)
             good.append(bool((r2.error < 1e-4).all()))
         good = torch.tensor(good)

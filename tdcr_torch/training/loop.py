@@ -19,7 +19,7 @@ from torch import Tensor
 
 from .robot_loss import RobotObjective
 
-__all__ = ["TrainResult", "train_network"]
+__all__ = ["TrainResult", "train_network", "train_ensemble"]
 
 
 @dataclass
@@ -82,3 +82,64 @@ def train_network(net: torch.nn.Module, contexts: Tensor, waypoints: Tensor, *, 
             terms = {k: float(t.detach()) for k, t in step.items()}
     state = best_state if best_state is not None else net.state_dict()
     return TrainResult(state=state, epoch=best_epoch, val_tip_mse=best, train_s=time.perf_counter() - t0, terms=terms)
+
+
+def train_ensemble(nets: list, contexts: Tensor, waypoints: Tensor, *, lr: float, epochs: int,
+                   batch_size: int | None = None, seeds: list[int]) -> list[TrainResult]:
+    """Train ``E`` networks of one architecture side by side on the tip MSE, each on its own data:
+    member ``e`` is :func:`train_network` of ``nets[e]`` on ``contexts[e] (n, k)`` ->
+    ``waypoints[e] (n, M, 3)`` with seed ``seeds[e]`` (its own batch order), computed as one
+    stacked model (``torch.func.stack_module_state`` and ``vmap`` of the layers; Adam is
+    elementwise, so each member's update is its own). Equal to the separate loops up to rounding
+    (``tests/test_training.py``); one Python step serves ``E`` networks.
+
+    Args:
+        nets: ``E`` :class:`~tdcr_torch.models.mlp.TrajectoryNetwork` of one architecture,
+            initialised and scaled (:meth:`set_scaling`) by the caller; trained in place.
+        contexts: ``(E, n, k)``; waypoints: ``(E, n, M, 3)`` (m), in the networks' dtype.
+        lr, epochs, batch_size: as :func:`train_network`.
+        seeds: ``E`` batch-order seeds.
+    """
+    import copy
+
+    from torch.func import functional_call, stack_module_state, vmap
+
+    E, n = contexts.shape[:2]
+    if len(nets) != E or len(seeds) != E or waypoints.shape[:2] != (E, n):
+        raise ValueError(f"train_ensemble: {len(nets)} networks, {len(seeds)} seeds, contexts {tuple(contexts.shape)}, "
+                         f"waypoints {tuple(waypoints.shape)}: expected E of each")
+    M = waypoints.shape[2]
+    batch = n if batch_size is None else int(batch_size)
+    t0 = time.perf_counter()
+    with torch.no_grad():  # each member's standardization, outside the stacked layers
+        Z = torch.stack([net._in(k) for net, k in zip(nets, contexts)])
+        t_std = torch.stack([net.traj_std.to(waypoints) for net in nets])[:, None, None, :]
+        t_mean = torch.stack([net.traj_mean.to(waypoints) for net in nets])[:, None, None, :]
+        Z = Z.to(nets[0].net[0].weight.dtype)
+    params, _ = stack_module_state([net.net for net in nets])
+    params = {k: v.detach().requires_grad_() for k, v in params.items()}
+    base = copy.deepcopy(nets[0].net).to("meta")
+    layers = vmap(lambda p, z: functional_call(base, p, (z,)))
+    opt = torch.optim.Adam(params.values(), lr=lr, fused=True)
+    gens = [torch.Generator().manual_seed(s) for s in seeds]
+    rows = torch.arange(E)[:, None]
+    for _ in range(epochs):
+        perm = (torch.stack([torch.randperm(n, generator=g) for g in gens]) if batch < n
+                else torch.arange(n).expand(E, n))
+        for i in range(0, n, batch):
+            idx = perm[:, i:i + batch]
+            opt.zero_grad(set_to_none=True)
+            y = layers(params, Z[rows, idx]).to(waypoints.dtype)
+            y = y.reshape(E, -1, M, 3) * t_std + t_mean
+            mse = ((y - waypoints[rows, idx]) ** 2).mean(dim=(1, 2, 3))  # each member's tip MSE
+            mse.sum().backward()
+            opt.step()
+    wall = (time.perf_counter() - t0) / E
+    out = []
+    with torch.no_grad():
+        for e, net in enumerate(nets):
+            for name, p in net.net.named_parameters():
+                p.copy_(params[name][e])
+            out.append(TrainResult(state=net.state_dict(), epoch=epochs, val_tip_mse=math.inf, train_s=wall,
+                                   terms={"loss": float(mse[e]), "tip_mse": float(mse[e])}))
+    return out

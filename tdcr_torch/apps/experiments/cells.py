@@ -11,7 +11,7 @@ import torch
 from ...demos import load_dataset
 from ...evaluation.metrics import dense_execution, execute_from_rest, oracle_keyframes
 from ...robot import TendonRobot
-from .controls import UNREACHABLE_M, Run
+from .controls import UNREACHABLE_M, NetworkJobs, Run
 from .data import dataset, dataset_dir
 
 __all__ = ["cells"]
@@ -19,7 +19,13 @@ __all__ = ["cells"]
 
 def cells(spec, budget, cache: Path, pool=None, figures: list | None = None):
     """Yields the result rows (dicts) of experiment ``spec`` under ``budget``; networks train in
-    ``pool`` (a process pool) when given; ``figures`` collects the 3-D execution panels."""
+    ``pool`` (a process pool) when given; ``figures`` collects the 3-D execution panels.
+
+    Every cell's models are requested first (the networks queue in ``pool``, grouped by
+    :class:`~.controls.NetworkJobs`), then the cells are executed and scored D by D, each as
+    soon as its networks are trained, while the workers train the later ones."""
+    jobs = NetworkJobs(budget, pool)
+    plan = []
     for task_name in spec.tasks:
         robot = None
         for seed in range(budget.seeds):
@@ -27,30 +33,41 @@ def cells(spec, budget, cache: Path, pool=None, figures: list | None = None):
             robot = robot or TendonRobot(task.robot)
             d_list = spec.d_values(budget, task_name)
             for D in d_list:
-                runs = spec.runs(task, train, D, seed, budget, pool, spec)
-                metric = task.metric(train.contexts[:D], train.keyframes[:D])
-                base = {"task": task_name, "n_demos": D, "dataset_seed": seed}
-                if spec.controls:
-                    oracle = oracle_keyframes(task, test.contexts, task.protocol.keyframes)
-                    runs.append(Run("oracle", "", 0, lambda x, o=oracle: o))
-                    # the human band: the demonstrations scored by the same metric
-                    for split, s in (metric.human_band(test.contexts, test.keyframes) or {}).items():
-                        for i, v in enumerate(s.tolist()):
-                            yield {"task": task_name, "model": f"human_{split}", "arch": "", "n_demos": D,
-                                   "run": seed, "dataset_seed": seed, "init": 0, "context_index": i, "score_m": v}
+                runs = []
+                for start in spec.context_starts:  # the authors' recorded start beside the nominal one
+                    for r in spec.runs(task, train.seen_as(start), D, seed, budget, jobs, spec):
+                        if start != "nominal":
+                            r.model, r.start = f"{r.model} ({start} start)", start
+                        runs.append(r)
                 figure = None
                 if figures is not None and spec.figure_run is not None and seed == 0 and D == max(d_list):
                     figure = (figures, dataset_dir(cache, task_name, seed, budget))
-                yield from _score(spec, budget, task, robot, metric, test, runs, base, figure)
+                plan.append((task_name, d_list.index(D), seed, task, robot, train, test, D, runs, figure))
+    jobs.submit()
+    plan.sort(key=lambda c: (spec.tasks.index(c[0]), c[1], c[2]))  # task, D, seed: the order the groups finish
+    for task_name, _, seed, task, robot, train, test, D, runs, figure in plan:
+        metric = task.metric(train.contexts[:D], train.keyframes[:D])
+        base = {"task": task_name, "n_demos": D, "dataset_seed": seed}
+        if spec.controls:
+            oracle = oracle_keyframes(task, test.contexts, task.protocol.keyframes)
+            runs.append(Run(metric.ideal_label, "", 0, lambda x, o=oracle: o))  # oracle (a floor) or reference
+            # the human band: the demonstrations scored by the same metric
+            for split, s in (metric.human_band(test.contexts, test.keyframes) or {}).items():
+                for i, v in enumerate(s.tolist()):
+                    yield {"task": task_name, "model": f"human_{split}", "arch": "", "n_demos": D,
+                           "run": seed, "dataset_seed": seed, "init": 0, "context_index": i, "score_m": v}
+        yield from _score(spec, budget, task, robot, metric, test, runs, base, figure)
 
 
 def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict, figure):
     """Execute every run's waypoints for the test contexts in one batched IK call, score them and
     yield a row per run and context."""
     n = len(test.contexts)
-    W = torch.cat([r.predict(test.contexts) for r in runs])
+    W = torch.cat([r.predict(test.inputs(r.start)) for r in runs])
     q_all, E_all, err_all = execute_from_rest(robot, W)
-    s_all = metric(test.contexts.repeat(len(runs), 1), E_all, test.keyframes.repeat(len(runs), 1, 1))
+    K_all, T_all = test.contexts.repeat(len(runs), 1), test.keyframes.repeat(len(runs), 1, 1)
+    s_all = metric(K_all, E_all, T_all)
+    extra_all = metric.secondary(K_all, E_all, T_all)
     for r_i, r in enumerate(runs):
         sl = slice(r_i * n, (r_i + 1) * n)
         s, E, err, q = s_all[sl], E_all[sl], err_all[sl], q_all[sl]
@@ -65,7 +82,8 @@ def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict,
             row = {"task": base["task"], "model": r.model, "arch": r.arch, "n_demos": base["n_demos"],
                    "run": base["dataset_seed"] * max(1, budget.inits) + r.init, "dataset_seed": base["dataset_seed"],
                    "init": r.init, "context_index": i, "score_m": float(s[i]), "max_ik_error_m": float(err[i].max())}
-            extra = {"unreachable_share": float((err[i] > UNREACHABLE_M).double().mean()), **r.stats}
+            extra = {"unreachable_share": float((err[i] > UNREACHABLE_M).double().mean()), **r.statistics(),
+                     **{c: float(v[sl][i]) for c, v in extra_all.items()}}
             row.update({c: extra[c] for c in spec.columns})
             row["executed"] = E[i].tolist()
             yield row

@@ -35,14 +35,20 @@ DEVIATIONS = [
      "epochs), both reported", ""),
     ("context start", "κ holds each demonstration's *recorded* first keyframe (`obs[:3] = e_v[i*round_num]`), for "
      "training and for the sphere / anatomy tests, so a test input carries the held-out demonstration's true start",
-     "κ holds the task's nominal start point p_ref (the context the demonstration was asked for)", "a planner is "
-     "asked for a task before it is demonstrated; the recorded start is not known at test time"),
+     "κ holds the task's nominal start point p_ref (the context the demonstration was asked for); Fig. 5 also "
+     "reports every model with the authors' recorded start (`<model> (recorded start)`, `context_start` in "
+     "`apps/experiments/data.py`) and the claims compare the two", "a planner is asked for a task before it is "
+     "demonstrated; the recorded start is not known at test time"),
     ("ridge intercept", "`sklearn.linear_model.Ridge(alpha=0.01)`: `fit_intercept=True`, an unpenalized intercept "
      "beside κ's constant 1", "the constant 1 in κ is the only intercept, penalized like every weight "
      "(`fit_intercept=False`); `linear_ols` (α = 0, minimum-norm least squares) is the unpenalized control",
      "the paper's formulation T' = κW; the control shows what the penalty costs"),
     ("human band", "the training demonstrations scored against their own mean (in-sample)", "that (`human_train`) and "
      "the held-out demonstrations (`human_held_out`)", "the held-out band is what a new demonstration scores"),
+    ("eight score", "the paper's score only (it compares the displacement from the executed start, blind to where "
+     "the eight is drawn); the ideal curve's score called a floor", "that, with a position-aware score beside it "
+     "(keyframe Fréchet to the held-out demonstration in the robot frame, `position score`); the ideal curve's "
+     "row is `reference`", "under the paper's score a model can beat the ideal eight, so it is no floor"),
     ("eight plane", "the plane y = −0.12 m (x–z axes)", "a plane tilted 0.9 rad along the paper_plane robot's "
      "reachable shell; the reference map along its axes", "this robot model's workspace"),
     ("double sphere layout", "spheres stacked on a table in front of the robot (layout not published)", "the "
@@ -136,6 +142,39 @@ def _claims(rows_by_report: dict[str, list[dict]]) -> list[tuple]:
                     out.append((f"the network is best on the {t.replace('_', ' ')}", f"{recipe}, {reading}",
                                 verdict(list(ps.values()), below=True),
                                 "; ".join(f"{recipe} − {m}: {p.text()}" for m, p in ps.items()), nums))
+        for t in ("double_sphere", "pleural"):  # the authors' context variant beside the nominal one
+            Ds = sorted({r["n_demos"] for r in rows if r["task"] == t})
+            if not Ds:
+                continue
+            for m in PAPER_MODELS:
+                rec, nom = (seed_means(rows, t, name, _arch(m), Ds[-1]) for name in (f"{m} (recorded start)", m))
+                if rec and nom:
+                    p = paired(rec, nom)
+                    out.append((f"(deviation) the recorded start lowers the test error on the "
+                                f"{t.replace('_', ' ')}", m, verdict([p], below=True),
+                                f"{m} (recorded start) − {m}: {p.text()}",
+                                f"recorded {mm(float(np.mean(list(rec.values()))))}; nominal "
+                                f"{mm(float(np.mean(list(nom.values()))))}"))
+    if "nonlinear" in rows_by_report:
+        rows = rows_by_report["nonlinear"]
+        Ds = sorted({r["n_demos"] for r in rows})
+        for D in Ds:
+            sm = lambda m, D=D: seed_means(rows, "ablation", m, _arch(m), D)  # noqa: E731
+            have = [m for m in PAPER_MODELS + CONTROLS + ("oracle",) if sm(m)]
+            mean = lambda m, D=D: float(np.mean(list(sm(m, D).values())))  # noqa: E731
+            nums = "; ".join(f"{m} {mm(mean(m))}" for m in sorted(have, key=mean))
+            for m in ("kernel_ridge", "mlp_authors", "mlp_project", "gmr"):
+                if m in have and "linear_ols" in have:
+                    p = paired(sm(m), sm("linear_ols"))
+                    out.append((f"the ablation line (D = {D}): a nonlinear model beats the affine fit", m,
+                                verdict([p], below=True), f"{m} − linear_ols: {p.text()}", nums))
+            for recipe in ("mlp_authors", "mlp_project"):
+                for reading, pool in (("paper's models", PAPER_MODELS), ("with the controls", PAPER_MODELS + CONTROLS)):
+                    ps = {m: paired(sm(recipe), sm(m)) for m in pool if not m.startswith("mlp") and m in have}
+                    if ps:
+                        out.append((f"the network is best on the ablation line (D = {D})", f"{recipe}, {reading}",
+                                    verdict(list(ps.values()), below=True),
+                                    "; ".join(f"{recipe} − {m}: {p.text()}" for m, p in ps.items()), nums))
     return out
 
 
@@ -151,7 +190,10 @@ def write_claims(out: str | Path = "reports") -> Path:
              "- [Fig. 3](fig3.md): error against the number of demonstrations on the eight",
              "- [Fig. 5](fig5.md): the double sphere and the anatomy"] + (
              ["- [Training through the robot](robot.md) (`tdcr experiments robot`, not one of the paper's): tip MSE "
-              "alone vs + L_config / L_exec"] if (out / "robot.md").exists() else []) + ["", "## Claims", "",
+              "alone vs + L_config / L_exec"] if (out / "robot.md").exists() else []) + (
+             ["- [The ablation line](nonlinear.md) (`tdcr experiments nonlinear`, not one of the paper's): a task whose "
+              "context acts nonlinearly, and which model learns it"] if (out / "nonlinear.md").exists() else []) + [
+             "", "## Claims", "",
              "Each claim is a paired comparison over dataset seeds (the same demonstrations and test contexts): "
              "per seed, each model's mean over test contexts and network initialisations (initialisations "
              "averaged inside a seed, seeds the replicates), then the mean difference with its 95 % Student-t "
@@ -162,7 +204,7 @@ def write_claims(out: str | Path = "reports") -> Path:
              "unpenalized affine fit; `gmr`), which the paper did not run.", "",
              "| the paper's claim | reading | verdict | paired statistic, 95 % CI over dataset seeds | means (mm) |",
              "|---|---|---|---|---|"]
-    rows = {n: _rows(out / f"{n}.csv") for n in PAPER if (out / f"{n}.csv").exists()}
+    rows = {n: _rows(out / f"{n}.csv") for n in PAPER + ("nonlinear",) if (out / f"{n}.csv").exists()}
     lines += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in _claims(rows)]
     lines += ["", "## Deviations from the paper and the authors' code", "",
               "| what | paper / authors' code | here | why |", "|---|---|---|---|"]

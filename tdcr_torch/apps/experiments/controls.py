@@ -17,7 +17,8 @@ from ...robot import TendonRobot
 from ...training.loop import train_network
 from .data import Split
 
-__all__ = ["UNREACHABLE_M", "Run", "ZOO", "RECIPES", "ROBOT_VARIANTS", "paper_runs", "robot_runs", "gmr", "robot_settings"]
+__all__ = ["UNREACHABLE_M", "Run", "ZOO", "RECIPES", "ROBOT_VARIANTS", "paper_runs", "robot_runs", "gmr", "robot_settings",
+           "NetworkJobs"]
 
 #: closed-form models and controls: name -> (registry kind, hyperparameters); the authors' values,
 #: nothing selected on test contexts; ``linear_ols`` is the unpenalized affine fit
@@ -47,26 +48,138 @@ ROBOT_VARIANTS = {"mlp_tip": (False, False), "mlp_config": (True, False), "mlp_e
 @dataclass
 class Run:
     """One model of a cell: its name, architecture (``""`` for closed forms), initialisation index,
-    predictor ``contexts (n, k) -> waypoints (n, M, 3)`` (float64) and training statistics."""
+    predictor ``contexts (n, k) -> waypoints (n, M, 3)`` (float64), training statistics (a
+    dict, or a callable giving it once the model is trained) and the context start it was
+    trained and is tested with."""
 
     model: str
     arch: str
     init: int
     predict: Callable
-    stats: dict = field(default_factory=dict)
+    stats: dict | Callable[[], dict] = field(default_factory=dict)
+    start: str = "nominal"  # the contexts it sees (:data:`~.data.CONTEXT_STARTS`)
+
+    def statistics(self) -> dict:
+        return self.stats() if callable(self.stats) else self.stats
 
 
-def _train_paper_network(K, T, depth, width, recipe: str, seed: int, budget) -> tuple:
-    """Train one network (a worker-process job, one thread: the batches are tiny, and two such
-    jobs run side by side on the two cores); returns ``(hparams, state_dict)``."""
+class _Pending:
+    """A network's predictor that waits for its training result on first use: ``result()``
+    gives ``(hparams, state_dict[, stats])``."""
+
+    def __init__(self, K, T, result: Callable[[], tuple]):
+        self._K, self._T, self._result, self._net = K, T, result, None
+
+    def _resolve(self):
+        if self._net is None:
+            self._out = self._result()
+            self._net = _predictor(self._K, self._T, self._out)
+        return self._out
+
+    def __call__(self, k):
+        self._resolve()
+        return self._net(k)
+
+    def stats(self) -> dict:
+        out = self._resolve()
+        return out[2] if len(out) > 2 else {}
+
+
+class _Lazy:
+    """A predictor made by ``make()`` on first use."""
+
+    def __init__(self, make: Callable[[], Callable]):
+        self._make, self._p = make, None
+
+    def __call__(self, k):
+        self._p = self._p or self._make()
+        return self._p(k)
+
+
+def _has_gmr() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("gmr") is not None
+
+
+def _data_key(K, T) -> str:
+    import hashlib
+
+    h = hashlib.sha1()
+    for x in (K, T):
+        h.update(str(tuple(x.shape)).encode())
+        h.update(x.detach().to(torch.float64).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+#: trained paper networks of this process, by (recipe, depth, width, seed, epochs, data):
+#: ``tdcr experiments all`` trains a network that two experiments share (Table I's and Fig. 3's
+#: 2×128 at D = 50) once
+_TRAINED: dict[tuple, tuple] = {}
+
+
+class NetworkJobs:
+    """The paper networks of one experiment, requested cell by cell and then trained in groups:
+    the networks of one recipe, architecture and D across dataset seeds and initialisations
+    train as one stacked model (:func:`~tdcr_torch.training.loop.train_ensemble`), a group per
+    worker-process job. A network already trained in this process (:data:`_TRAINED`) is reused."""
+
+    def __init__(self, budget, pool=None):
+        self.budget, self.pool = budget, pool
+        self.groups: dict[tuple, list] = {}
+        self.futures: dict[tuple, object] = {}
+
+    def request(self, K, T, depth: int, width: int, recipe: str, seed: int) -> _Pending:
+        epochs = getattr(self.budget, RECIPES[recipe].epochs)
+        key = (recipe, depth, width, seed, epochs, _data_key(K, T))
+        if key not in _TRAINED:
+            gk = (recipe, depth, width, epochs, tuple(K.shape), tuple(T.shape))
+            members = self.groups.setdefault(gk, [])
+            if key not in [m[0] for m in members]:
+                members.append((key, K, T, seed))
+        return _Pending(K, T, lambda: self._get(key))
+
+    def submit(self) -> None:
+        """Start every group's training (in the process pool; without one, each group trains
+        when first needed)."""
+        pool = self.pool
+        for gk, members in self.groups.items():
+            recipe, depth, width, epochs = gk[:4]
+            args = ([(K, T, s) for _, K, T, s in members], depth, width, recipe, epochs)
+            self.futures[gk] = pool.submit(_train_paper_group, *args) if pool is not None else args
+
+    def _get(self, key) -> tuple:
+        if key not in _TRAINED:
+            for gk, members in self.groups.items():
+                keys = [m[0] for m in members]
+                if key in keys:
+                    f = self.futures[gk]
+                    res = f.result() if hasattr(f, "result") else _train_paper_group(*f)
+                    _TRAINED.update(zip(keys, res))
+                    break
+        return _TRAINED[key]
+
+
+def _train_paper_group(members, depth, width, recipe: str, epochs: int) -> list[tuple]:
+    """Train a group of networks of one architecture and recipe (a worker-process job, one thread:
+    two such jobs run side by side on the two cores): ``members`` are ``(K, T, seed)``, each
+    network initialised under ``torch.manual_seed(seed)`` and batched in that seed's order.
+    Returns ``[(hparams, state_dict)]``."""
+    from ...training.loop import train_ensemble
+
     torch.set_num_threads(1)
-    torch.manual_seed(seed)
     rc = RECIPES[recipe]
-    net = TrajectoryNetwork(K.shape[1], T.shape[1], depth=depth, width=width, standardize=rc.standardize)
-    net.set_scaling(K, T)
-    res = train_network(net, K.float(), T.float(), lr=rc.lr, epochs=getattr(budget, rc.epochs), batch_size=rc.batch,
-                        seed=seed)
-    return {"depth": depth, "width": width, "standardize": rc.standardize}, res.state
+    nets = []
+    for K, T, seed in members:
+        torch.manual_seed(seed)
+        net = TrajectoryNetwork(K.shape[1], T.shape[1], depth=depth, width=width, standardize=rc.standardize)
+        net.set_scaling(K, T)
+        nets.append(net)
+    K = torch.stack([m[0] for m in members]).float()
+    T = torch.stack([m[1] for m in members]).float()
+    res = train_ensemble(nets, K, T, lr=rc.lr, epochs=epochs, batch_size=rc.batch, seeds=[m[2] for m in members])
+    hp = {"depth": depth, "width": width, "standardize": rc.standardize}
+    return [(hp, r.state) for r in res]
 
 
 def _predictor(K, T, hp_state) -> Callable:
@@ -126,43 +239,42 @@ def _closed_form(name: str, K, T) -> Callable:
     return lambda x, m=m: m(x).detach().double()
 
 
-def paper_runs(task, train: Split, D: int, seed: int, budget, pool, spec) -> list[Run]:
+def paper_runs(task, train: Split, D: int, seed: int, budget, jobs, spec) -> list[Run]:
     """The models of a cell of the paper's experiments, trained on the first ``D`` training
     demonstrations: the closed forms of :data:`ZOO`, GMR (where ``gmr`` is installed) and the
     networks ``mlp_<recipe>`` (one per architecture of ``spec.archs(budget)`` and
-    initialisation, trained in ``pool`` when given)."""
+    initialisation, requested from ``jobs``, a :class:`NetworkJobs`: they predict once trained)."""
     tr = train.rows(0, D)
     K, T = tr.contexts, tr.keyframes
-    out, jobs = [], []
+    out = []
     for name in spec.models:
         if name in ZOO:
             out.append(Run(name, "", 0, _closed_form(name, K, T)))
         elif name == "gmr":
-            p = gmr(K, T, seed)
-            if p is not None:
-                out.append(Run(name, "", 0, p))
+            if _has_gmr():  # fitted (with its cross-validation) when the cell is scored
+                out.append(Run(name, "", 0, _Lazy(lambda K=K, T=T, s=seed: gmr(K, T, s))))
         else:  # mlp_<recipe>
             for depth, width in spec.archs(budget):
                 for i in range(budget.inits):
-                    args = (K, T, depth, width, name[len("mlp_"):], 1000 * seed + i, budget)
-                    fut = pool.submit(_train_paper_network, *args) if pool is not None else None
-                    jobs.append((name, f"{depth}x{width}", i, fut, args))
-    for name, arch, i, fut, args in jobs:
-        out.append(Run(name, arch, i, _predictor(K, T, fut.result() if fut is not None else _train_paper_network(*args))))
+                    out.append(Run(name, f"{depth}x{width}", i,
+                                   jobs.request(K, T, depth, width, name[len("mlp_"):], 1000 * seed + i)))
     return out
 
 
-def robot_runs(task, train: Split, D: int, seed: int, budget, pool, spec) -> list[Run]:
+def robot_runs(task, train: Split, D: int, seed: int, budget, jobs, spec) -> list[Run]:
     """The four variants of :data:`ROBOT_VARIANTS` on the first ``D`` training demonstrations:
-    each trains on the first 4/5 and keeps the epoch with the lowest tip MSE on the last 1/5."""
+    each trains on the first 4/5 and keeps the epoch with the lowest tip MSE on the last 1/5 (a
+    job of ``jobs.pool`` started now; the runs predict once it is done)."""
     n_val = max(1, D // 5)
     tr, va = train.rows(0, D - n_val), train.rows(D - n_val, D)
-    jobs = []
+    out = []
     for variant in spec.models:
         args = (task.name, task.robot, tr, va, variant, 1000 * seed, budget.project_epochs)
-        jobs.append((variant, pool.submit(_train_robot_network, *args) if pool is not None else args))
-    done = [(v, j.result() if pool is not None else _train_robot_network(*j)) for v, j in jobs]
-    return [Run(v, "2x128", 0, _predictor(tr.contexts, tr.keyframes, r), r[2]) for v, r in done]
+        fut = jobs.pool.submit(_train_robot_network, *args) if jobs.pool is not None else None
+        p = _Pending(tr.contexts, tr.keyframes,
+                     (lambda f=fut: f.result()) if fut is not None else (lambda a=args: _train_robot_network(*a)))
+        out.append(Run(variant, "2x128", 0, p, p.stats))
+    return out
 
 
 def gmr(K, T, seed: int):

@@ -14,22 +14,45 @@ import torch
 from ...demos import generate, load_dataset
 from ...tasks import load_task
 
-__all__ = ["Split", "dataset", "dataset_dir", "prefetch"]
+__all__ = ["CONTEXT_STARTS", "Split", "dataset", "dataset_dir", "prefetch"]
+
+
+#: the context a model sees (``context_start``): the task's nominal start ``p_ref`` (what the
+#: demonstration was asked for) or the demonstration's recorded first keyframe (the authors')
+CONTEXT_STARTS = ("nominal", "recorded")
 
 
 @dataclass
 class Split:
-    """Demonstrations of one split: ``contexts (n, k)``, ``keyframes (n, M, 3)`` (m) and the
-    recorded configurations at the keyframes ``q (n, M, n_q)`` (or ``None``)."""
+    """Demonstrations of one split: ``contexts (n, k)``, ``keyframes (n, M, 3)`` (m), the
+    recorded configurations at the keyframes ``q (n, M, n_q)`` (or ``None``), and the contexts
+    with the recorded start (:meth:`~tdcr_torch.tasks.base.Task.recorded_context`)
+    ``recorded (n, k)`` (or ``None``)."""
 
     contexts: torch.Tensor
     keyframes: torch.Tensor
     q: torch.Tensor | None = None
+    recorded: torch.Tensor | None = None
 
     def rows(self, start: int, stop: int) -> "Split":
         """Demonstrations ``start:stop`` (nested subsets of one pool: the first D)."""
         sl = slice(start, stop)
-        return Split(self.contexts[sl], self.keyframes[sl], None if self.q is None else self.q[sl])
+        return Split(self.contexts[sl], self.keyframes[sl], None if self.q is None else self.q[sl],
+                     None if self.recorded is None else self.recorded[sl])
+
+    def inputs(self, context_start: str = "nominal") -> torch.Tensor:
+        """The contexts a model sees under ``context_start`` (:data:`CONTEXT_STARTS`)."""
+        if context_start not in CONTEXT_STARTS:
+            raise ValueError(f"context_start: expected one of {CONTEXT_STARTS}, got {context_start!r}")
+        if context_start == "recorded":
+            if self.recorded is None:
+                raise ValueError("context_start: this split has no recorded starts")
+            return self.recorded
+        return self.contexts
+
+    def seen_as(self, context_start: str) -> "Split":
+        """This split with :meth:`inputs` as its contexts (what a model trains on)."""
+        return Split(self.inputs(context_start), self.keyframes, self.q, self.recorded)
 
 
 def _canonical(config) -> str:
@@ -62,8 +85,8 @@ def dataset(task_name: str, seed: int, budget, cache: Path, progress: bool = Fal
     rot = bool(ds.robot_spec().rotation)
 
     def split(demos):
-        return Split(torch.stack([d.context for d in demos]), torch.stack([d.keyframes(M) for d in demos]),
-                     torch.stack([d.keyframe_q(M, rot) for d in demos]))
+        K, T = torch.stack([d.context for d in demos]), torch.stack([d.keyframes(M) for d in demos])
+        return Split(K, T, torch.stack([d.keyframe_q(M, rot) for d in demos]), task.recorded_context(K, T[:, 0]))
     return task, split(tr), split(te)
 
 

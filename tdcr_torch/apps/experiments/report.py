@@ -86,7 +86,7 @@ def run_experiment(exp: str, out: str | Path = "reports", quick: bool = False, p
     head = [f"# {exp} ({'quick' if quick else 'full'})", "",
             f"`tdcr experiments {exp}{' --quick' if quick else ''}` at commit {_commit()}, {wall:.0f} s wall time; "
             f"{budget.seeds} dataset seeds, {budget.inits} network initialisation(s) per seed.", ""]
-    lines = head + spec.report(spec, rows, summ, budget, png, shots)
+    lines = head + spec.report(spec, rows, summ, budget, png, shots, cache)
     write_text_atomic(out / f"{exp}.md", "\n".join(lines) + "\n")
     return {"experiment": exp, "quick": quick, "seconds": wall, "rows": len(rows),
             "summary": {" / ".join(str(x) for x in k if x != ""): v for k, v in summ.items()}}

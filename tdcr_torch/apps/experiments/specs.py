@@ -9,8 +9,8 @@ from typing import Callable
 from ...evaluation.plots import plot_score_bars, plot_scores_against_d
 from . import controls, tables
 
-__all__ = ["Budget", "ExperimentSpec", "FULL", "QUICK", "ROBOT_FULL", "ROBOT_QUICK", "ARCHS", "SPECS", "EXPERIMENTS",
-           "PAPER"]
+__all__ = ["Budget", "ExperimentSpec", "FULL", "QUICK", "ROBOT_FULL", "ROBOT_QUICK", "NONLINEAR_FULL",
+           "NONLINEAR_QUICK", "ARCHS", "SPECS", "EXPERIMENTS", "PAPER"]
 
 ARCHS = ((2, 16), (2, 32), (2, 64), (2, 128), (3, 32), (3, 64), (3, 128))
 
@@ -34,6 +34,9 @@ FULL = Budget(10, 1, 3000, 400, (10, 20, 30, 40, 50), {"eight": 50, "double_sphe
               {"eight": 50, "double_sphere": 10, "pleural": 10}, ARCHS)
 QUICK = Budget(2, 1, 150, 60, (10, 20), {"eight": 20, "double_sphere": 12, "pleural": 12},
                {"eight": 8, "double_sphere": 4, "pleural": 4}, ((2, 16), (2, 128)))
+#: the nonlinear task (the ablation line): D up to its protocol's 40 training demonstrations
+NONLINEAR_FULL = Budget(10, 1, 3000, 400, (10, 20, 40), {"ablation": 40}, {"ablation": 20}, ((2, 128),))
+NONLINEAR_QUICK = Budget(2, 1, 150, 60, (10,), {"ablation": 12}, {"ablation": 4}, ((2, 128),))
 ROBOT_FULL = Budget(5, 1, 0, 400, (10, 20, 50), {"eight": 50, "double_sphere": 50, "pleural": 50},
                     {"eight": 50, "double_sphere": 10, "pleural": 10}, ((2, 128),))
 ROBOT_QUICK = Budget(2, 1, 0, 60, (10,), {"eight": 12, "double_sphere": 12, "pleural": 12},
@@ -75,6 +78,9 @@ class ExperimentSpec:
         plot: ``(summary, path, title) -> png``.
         report: ``(rows, summary, budget, png, shots) -> markdown lines`` (:mod:`.tables`).
         paper: one of the paper's experiments (what ``all`` runs).
+        context_starts: the contexts the models see (:data:`~.data.CONTEXT_STARTS`): the nominal
+            start, and where listed the authors' recorded one, whose runs are reported beside
+            as ``<model> (recorded start)``.
     """
 
     name: str
@@ -91,6 +97,7 @@ class ExperimentSpec:
     plot: Callable
     report: Callable
     paper: bool = True
+    context_starts: tuple[str, ...] = ("nominal",)
 
     def budget(self, quick: bool) -> Budget:
         return self.budgets[1 if quick else 0]
@@ -101,17 +108,24 @@ _PAPER_MODELS = ("ridge", "kernel_ridge", "mlp_authors", "mlp_project", "linear_
 SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
     ExperimentSpec("table1", "Table I", ("eight",), ("mlp_authors", "mlp_project", "linear_ols", "gmr"),
                    (FULL, QUICK), _d_protocol, _archs_budget, controls.paper_runs, True, ("mlp_project", "2x128"),
-                   (), plot_score_bars, tables.score_table),
+                   ("position_m",), plot_score_bars, tables.score_table),
     ExperimentSpec("fig3", "Fig. 3: error against the number of demonstrations (mean, ± std over runs)", ("eight",),
                    _PAPER_MODELS, (FULL, QUICK), _d_grid, _archs_default, controls.paper_runs, True,
-                   ("mlp_project", "2x128"), (),
+                   ("mlp_project", "2x128"), ("position_m",),
                    lambda summ, path, title: plot_scores_against_d(
                        summ, path, title, ylabel="score (mm): the authors' eight metric",
-                       dashed=("oracle", "linear_ols"), panel_size=(7, 4.5)),
+                       dashed=("reference", "linear_ols"), panel_size=(7, 4.5)),
                    tables.score_table),
     ExperimentSpec("fig5", "Fig. 5", ("double_sphere", "pleural"), _PAPER_MODELS, (FULL, QUICK), _d_protocol,
                    _archs_default, controls.paper_runs, True, ("mlp_project", "2x128"), (), plot_score_bars,
-                   tables.score_table),
+                   tables.score_table, context_starts=("nominal", "recorded")),
+    ExperimentSpec("nonlinear", "the ablation line: a task whose context acts nonlinearly (mean, ± std over runs)",
+                   ("ablation",), _PAPER_MODELS, (NONLINEAR_FULL, NONLINEAR_QUICK), _d_grid, _archs_default,
+                   controls.paper_runs, True, ("mlp_project", "2x128"), (),
+                   lambda summ, path, title: plot_scores_against_d(
+                       summ, path, title, ylabel="score (mm): keyframe Fréchet to the held-out demonstration",
+                       dashed=("oracle", "linear_ols"), panel_size=(7, 4.5)),
+                   tables.nonlinear_table, paper=False),
     ExperimentSpec("robot", "training through the robot: tip MSE alone vs + L_config / L_exec (mean ± std over runs)",
                    ("eight", "double_sphere", "pleural"), tuple(controls.ROBOT_VARIANTS), (ROBOT_FULL, ROBOT_QUICK),
                    _d_grid, _archs_default, controls.robot_runs, False, None,
