@@ -227,3 +227,29 @@ def test_ensemble_equals_separate_loops(standardize, batch):
     assert moved > 1e-2  # they trained
     with pytest.raises(ValueError, match="train_ensemble"):
         train_ensemble([make(0)], K.float(), T.float(), lr=0.01, epochs=1, seeds=[0])
+
+
+@pytest.mark.parametrize("config", ["linear_ols", "mlp"])
+def test_ablation_line_from_the_command_line(tmp_path, config):
+    """The nonlinear task through the user's path: demos generate -> fit a shipped
+    configs/ablation/*.yaml -> plan; the plan follows the line's heading."""
+    data = tmp_path / "abl"
+    assert main(["demos", "generate", "--task", "ablation", "--n", "16", "--seed", "0", "--out", str(data),
+                 "--quiet"]) == 0
+    assert main(["demos", "generate", "--task", "ablation", "--n", "4", "--seed", "1", "--split", "test",
+                 "--out", str(data), "--quiet"]) == 0
+    extra = ["--trainer.max_epochs", "150"] if config == "mlp" else []
+    assert main(["fit", "--config", f"ablation/{config}", "--data.data_dir", str(data),
+                 "--trainer.default_root_dir", str(tmp_path), "--trainer.logger.init_args.save_dir",
+                 str(tmp_path / "runs"), "--trainer.enable_progress_bar", "false", *extra]) == 0
+    ck = sorted((tmp_path / "runs").rglob("last.ckpt"))[0]
+    planner = load_planner(ck)
+    task = load_task("ablation")
+    k = task.sample_contexts(1, torch.Generator().manual_seed(5))[0]
+    plan = planner.plan(k)
+    assert plan.waypoints.shape == (9, 3) and plan.q.shape[-1] == 5 and plan.ik_error.max() < 1e-4
+    from tdcr_torch.evaluation.metrics import oracle_keyframes
+
+    err = float((plan.waypoints - oracle_keyframes(task, k[None], 9)[0]).norm(dim=-1).mean())
+    # measured 10.4 mm (linear_ols) and 6.0 mm (mlp) mean keyframe distance to the ideal line
+    assert err < {"linear_ols": 0.02, "mlp": 0.012}[config], err

@@ -1,4 +1,4 @@
-"""``tdcr experiments table1|fig3|fig5|all [--quick]``: the paper's experiments on the persona
+"""``tdcr experiments table1|fig3|fig5|all|robot|nonlinear [--quick]``: the paper's experiments on the persona
 demonstrations, scored by the authors' metrics (:mod:`tdcr_torch.evaluation.metrics`), with
 controls, several runs, and reports (CSV, PNG, markdown, per-context JSON) in ``reports/``.
 
@@ -7,7 +7,8 @@ controls, several runs, and reports (CSV, PNG, markdown, per-context JSON) in ``
   (standardized contexts and waypoints, Adam 0.003, full batch, 400 epochs: the shipped config).
 * **fig3**: ridge, kernel ridge and the network against D ∈ {10, 20, 30, 40, 50} (nested subsets of
   one pool of training demonstrations), with the human band.
-* **fig5**: the models on the double sphere and the anatomy (D = 20).
+* **fig5**: the models on the double sphere and the anatomy (D = 20), each also with the authors'
+  context, whose start is the demonstration's recorded first keyframe (``<model> (recorded start)``).
 * **robot** (not one of the paper's; not in ``all``): the trajectory network trained on the tip
   MSE alone against the same network trained through the robot: ``mlp_config``
   (+ L_config), ``mlp_exec`` (+ L_exec) and ``mlp_robot`` (both), with the λ's and IK settings of
@@ -15,8 +16,12 @@ controls, several runs, and reports (CSV, PNG, markdown, per-context JSON) in ``
   run holds out the last fifth of its D demonstrations and keeps the epoch with the lowest
   validation tip MSE (checked every 20 epochs), the same rule for every variant; scored by the
   authors' metrics and the share of unreachable waypoints (executed IK error above 1 mm).
+* **nonlinear** (not one of the paper's; not in ``all``): the models on the ablation line
+  (:mod:`tdcr_torch.tasks.ablation`), a task whose context acts nonlinearly, at D ∈ {10, 20, 40},
+  with its gate (the ideal keyframes' affine residual against the demonstrations' spread).
 
-Controls in every table: ``oracle`` (the ideal curve's keyframes, executed) and ``linear_ols``
+Controls in every table: ``oracle`` (the ideal curve's keyframes, executed; ``reference`` on the
+eight, where the paper's score puts no floor under it) and ``linear_ols``
 (unpenalized affine least squares), and ``gmr`` (Gaussian mixture regression of the waypoints on
 the context, the ``gmr`` package of the ``experiments`` extra; components chosen by 5-fold
 cross-validation on the training demonstrations; skipped with a note where not installed).
@@ -27,10 +32,15 @@ seed (a fresh protocol each; every protocol is made first, two at a time), and t
 the claims' paired intervals, :mod:`.stats`); within a seed every model meets the same test
 contexts.
 
-The networks are trained by :func:`tdcr_torch.training.loop.train_network` (the same model class
-and objective as the Lightning loop), two at a time in worker processes of one thread each. Every
-cell's waypoints are executed in one batched IK call and scored by the task's metric
-(:meth:`~tdcr_torch.tasks.base.Task.metric`).
+Every cell's models are requested first; the paper networks of one recipe, architecture and D
+train across the dataset seeds as one stacked model
+(:func:`tdcr_torch.training.loop.train_ensemble`: the same model class and tip MSE as the
+Lightning loop, each member with its own initialisation, batch order and Adam state), a group per
+job in two worker processes of one thread each, while the main process executes the cells whose
+networks are done; the robot variants train one per job by
+:func:`~tdcr_torch.training.loop.train_network`. Every cell's waypoints are executed in one
+batched IK call and scored by the task's metric (:meth:`~tdcr_torch.tasks.base.Task.metric`,
+with its secondary scores: the eight's position-aware keyframe Fréchet).
 
 The package: :mod:`.specs` (the experiments as data: tasks, models, the D rule, columns, report
 and figure; the budgets), :mod:`.data` (the cached protocols), :mod:`.controls` (the model zoo,

@@ -129,8 +129,8 @@ def robot_table(spec, rows, summ, budget, png, shots, cache=None) -> list[str]:
     by: dict[tuple, dict[int, list]] = {}
     for r in rows:
         by.setdefault((r["task"], r["n_demos"], r["model"]), {}).setdefault(r["run"], []).append(r)
-    lines += ["| task | D | variant | score (mm) | Δ vs tip-only (mm, paired) | unreachable waypoints | "
-              "train time (s) | best epoch (mean over runs) |", "|---|---|---|---|---|---|---|---|"]
+    lines += ["| task | D | variant | score (mm) | median (mm) | Δ vs tip-only (mm, paired) | unreachable waypoints | "
+              "IK misses | train time (s) | best epoch (mean over runs) |", "|---|---|---|---|---|---|---|---|---|---|"]
     base_model = spec.models[0]
     for (task, D, model) in sorted(by, key=lambda k: (k[0], k[1], spec.models.index(k[2]))):
         runs = by[(task, D, model)]
@@ -142,6 +142,7 @@ def robot_table(spec, rows, summ, budget, png, shots, cache=None) -> list[str]:
         ts = np.mean([v[0]["train_s"] for v in runs.values()])
         ep = np.mean([v[0]["best_epoch"] for v in runs.values()])
         d = "–" if model == base_model else f"{1e3 * np.mean(diffs):+.2f} ± {1e3 * np.std(diffs):.2f}"
-        lines.append(f"| {task} | {D} | {model} | {1e3 * s['mean']:.2f} ± {1e3 * s['std_seeds']:.2f} | {d} | "
-                     f"{100 * unr:.1f} % | {ts:.1f} | {ep:.0f} |")
+        lines.append(f"| {task} | {D} | {model} | {1e3 * s['mean']:.2f} ± {1e3 * s['std_seeds']:.2f} | "
+                     f"{1e3 * s['median']:.2f} | {d} | {100 * unr:.1f} % | {s['ik_misses']} / {s['contexts']} | "
+                     f"{ts:.1f} | {ep:.0f} |")
     return lines + ["", f"![{spec.name}]({png.name})", ""]
