@@ -8,7 +8,8 @@
                         [--mesh FILE --mesh-scale 0.001 --mesh-transform "x y z roll pitch yaw"]
     tdcr demos show DIR [--png FILE]  # summary JSON + a PNG of the demonstrations with the environment
     tdcr fit|validate|test|predict --config configs/<task>/<model>.yaml   (LightningCLI)
-    tdcr plan --ckpt PATH --context k1,k2,... [--out plan.json|plan.csv]
+    tdcr plan --ckpt PATH --context k1,k2,... | --scan FILE [--start x,y,z] [--out plan.json|plan.csv]
+    tdcr context --task pleural --scan FILE [--scan-scale 0.001] [--start x,y,z] [--out k.json]  # κ from a scan
     tdcr evaluate --ckpt PATH --data DIR [--split test] --out eval.json   # the paper's metric, the authors' way
     tdcr teleop --task eight --out data/mine --n 20 [--headless] [--udp-port 9870]  # record in the browser / UDP
     tdcr experiments table1|fig3|fig5|all|robot|nonlinear [--quick] [--out reports]  # the paper's experiments
@@ -179,7 +180,7 @@ def _cmd_teleop(args) -> int:
         raise _UsageError(f"--rate: must be > 0 (Hz), got {args.rate}")
     check_output_dir(args.out, "--out")
     return run_teleop(task, args.out, args.n, robot=robot, host=args.host, port=args.port, udp_port=args.udp_port,
-                      headless=args.headless, mapping=mapping, seed=args.seed, rate_hz=args.rate)
+                      headless=args.headless, mapping=mapping, seed=args.seed, rate_hz=args.rate, split=args.split)
 
 
 def _cmd_demos_generate(args) -> dict:
@@ -213,6 +214,35 @@ def _cmd_demos_show(args) -> dict:
     return dataset_summary(args.dir, png=args.png, max_panels=args.panels)
 
 
+def _scan_context(task, args) -> dict:
+    """κ read from ``args.scan`` (:meth:`~tdcr_torch.tasks.base.Task.context_from_scan`)."""
+    from .tasks.scan import read_scan
+
+    start = None if args.start is None else _floats(args.start, "--start")
+    if start is not None and len(start) != 3:
+        raise _UsageError(f"--start: expected x,y,z (m), got {args.start!r}")
+    t = time.perf_counter()
+    pts = read_scan(args.scan, scale=args.scan_scale, transform=args.scan_transform)
+    import torch
+
+    kappa, res = task.context_from_scan(pts, None if start is None else torch.tensor(start, dtype=torch.float64))
+    return {"task": task.name, "fields": task.context_names, "context": kappa.tolist(), "residual_m": res,
+            "scan": str(args.scan), "points": len(pts), "seconds": time.perf_counter() - t}
+
+
+def _cmd_context(args) -> dict:
+    from .utils.io import check_output_file, write_text_atomic
+
+    if args.out:
+        check_output_file(args.out, "--out")
+    out = _scan_context(_task(args), args)
+    if args.out:
+        write_text_atomic(args.out, json.dumps({k: out[k] for k in ("task", "fields", "context", "residual_m")},
+                                               indent=2) + "\n")
+        out["out"] = str(args.out)
+    return out
+
+
 def _cmd_plan(args) -> dict:
     import warnings
 
@@ -221,7 +251,17 @@ def _cmd_plan(args) -> dict:
     from .utils.io import check_output_file
 
     planner = load_planner(args.ckpt)
-    ctx = _floats(args.context, "--context")
+    if (args.context is None) == (args.scan is None):
+        raise _UsageError("--context / --scan: give exactly one (the context, or a scan to read it from)")
+    scanned = None
+    if args.scan is not None:
+        task = planner.task_model()
+        if task is None:
+            raise _UsageError(f"--scan: the checkpoint's task ({planner.task!r}) cannot be rebuilt to read a scan")
+        scanned = _scan_context(task, args)
+        ctx = scanned["context"]
+    else:
+        ctx = _floats(args.context, "--context")
     if args.out:
         check_output_file(args.out, "--out")
     with warnings.catch_warnings():
@@ -231,6 +271,8 @@ def _cmd_plan(args) -> dict:
         dt = time.perf_counter() - t
     out = {"ckpt": str(args.ckpt), "model": planner.kind, "task": planner.task,
            "context_names": planner.context_names, **plan.to_dict(), "seconds": dt}
+    if scanned is not None:
+        out["scan"] = {k: scanned[k] for k in ("scan", "points", "residual_m", "seconds")}
     if args.out:
         out["out"] = str(plan.save(args.out))
     for w in plan.warnings:
@@ -332,10 +374,15 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--quiet", action="store_true")
     pl = sub.add_parser("plan", help="plan with a trained checkpoint: waypoints, IK configurations, executed tip")
     pl.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) of any model type")
-    pl.add_argument("--context", required=True, help="context vector, comma-separated (SI units, bias 1 last)")
+    pl.add_argument("--context", default=None, help="context vector, comma-separated (SI units, bias 1 last)")
+    _scan_args(pl, required=False)
     pl.add_argument("--out", default=None, help="also write plan.json or plan.csv")
     pl.add_argument("--no-motion", action="store_true",
                     help="execute the waypoints only, not the continuous motion between them")
+    cx = sub.add_parser("context", help="read a task's context from a scan of its environment (mesh or point cloud)")
+    cx.add_argument("--task", required=True, help="pleural | double_sphere | a task YAML file")
+    _scan_args(cx, required=True)
+    cx.add_argument("--out", default=None, help="also write the context as JSON")
     ev = sub.add_parser("evaluate", help="score a checkpoint on a dataset split by the paper's metric, the "
                                          "authors' way; full result JSON to --out")
     ev.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) of any model type")
@@ -368,6 +415,8 @@ def _parser() -> argparse.ArgumentParser:
     tp.add_argument("--map-scale", type=float, default=1.0, help="device to robot scale (the authors' haptic: 0.5)")
     tp.add_argument("--map-offset", default=None, help="device to robot translation x,y,z (m)")
     tp.add_argument("--seed", type=int, default=0, help="seed of the context sampler")
+    tp.add_argument("--split", choices=("train", "test"), default="train",
+                    help="dataset split of the recordings (test: held-out demonstrations for tdcr evaluate)")
     tp.add_argument("--rate", type=float, default=30.0, help="ticks per second: IK, scene, samples (default 30)")
     dm = sub.add_parser("demos", help="scripted demonstrations: generate and inspect datasets")
     dsub = dm.add_subparsers(dest="demos_cmd", required=True)
@@ -395,6 +444,15 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _scan_args(p, required: bool) -> None:
+    p.add_argument("--scan", required=required, default=None,
+                   help="scan of the environment: STL/OBJ/PLY (its vertices) or XYZ text (x y z per line)")
+    p.add_argument("--scan-scale", type=float, default=1.0, help="scan units to metres (mm: 0.001)")
+    p.add_argument("--scan-transform", default=None,
+                   help="'x y z roll pitch yaw' or 16 numbers (4x4): the scan's frame into the robot frame")
+    p.add_argument("--start", default=None, help="start point x,y,z (m) where the scan does not fix it (pleural)")
+
+
 def _error(e: BaseException) -> int:
     msg = " ".join(str(e).split()) if isinstance(e, OSError) else str(e)
     print(f"tdcr: error: {msg}", file=sys.stderr)
@@ -415,6 +473,7 @@ def main(argv: list[str] | None = None) -> int:
             out = {"generate": _cmd_demos_generate, "show": _cmd_demos_show}[args.demos_cmd](args)
         else:
             out = {"fk": _cmd_fk, "ik": _cmd_ik, "demo": _cmd_demo, "plan": _cmd_plan, "evaluate": _cmd_evaluate,
+                   "context": _cmd_context,
                    "experiments": _cmd_experiments,
                    "pipeline": _cmd_pipeline, "sweep": _cmd_sweep}[args.cmd](args)
     except _Unreached as e:

@@ -74,6 +74,10 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
     oracle = metric.oracle_floor(ctx, K)
     if oracle is not None:
         res["oracle_floor"] = _ms(oracle)
+    elif not task.has_ideal_curve:
+        res["oracle_floor"] = None
+        res["note"] = (f"task {task.name!r} has no ideal curve: no oracle floor; scored against the held-out "
+                       "recorded demonstrations only")
     res.update(_ms(scores))
     from ..planning.motion import execute_motion
 
@@ -82,15 +86,17 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
     res["motion"] = {k: _ms(v) for k, v in mm.items()}
     res["motion"]["steps"] = int(motion.tip.shape[1])
     dense = dense_execution(planner.robot, task, ctx, q)
-    res["dense_frechet_to_ideal_m"] = _ms(dense["dense_frechet_m"])
+    no_ideal = dense["dense_frechet_m"] is None
+    res["dense_frechet_to_ideal_m"] = None if no_ideal else _ms(dense["dense_frechet_m"])
     res["dense_off_surface_m"] = _ms(dense["off_surface_m"])
     res["max_ik_error_m"] = float(err.max())
     res["unreached"] = int((err > tol).any(-1).sum())
     res["seconds"] = time.perf_counter() - t0
     res["contexts"] = [{"context": c.tolist(), "waypoints": w.tolist(), "q": qq.tolist(), "executed": e.tolist(),
-                        "ik_error": ee.tolist(), "score": float(s), "dense_frechet_m": float(df),
+                        "ik_error": ee.tolist(), "score": float(s), "dense_frechet_m": None if df is None else float(df),
                         "off_surface_m": float(of)}
-                       for c, w, qq, e, ee, s, df, of in zip(ctx, W, q, E, err, scores, dense["dense_frechet_m"],
+                       for c, w, qq, e, ee, s, df, of in zip(ctx, W, q, E, err, scores,
+                                                             [None] * len(ctx) if no_ideal else dense["dense_frechet_m"],
                                                              dense["off_surface_m"])]
     for i, row in enumerate(res["contexts"]):
         row.update({k: float(v[i]) for k, v in mm.items()})

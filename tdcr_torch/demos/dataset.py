@@ -143,13 +143,16 @@ class DemoDataset:
 
     def task(self) -> Task:
         """The task the dataset was recorded for, rebuilt from its saved config (the shipped task
-        of that name where the saved config no longer parses, e.g. a mesh file that moved)."""
+        of that name where the saved config no longer parses, e.g. a mesh file that moved; a
+        plug-in task's class must import, see :func:`tdcr_torch.tasks.task_class`)."""
         from ..tasks import load_task, task_from_dict
 
         cfg = self.header["task"].get("config") or {"task": self.task_name}
         try:
             return task_from_dict(cfg, str(self.root / "dataset.json"))
         except ValueError:
+            if not isinstance(cfg.get("task"), str):  # a plug-in task: no shipped one to fall back on
+                raise
             return load_task(self.task_name)
 
     def robot_spec(self) -> RobotSpec:

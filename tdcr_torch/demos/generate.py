@@ -48,6 +48,9 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
     """
     if isinstance(task, str):
         task = load_task(task)
+    if not task.has_ideal_curve:
+        raise ValueError(f"--task: task {task.name!r} has no ideal curve to script (its demonstrations are "
+                         "recorded): record them with tdcr teleop")
     robot = TendonRobot(task.robot)
     cfg = DemonstratorConfig.from_dict(task.config.get("demonstrator"), task.name)
     if level is not None:

@@ -222,6 +222,8 @@ class KeyframeFrechet(Metric):
         return keyframe_scores(tips, keyframes)
 
     def oracle_floor(self, contexts, keyframes):
+        if not self.task.has_ideal_curve:
+            return None
         return keyframe_scores(oracle_keyframes(self.task, contexts, keyframes.shape[-2]), keyframes)
 
 
@@ -270,7 +272,8 @@ def dense_execution(robot: TendonRobot, task: Task, contexts: Tensor, q: Tensor,
     executed curve (``q`` interpolated linearly between waypoints, ``β`` the shorter way round,
     FK at ``per_segment`` points per segment) against the ideal curve (discrete Fréchet, both
     resampled to the same number of points by arc length), and its largest distance from the
-    task's surface. Returns ``{"dense_frechet_m": (n,), "off_surface_m": (n,), "dense": (n, P, 3)}``
+    task's surface. Returns ``{"dense_frechet_m": (n,) (``None`` for a task without an ideal curve),
+    "off_surface_m": (n,), "dense": (n, P, 3)}``
     with ``P = per_segment (M − 1) + 1`` (every ``per_segment``-th point is an executed tip)."""
     n, M, nq = q.shape
     dq = robot.q_difference(q[:, 1:], q[:, :-1])
@@ -281,9 +284,11 @@ def dense_execution(robot: TendonRobot, task: Task, contexts: Tensor, q: Tensor,
         dense = robot.fk(Q.reshape(-1, nq).to(robot.dtype), check_bounds=False).tip.double().reshape(n, -1, 3)
     P = dense.shape[1]
     contexts = task.check_context(contexts)
+    off = torch.stack([task.environment(k).distance(d).max() for k, d in zip(contexts, dense)])
+    if not task.has_ideal_curve:  # a recorded-only task (the scene): nothing ideal to compare with
+        return {"dense_frechet_m": None, "off_surface_m": off, "dense": dense}
     ideal = torch.stack([resample_polyline(task.ideal_curve(k, 4 * P), P) for k in contexts])
     arc = torch.stack([resample_polyline(d, P) for d in dense])
-    off = torch.stack([task.environment(k).distance(d).max() for k, d in zip(contexts, dense)])
     return {"dense_frechet_m": frechet(arc, ideal), "off_surface_m": off, "dense": dense}
 
 

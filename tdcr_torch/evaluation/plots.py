@@ -92,11 +92,13 @@ def plot_demos(task, demos, robot=None, path: str | Path = "demos.png", max_pane
         d = demos[i]
         a = fig.add_subplot(1, 1 + n_pan, 2 + i, projection="3d")
         _draw_env(a, task, d.context, (0.06, 0.04))
-        ideal = task.ideal_curve(d.context, 300).numpy()
-        a.plot(ideal[:, 0], ideal[:, 1], ideal[:, 2], "k--", lw=1, label="ideal")
         p = d.tip.numpy()
+        pts = [p]
+        if task.has_ideal_curve:
+            ideal = task.ideal_curve(d.context, 300).numpy()
+            a.plot(ideal[:, 0], ideal[:, 1], ideal[:, 2], "k--", lw=1, label="ideal")
+            pts.append(ideal)
         a.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:blue", lw=1.2, label="demonstration")
-        pts = [p, ideal]
         if robot is not None:
             with torch.no_grad():
                 bb = robot.fk(d.q[:1].to(robot.dtype)).positions[0].double().numpy()
@@ -131,8 +133,9 @@ def plot_personas(task, demos, path: str | Path = "personas.png", title: str = "
     for ax, name, col in zip(axes, names, colors):
         for d in groups[name]:
             p0, e1, e2, _ = task.tangent_frame(d.context)
-            for curve, style in ((task.ideal_curve(d.context, 300), dict(color="k", lw=0.6, ls="--", alpha=0.5)),
-                                 (d.tip, dict(color=col, lw=0.8))):
+            curves = ([(task.ideal_curve(d.context, 300), dict(color="k", lw=0.6, ls="--", alpha=0.5))]
+                      if task.has_ideal_curve else []) + [(d.tip, dict(color=col, lw=0.8))]
+            for curve, style in curves:
                 x = task.to_reference(d.context, curve[None].double())[0] - p0
                 ax.plot((x @ e1).numpy() * 1e3, (x @ e2).numpy() * 1e3, **style)
         ax.set_aspect("equal", adjustable="datalim")

@@ -12,6 +12,8 @@ named and nothing is unpickled.
 
 from __future__ import annotations
 
+from typing import Mapping
+
 import csv
 import io
 import json
@@ -212,4 +214,10 @@ def load_planner(path: str | Path, kind: str | None = None, task: str | None = N
                          f"{str(e).splitlines()[0][:160]})") from None
     if model.closed_form and not bool(model.fitted):
         raise ValueError(f"{path}: the {meta['kind']} model in this checkpoint was never fitted")
-    return Planner(model.double() if model.closed_form else model, meta["task_info"])
+    planner = Planner(model.double() if model.closed_form else model, meta["task_info"])
+    spec = (planner.info.task_config or {}).get("task")
+    if isinstance(spec, Mapping):  # a plug-in task: its class must import (one line otherwise)
+        from ..tasks import task_class
+
+        task_class(spec, f"{path}: task_config")
+    return planner

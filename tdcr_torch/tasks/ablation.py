@@ -74,6 +74,10 @@ class AblationTask(PleuralTask):
         self.check_context(kappa)
         return self.mesh
 
+    def context_from_scan(self, points, start=None):
+        raise ValueError("--scan: the ablation line's context (its start and heading) is chosen by the surgeon, "
+                         "not read from a scan")
+
     def _direction(self, k):
         p, n, e1, e2 = self._frame(self.mesh, k[:3])
         th = float(k[3])

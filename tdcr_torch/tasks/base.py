@@ -7,7 +7,9 @@ a perfect demonstrator would trace. Demonstrations (:mod:`tdcr_torch.demos`) fol
 curve with human-like variation.
 
 Tasks are built from YAML (``configs/tasks/*.yaml``) by :func:`tdcr_torch.tasks.load_task`; every
-numeric parameter has a default reproducing the paper's protocol.
+numeric parameter has a default reproducing the paper's protocol. A task of the user's own is a
+subclass in the user's module, named in the YAML by ``task: {class_path: ..., init_args: ...}``
+(``docs/tasks.md``: what a subclass must implement and what it may).
 """
 
 from __future__ import annotations
@@ -125,6 +127,9 @@ class Task:
 
     name = "task"
     closed = False
+    #: whether the task scripts an ideal curve (the demonstrator, the oracle floor); the scene task
+    #: of recorded demonstrations has none
+    has_ideal_curve = True
     #: the task's own config keys -> parser ``(value, source, field) -> dataclass argument``
     #: (:mod:`tdcr_torch.tasks.config`); the shared keys are ``task, robot, protocol, demonstrator``
     CONFIG_FIELDS: ClassVar[dict[str, Callable]] = {}
@@ -267,6 +272,13 @@ class Task:
     def start(self, kappa: Tensor) -> Tensor:
         """Start point ``p_ref (3,)`` of a context."""
         return self.check_context(kappa)[..., :3]
+
+    def context_from_scan(self, points: Tensor, start: Tensor | None = None) -> tuple[Tensor, float]:
+        """κ ``(k,)`` read from scanned points ``(N, 3)`` (m, robot frame) of the environment
+        (:mod:`.scan`), with the start point ``start (3,)`` where the scan does not fix it, and
+        the fit's RMS residual (m). One-line ``ValueError`` where the fit is poor; tasks whose
+        context says nothing about the environment refuse."""
+        raise ValueError(f"--scan: task {self.name!r} does not read its context from a scan")
 
     def recorded_context(self, kappa: Tensor, first: Tensor) -> Tensor:
         """The authors' context variant: ``kappa (..., k)`` with its start ``p_ref`` replaced by

@@ -110,6 +110,31 @@ class DoubleSphereTask(Task):
     def environment(self, kappa):
         return SphereUnion(list(self.spheres(kappa)))
 
+    def context_from_scan(self, points, start=None):
+        """The two radii and the start read from a scan of the spheres
+        (:func:`~.scan.fit_stacked_spheres` along the task's vertical axis): ``p_ref = c1 +
+        r1 dir(el0, 0)``, which must lie on the task's patch plane (within 2 mm)."""
+        from .scan import MAX_RESIDUAL_M, fit_stacked_spheres
+
+        if start is not None:
+            raise ValueError("--start: the double sphere's start is read from the scan (sphere 1's centre and radius)")
+        c1, r1, r2, res = fit_stacked_spheres(points, self.patch.height)
+        lo, hi = self.radius_range
+        for name, r in (("r1", r1), ("r2", r2)):
+            if not 0.5 * lo <= r <= 2 * hi:
+                raise ValueError(f"--scan: the fitted {name} = {1e3 * r:.1f} mm is outside {1e3 * 0.5 * lo:g}–"
+                                 f"{1e3 * 2 * hi:g} mm: the scan does not resolve both spheres")
+        if res > MAX_RESIDUAL_M:
+            raise ValueError(f"--scan: two touching spheres do not fit the scan (RMS residual {1e3 * res:.2f} mm, more "
+                             f"than {1e3 * MAX_RESIDUAL_M:g} mm)")
+        el0 = torch.tensor(math.radians(self.start_elevation), dtype=torch.float64)
+        p = c1 + r1 * self._dir(el0, torch.zeros((), dtype=torch.float64))
+        off = float(self.patch.distance(p[None])[0])
+        if off > 2e-3:
+            raise ValueError(f"--scan: the scanned spheres' start lies {1e3 * off:.1f} mm off the task's patch plane "
+                             "(more than 2 mm): not this task's layout")
+        return torch.cat((p, torch.tensor([r1, r2, 1.0], dtype=torch.float64))), res
+
     def workspace_center(self):
         return self.patch.origin.clone()
 

@@ -68,6 +68,11 @@ class Surface:
         """Closest surface points ``(..., 3)``."""
         return self.closest_point(p)[0]
 
+    def placed(self, scale: float = 1.0, translation=(0.0, 0.0, 0.0), about=(0.0, 0.0, 0.0)) -> "Surface":
+        """This surface scaled by ``scale`` about the point ``about`` and then moved by
+        ``translation`` (m): ``x -> about + scale (x − about) + translation``."""
+        raise NotImplementedError(f"{type(self).__name__} cannot be placed")
+
     def project_near(self, p: Tensor, seed: Tensor, radius) -> tuple[Tensor, Tensor]:
         """Closest points ``(..., 3)`` and unit normals ``(..., 3)`` among the surface within
         ``radius`` (m, scalar or ``(...)``) of ``seed (..., 3)``: the projection a continuous
@@ -167,6 +172,10 @@ class Plane(Surface):
     def normal(self) -> Tensor:
         return torch.linalg.cross(self.width, self.height)
 
+    def placed(self, scale=1.0, translation=(0.0, 0.0, 0.0), about=(0.0, 0.0, 0.0)):
+        a = _t(about)
+        return Plane(a + scale * (self.origin - a) + _t(translation), self.width, self.height)
+
     def closest_point(self, p):
         n = self.normal.to(p)
         d = ((p - self.origin.to(p)) * n).sum(-1, keepdim=True)
@@ -208,6 +217,10 @@ class Sphere(Surface):
     def __post_init__(self):
         self.center = _t(self.center)
 
+    def placed(self, scale=1.0, translation=(0.0, 0.0, 0.0), about=(0.0, 0.0, 0.0)):
+        a = _t(about)
+        return Sphere(a + scale * (self.center - a) + _t(translation), scale * self.radius)
+
     def closest_point(self, p):
         d = p - self.center.to(p)
         nd = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
@@ -230,6 +243,9 @@ class SphereUnion(Surface):
     """Boundary of a union of spheres (closest point over the members' visible parts)."""
 
     spheres: list
+
+    def placed(self, scale=1.0, translation=(0.0, 0.0, 0.0), about=(0.0, 0.0, 0.0)):
+        return SphereUnion([m.placed(scale, translation, about) for m in self.spheres])
 
     def closest_point(self, p):
         best_q, best_n, best_d = None, None, None
@@ -373,6 +389,13 @@ class TriangleMesh(Surface):
         a = _t(about)
         return TriangleMesh(a + s * (self.vertices - a), self.faces, name=self.name, _oriented=True)
 
+    def placed(self, scale=1.0, translation=(0.0, 0.0, 0.0), about=(0.0, 0.0, 0.0)):
+        if not scale > 0:
+            raise ValueError(f"scale: must be positive, got {scale}")
+        a = _t(about)
+        return TriangleMesh(a + scale * (self.vertices - a) + _t(translation), self.faces, name=self.name,
+                            _oriented=True)
+
     def save(self, path) -> None:
         """Write STL/OBJ/PLY via trimesh, atomically."""
         import os
@@ -411,6 +434,21 @@ class TriangleMesh(Surface):
             q, fi = torch.cat([x[0] for x in parts]), torch.cat([x[1] for x in parts])
         n = -self._fn[fi]  # into the cavity
         return q.reshape(*shape, 3).to(p), n.reshape(*shape, 3).to(p)
+
+    def distance(self, p, native: bool = True):
+        """Distances ``(...)`` (m) of points ``p (..., 3)`` to the mesh: exact, by the clustered C
+        kernel where built (leaves that cannot hold a closer triangle are skipped), else by
+        :meth:`closest_point`."""
+        fq = _kernel("tdcr_closest_point_clustered") if native and p.device.type == "cpu" else None
+        if fq is None:
+            return super().distance(p)
+        P = p.reshape(-1, 3).to(torch.float64).contiguous()
+        order, start, a, b, c, lc, lr, _ = self._clusters
+        q = torch.empty_like(P)
+        fi = torch.empty(len(P), dtype=torch.int64)
+        fq(len(P), len(self.faces), P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), len(lr), start.data_ptr(),
+           lc.data_ptr(), lr.data_ptr(), q.data_ptr(), fi.data_ptr(), torch.get_num_threads())
+        return torch.linalg.vector_norm(q - P, dim=-1).reshape(p.shape[:-1]).to(p)
 
     def project_near(self, p, seed, radius, native: bool = True):
         """Closest points among the triangles whose bounding spheres come within ``radius`` of

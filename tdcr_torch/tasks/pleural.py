@@ -133,6 +133,20 @@ class PleuralTask(Task):
         k = self.check_context(kappa)
         return self.anatomy(float(k[3]))
 
+    def context_from_scan(self, points, start=None):
+        """The anatomy's scale ``s`` about the entry point fitted to the scan
+        (:func:`~.scan.fit_scale`), and ``p_ref``: ``start`` (or the scaled nominal start)
+        projected onto the scaled anatomy."""
+        from .scan import MAX_RESIDUAL_M, fit_scale
+
+        s, res = fit_scale(self.mesh, points)
+        if res > MAX_RESIDUAL_M:
+            raise ValueError(f"--scan: the anatomy does not fit the scan (RMS residual {1e3 * res:.2f} mm at s = "
+                             f"{s:.3f}, more than {1e3 * MAX_RESIDUAL_M:g} mm): check --scan-scale and --scan-transform")
+        seed = (s * self.nominal_start()) if start is None else torch.as_tensor(start, dtype=torch.float64)
+        p = self.anatomy(s).project(seed[None])[0]
+        return torch.cat((p, torch.tensor([s, 1.0], dtype=torch.float64))), res
+
     def _frame(self, surf, p):
         q, n = surf.project_near(p[None], p[None], 2e-3)
         q, n = q[0], n[0]

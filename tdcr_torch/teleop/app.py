@@ -169,8 +169,11 @@ class TeleopApp:
         self._env_nodes = []
         s, task, kappa = self.session, self.session.task, self.session.kappa
         env = task.environment(kappa)
-        ideal = _np(s.ideal_curve(200))
         start = _np(task.start(kappa))
+        if task.has_ideal_curve:
+            ideal = _np(s.ideal_curve(200))
+        else:  # a scene of recorded demonstrations: the region about the start stands in for the curve
+            ideal = start + 0.02 * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
         gray = (150, 150, 160)
         if isinstance(env, Plane):
             c = env.to_plane(torch.as_tensor(ideal))
@@ -199,7 +202,7 @@ class TeleopApp:
         self._env_nodes.append(sc.add_icosphere("/env/p_ref", radius=0.002, position=tuple(start),
                                                 color=(220, 60, 60)))
         self._ideal = sc.add_spline_catmull_rom("/env/ideal", points=ideal, thickness=0.001, color=(60, 170, 90),
-                                                visible=bool(self.show_ideal.value))
+                                                visible=bool(self.show_ideal.value) and task.has_ideal_curve)
         self._env_nodes.append(self._ideal)
         # the task in front, the robot (base at the origin, along +z) beside it: from the plane's
         # robot side (or from -y), a little above
@@ -285,9 +288,9 @@ class TeleopApp:
 
 def run_teleop(task: Task, out: str | Path, n: int = 20, *, robot=None, host: str = "127.0.0.1", port: int = 8080,
                udp_port: int = 9870, headless: bool = False, mapping: Mapping | None = None, seed: int = 0,
-               rate_hz: float = 30.0) -> int:
+               rate_hz: float = 30.0, split: str = "train") -> int:
     """What ``tdcr teleop`` runs; returns the exit status."""
-    session = TeleopSession(task, out, n, robot=robot, mapping=mapping or Mapping(), seed=seed)
+    session = TeleopSession(task, out, n, robot=robot, mapping=mapping or Mapping(), seed=seed, split=split)
     app = TeleopApp(session, host=host, port=port, udp_port=udp_port, rate_hz=rate_hz)
     if not headless:
         import webbrowser

@@ -262,6 +262,7 @@ class TeleopSession:
         if not self.done:
             self.next_context()
 
-    def ideal_curve(self, n: int = 200) -> torch.Tensor:
-        """The current context's ideal curve ``(n, 3)`` (m)."""
-        return self.task.ideal_curve(self.kappa, n)
+    def ideal_curve(self, n: int = 200) -> torch.Tensor | None:
+        """The current context's ideal curve ``(n, 3)`` (m); ``None`` for a task without one (a
+        scene of recorded demonstrations)."""
+        return self.task.ideal_curve(self.kappa, n) if self.task.has_ideal_curve else None
