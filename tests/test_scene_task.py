@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -71,7 +72,9 @@ def test_scene_config_errors_name_the_field(tmp_path, mutate, field):
     assert f"'{field}'" in msg and str(p) in msg and "\n" not in msg, msg
 
 
-def _record(tmp_path, out, n, split, seed):
+def _record(tmp_path, out, n, split, seed, script=False):
+    """Record ``n`` traces with ``tdcr teleop --headless``, each streamed over UDP by the
+    protocol's ``play`` or, with ``script``, by ``scripts/teleop_send.py --csv`` itself."""
     task = load_task("scene")
     proc = subprocess.Popen([sys.executable, "-m", "tdcr_torch.cli", "teleop", "--task", "scene", "--out", str(out),
                              "--n", str(n), "--headless", "--port", str(_free_port()), "--udp-port", "0", "--rate",
@@ -84,7 +87,15 @@ def _record(tmp_path, out, n, split, seed):
             ctx = _read_event(proc)
             assert ctx["event"] == "context"
             path = _trace(task, torch.tensor(ctx["kappa"], dtype=torch.float64))
-            play(path.tolist(), host, port, rate_hz=60, settle_s=0.4)
+            if script:
+                csv = tmp_path / "trace.csv"
+                np.savetxt(csv, path.numpy(), delimiter=",")
+                sent = subprocess.run([sys.executable, str(ROOT / "scripts" / "teleop_send.py"), "--csv", str(csv),
+                                       "--host", host, "--port", str(port), "--rate", "60"],
+                                      capture_output=True, text=True, timeout=120)
+                assert sent.returncode == 0, sent.stderr
+            else:
+                play(path.tolist(), host, port, rate_hz=60, settle_s=0.4)
             while (e := _read_event(proc))["event"] != "saved":
                 assert e["event"] == "record", e
         assert _read_event(proc)["event"] == "done"
@@ -97,7 +108,7 @@ def _record(tmp_path, out, n, split, seed):
 def test_scene_recorded_over_udp_trains_plans_and_evaluates(tmp_path, capsys):
     rec = tmp_path / "rec"
     _record(tmp_path, rec, 12, "train", 0)
-    _record(tmp_path, rec, 3, "test", 1)
+    _record(tmp_path, rec, 3, "test", 1, script=True)
     ds = load_dataset(rec)
     assert len(ds.split("train")) == 12 and len(ds.split("test")) == 3 and ds.task_name == "scene"
     for d in ds:
