@@ -158,3 +158,42 @@ def test_tip_load_shooting_matches_beam_theory():
     assert out["tip_residual"].max() < 1e-8
     assert out["tip"][0, 0].item() == pytest.approx(expect, rel=2e-3)
     assert abs(out["tip"][0, 1].item()) < 1e-12
+
+
+def _benchmark_rod(tmp_path):
+    """Issue 20's case: a one-segment 0.4 m rod of the Rao et al. 2021 benchmark's backbone (NiTi,
+    r = 0.7 mm, E = 54 GPa), three tendons at 10 mm ending at the tip."""
+    import yaml
+
+    spec = {"name": "rao_rod", "backbone": {"length": 0.4, "outer_radius": 0.0007, "inner_radius": 0.0,
+                                            "youngs_modulus": 54.0e9, "poisson_ratio": 0.3, "n_nodes": 21,
+                                            "n_colloc": 16},
+            "tendons": [{"theta": [a], "distance": [0.01], "max_tension": 10.0}
+                        for a in (0.0, 2.0943951023931953, -2.0943951023931953)],
+            "insertion": {"enabled": False}, "rotation": {"enabled": False}}
+    p = tmp_path / "rod.yaml"
+    p.write_text(yaml.safe_dump(spec))
+    return TendonRobot(str(p))
+
+
+@pytest.mark.slow
+def test_loaded_ode_converges_where_it_hung(tmp_path):
+    """tau = [2, 1, 0] N with a tip force [0, -0.2, 0.05] N on the benchmark rod: the undamped
+    shooting did not return within 400 s; now each Newton step is backtracked and integrations
+    are step-bounded, and it converges with the tip condition met."""
+    rod = _benchmark_rod(tmp_path)
+    q = torch.tensor([[2.0, 1.0, 0.0]], dtype=torch.float64)
+    out = fk_ode(rod, q, tip_force=torch.tensor([0.0, -0.2, 0.05], dtype=torch.float64), rtol=1e-8, atol=1e-10,
+                 shooting_tol=1e-8)
+    assert bool(out["converged"].all()) and out["load_fraction"] == 1.0 and out["message"] == ""
+    assert float(out["tip_residual"].max()) < 1e-8
+    assert out["tip"][0, 1] < -0.1  # pulled down by the load (0.4 m rod)
+
+
+def test_loaded_ode_stops_in_bounded_time_with_a_message(tmp_path):
+    rod = _benchmark_rod(tmp_path)
+    q = torch.tensor([[2.0, 1.0, 0.0]], dtype=torch.float64)
+    out = fk_ode(rod, q, tip_force=torch.tensor([0.0, -0.2, 0.05], dtype=torch.float64), rtol=1e-8, atol=1e-10,
+                 time_limit_s=1e-3)
+    assert not bool(out["converged"].any()) and out["load_fraction"] < 1.0
+    assert "time limit" in out["message"] and bool(torch.isfinite(out["tip"]).all())

@@ -8,10 +8,19 @@ with an autograd Jacobian) so that the tip satisfies
 
     K_se (v − e3) = Rᵀ F − Σ τ_i t_i,        K_bt u = Rᵀ M − Σ τ_i r_i × t_i.
 
+The shooting is bounded: each Newton step is backtracked until the residual falls, each
+integration may take at most ``max_steps`` solver steps (a step that drives the rod into a
+stiff blow-up is rejected rather than integrated for ever), and where the full load cannot be
+reached from the unloaded state the load is applied by continuation (fractions of it, the step
+grown on success and halved on failure). It gives up after ``time_limit_s`` with
+``converged`` false and a ``message``, never hangs.
+
 This path is slower than :meth:`TendonRobot.fk` and exists to check it and to take tip loads.
 """
 
 from __future__ import annotations
+
+import time
 
 import torch
 from torch import Tensor
@@ -59,7 +68,7 @@ def rucker_rhs(robot: TendonRobot, tau: Tensor, sigma: Tensor, R: Tensor, v: Ten
     return p_dot, R_dot, vu_dot[:, :3], vu_dot[:, 3:]
 
 
-def _integrate(robot, tau, ell, R0, x0, S, method, rtol, atol):
+def _integrate(robot, tau, ell, R0, x0, S, method, rtol, atol, max_steps=None):
     B = tau.shape[0]
     L = robot.length
 
@@ -71,9 +80,26 @@ def _integrate(robot, tau, ell, R0, x0, S, method, rtol, atol):
 
     y0 = torch.cat((torch.zeros(B, 3, dtype=tau.dtype, device=tau.device), R0.reshape(B, 9), x0), -1)
     ts = torch.linspace(0, 1, S, dtype=tau.dtype, device=tau.device)
-    opts = {} if method in ("dopri5", "dopri8", "bosh3", "adaptive_heun") else {"step_size": 1.0 / (S - 1)}
+    adaptive = method in ("dopri5", "dopri8", "bosh3", "adaptive_heun")
+    opts = ({"max_num_steps": int(max_steps)} if max_steps else {}) if adaptive else {"step_size": 1.0 / (S - 1)}
     ys = odeint(f, y0, ts, method=method, rtol=rtol, atol=atol, options=opts)
     return ys.transpose(0, 1)  # (B, S, 18)
+
+
+class _Diverged(Exception):
+    """An integration that left the solver's step budget or produced non-finite values."""
+
+
+def _bounded(fn):
+    """``fn()``, with torchdiffeq's exhausted step budget (an ``AssertionError``) and non-finite
+    output as :class:`_Diverged`."""
+    try:
+        out = fn()
+    except AssertionError as e:  # torchdiffeq: 'max_num_steps exceeded'
+        raise _Diverged(str(e)) from None
+    if not all(bool(torch.isfinite(o).all()) for o in (out if isinstance(out, tuple) else (out,))):
+        raise _Diverged("non-finite state")
+    return out
 
 
 def _tip_residual(robot, tau, yL, F, M):
@@ -104,6 +130,8 @@ def fk_ode(
     atol: float = 1e-12,
     shooting_tol: float = 1e-10,
     shooting_iters: int = 20,
+    max_steps: int = 20000,
+    time_limit_s: float = 120.0,
 ) -> dict[str, Tensor]:
     """Forward kinematics by integrating the full Rucker ODE.
 
@@ -115,10 +143,18 @@ def fk_ode(
         n_nodes: output nodes ``S`` (default: the spec's).
         method, rtol, atol: torchdiffeq solver settings.
         shooting_tol: tolerance on the tip residual (N, N m) when shooting.
+        shooting_iters: Newton iterations per load step.
+        max_steps: solver steps one adaptive integration may take (a trial state that needs more
+            is rejected).
+        time_limit_s: wall-clock bound of the shooting; past it the result is returned with
+            ``converged`` false.
 
     Returns:
         dict with ``tip (B, 3)``, ``positions (B, S, 3)``, ``rotations (B, S, 3, 3)``,
-        ``v, u (B, S, 3)``, ``tip_residual (B,)`` (N / N m) and ``shooting_iterations``.
+        ``v, u (B, S, 3)``, ``tip_residual (B,)`` (N / N m), ``shooting_iterations`` (Newton
+        iterations in all), ``converged (B,)`` (the tip residual below ``shooting_tol``; always
+        true without load), ``load_fraction`` (the share of the load the returned state carries:
+        1 unless the continuation stopped short) and ``message`` (``""``, or why it stopped).
     """
     q = robot.check_q(q)
     if q.ndim != 2:
@@ -136,24 +172,17 @@ def fk_ode(
     zeros = torch.zeros(B, 3, dtype=q.dtype, device=q.device)
     F = zeros if tip_force is None else torch.as_tensor(tip_force, dtype=q.dtype, device=q.device).expand(B, 3)
     M = zeros if tip_moment is None else torch.as_tensor(tip_moment, dtype=q.dtype, device=q.device).expand(B, 3)
-    its = 0
+    its, lam, message = 0, 1.0, ""
     if loaded:
-        x = x0.detach().clone()
-        for its in range(1, shooting_iters + 1):
-            xg = x.clone().requires_grad_(True)
-            with torch.enable_grad():
-                ys = _integrate(robot, tau.detach(), ell.detach(), R0.detach(), xg, 2, method, rtol, atol)
-                res = _tip_residual(robot, tau.detach(), ys[:, -1], F.detach(), M.detach())
-                # Per-element 6x6 Jacobians (batch elements are independent).
-                Jrows = [torch.autograd.grad(res[:, k].sum(), xg, retain_graph=k < 5)[0] for k in range(6)]
-            J = torch.stack(Jrows, 1)
-            dx = torch.linalg.solve(J, res.detach()[..., None])[..., 0]
-            x = x - dx
-            if float(res.detach().abs().max()) < shooting_tol:
-                break
-        x0 = x
+        x0, lam, its, message = _shoot(robot, tau.detach(), ell.detach(), R0.detach(), x0.detach(), F.detach(),
+                                       M.detach(), method, rtol, atol, shooting_tol, shooting_iters, max_steps,
+                                       time_limit_s)
     ys = _integrate(robot, tau, ell, R0, x0, S, method, rtol, atol)
-    res = _tip_residual(robot, tau, ys[:, -1], F, M).abs().amax(-1)
+    res = _tip_residual(robot, tau, ys[:, -1], lam * F, lam * M).abs().amax(-1)
+    if not loaded:
+        converged = torch.ones_like(res, dtype=torch.bool)
+    else:  # the state carries the whole load and satisfies the tip condition
+        converged = (res < max(shooting_tol, 1e-9)) & (lam == 1.0)
     return {
         "tip": ys[:, -1, :3],
         "positions": ys[..., :3],
@@ -162,4 +191,82 @@ def fk_ode(
         "u": ys[..., 15:18],
         "tip_residual": res,
         "shooting_iterations": its,
+        "converged": converged,
+        "load_fraction": lam,
+        "message": message,
     }
+
+
+def _shoot(robot, tau, ell, R0, x, F, M, method, rtol, atol, tol, iters, max_steps, time_limit_s):
+    """Base strains ``x (B, 6)`` for the tip load ``F, M``: damped Newton, by load continuation
+    where the full load fails from the unloaded state. Returns ``(x, load_fraction, iterations,
+    message)``; the state carries ``load_fraction`` of the load (1 when it converged)."""
+    t0 = time.perf_counter()
+    total = 0
+
+    def residual(x, lam, grad):
+        def run():
+            ys = _integrate(robot, tau, ell, R0, x, 2, method, rtol, atol, max_steps)
+            return _tip_residual(robot, tau, ys[:, -1], lam * F, lam * M)
+        if not grad:
+            with torch.no_grad():
+                return _bounded(run)
+        return _bounded(run)
+
+    def newton(x, lam):
+        """Damped Newton at load fraction ``lam``: ``(x, converged)``."""
+        nonlocal total
+        try:
+            res = residual(x, lam, False)
+        except _Diverged:
+            return x, False
+        for _ in range(iters):
+            if float(res.abs().max()) < tol:
+                return x, True
+            if time.perf_counter() - t0 > time_limit_s:
+                return x, False
+            total += 1
+            xg = x.clone().requires_grad_(True)
+            with torch.enable_grad():
+                try:
+                    r = residual(xg, lam, True)
+                except _Diverged:
+                    return x, False
+                J = torch.stack([torch.autograd.grad(r[:, k].sum(), xg, retain_graph=k < 5)[0] for k in range(6)], 1)
+            try:
+                dx = torch.linalg.solve(J, res[..., None])[..., 0]
+            except RuntimeError:  # a singular Jacobian
+                return x, False
+            norm = res.norm(dim=-1)
+            step = torch.ones(len(x), 1, dtype=x.dtype)
+            for _ in range(8):  # backtracking per row until the residual falls
+                try:
+                    r_try = residual(x - step * dx, lam, False)
+                    ok = r_try.norm(dim=-1) < norm
+                except _Diverged:
+                    r_try, ok = None, torch.zeros(len(x), dtype=torch.bool)
+                if bool(ok.all()):
+                    break
+                step = torch.where(ok[:, None], step, 0.5 * step)
+            else:
+                return x, False
+            x, res = x - step * dx, r_try
+        return x, bool(float(res.abs().max()) < tol)
+
+    xs, ok = newton(x, 1.0)
+    if ok:
+        return xs, 1.0, total, ""
+    lam, dl = 0.0, 0.25  # continuation from the unloaded state
+    while lam < 1.0:
+        if time.perf_counter() - t0 > time_limit_s:
+            return x, lam, total, f"shooting stopped at the time limit ({time_limit_s:g} s) with {lam:.3g} of the load"
+        target = min(1.0, lam + dl)
+        xt, ok = newton(x, target)
+        if ok:
+            x, lam, dl = xt, target, min(0.5, 1.5 * dl)
+        else:
+            dl *= 0.5
+            if dl < 1.0 / 1024:
+                return x, lam, total, (f"shooting did not converge beyond {lam:.3g} of the load (load steps below "
+                                       "1/1024)")
+    return x, 1.0, total, ""
