@@ -197,3 +197,14 @@ def test_loaded_ode_stops_in_bounded_time_with_a_message(tmp_path):
                  time_limit_s=1e-3)
     assert not bool(out["converged"].any()) and out["load_fraction"] < 1.0
     assert "time limit" in out["message"] and bool(torch.isfinite(out["tip"]).all())
+
+
+def test_loaded_ode_with_no_step_budget_gives_up_with_a_message(tmp_path):
+    """Every trial integration over its step budget: each is rejected (no blow-up integrated for
+    ever), the continuation halves its load step to 1/1024 and stops with a message."""
+    rod = _benchmark_rod(tmp_path)
+    q = torch.tensor([[2.0, 1.0, 0.0]], dtype=torch.float64)
+    out = fk_ode(rod, q, tip_force=torch.tensor([0.0, -0.2, 0.05], dtype=torch.float64), rtol=1e-8, atol=1e-10,
+                 max_steps=3)
+    assert not bool(out["converged"].any()) and out["load_fraction"] == 0.0
+    assert "did not converge" in out["message"] and bool(torch.isfinite(out["tip"]).all())
