@@ -132,7 +132,9 @@ def nonlinearity(task: Task, contexts: Tensor, keyframes: Tensor) -> dict[str, f
     K = task.check_context(contexts)
     ideal = oracle_keyframes(task, K, keyframes.shape[-2])
     Y = ideal.reshape(len(K), -1)
-    fit = K @ (torch.linalg.pinv(K, rtol=1e-10) @ Y)
+    from ..models.ridge import PINV_RTOL
+
+    fit = K @ (torch.linalg.pinv(K, rtol=PINV_RTOL) @ Y)
     res = float((Y - fit).reshape(ideal.shape).norm(dim=-1).pow(2).mean().sqrt())
     spread = float((keyframes.double() - ideal).norm(dim=-1).pow(2).mean().sqrt())
     return {"affine_residual_m": res, "demo_spread_m": spread, "ratio": res / spread if spread > 0 else float("inf")}

@@ -10,7 +10,7 @@ from typing import Mapping
 
 from .geometry import Plane
 
-__all__ = ["ConfigError", "fail", "number", "vector", "vec3", "value_range", "sizes", "plane", "COMMON_KEYS"]
+__all__ = ["ConfigError", "fail", "number", "vector", "vec3", "value_range", "sizes", "plane", "mesh_file", "COMMON_KEYS"]
 
 COMMON_KEYS = {"task", "robot", "protocol", "demonstrator"}
 
@@ -65,3 +65,17 @@ def plane(v, src, fld):
 
 def vec3(v, src, fld):
     return vector(v, 3, src, fld)
+
+
+def mesh_file(path, scale: float, transform, base_dir=None):
+    """A mesh named in a config: ``path`` (relative to the config's folder ``base_dir`` when not
+    found as given), ``scale`` its units in m and ``transform`` its frame
+    (:func:`~.geometry.parse_transform`). The loader's ``ValueError`` passes through."""
+    from pathlib import Path
+
+    from .geometry import TriangleMesh
+
+    mp = Path(str(path))
+    if not mp.is_absolute() and base_dir is not None and not mp.exists():
+        mp = base_dir / mp
+    return TriangleMesh.from_file(mp, scale=scale, transform=transform)

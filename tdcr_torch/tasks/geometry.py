@@ -439,16 +439,11 @@ class TriangleMesh(Surface):
         """Distances ``(...)`` (m) of points ``p (..., 3)`` to the mesh: exact, by the clustered C
         kernel where built (leaves that cannot hold a closer triangle are skipped), else by
         :meth:`closest_point`."""
-        fq = _kernel("tdcr_closest_point_clustered") if native and p.device.type == "cpu" else None
-        if fq is None:
-            return super().distance(p)
         P = p.reshape(-1, 3).to(torch.float64).contiguous()
-        order, start, a, b, c, lc, lr, _ = self._clusters
-        q = torch.empty_like(P)
-        fi = torch.empty(len(P), dtype=torch.int64)
-        fq(len(P), len(self.faces), P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), len(lr), start.data_ptr(),
-           lc.data_ptr(), lr.data_ptr(), q.data_ptr(), fi.data_ptr(), torch.get_num_threads())
-        return torch.linalg.vector_norm(q - P, dim=-1).reshape(p.shape[:-1]).to(p)
+        fast = self._closest_clustered(P) if native and p.device.type == "cpu" else None
+        if fast is None:
+            return super().distance(p)
+        return torch.linalg.vector_norm(fast[0] - P, dim=-1).reshape(p.shape[:-1]).to(p)
 
     def project_near(self, p, seed, radius, native: bool = True):
         """Closest points among the triangles whose bounding spheres come within ``radius`` of
@@ -635,20 +630,31 @@ class TriangleMesh(Surface):
         """Closest points ``(P, 3)``, their triangles ``(P,)`` (original indices) and the
         winding numbers ``(P,)`` of points ``p (P, 3)`` (float64, CPU) by the clustered C
         kernels, or ``None`` where they are not built."""
-        fq, fw = _kernel("tdcr_closest_point_clustered"), _kernel("tdcr_winding_number_clustered")
-        if fq is None or fw is None:
-            return None
-        order, start, a, b, c, lc, lr, lA = self._clusters
+        fw = _kernel("tdcr_winding_number_clustered")
         P = p.contiguous()
+        closest = self._closest_clustered(P) if fw is not None else None
+        if closest is None:
+            return None
+        q, fi = closest
+        order, start, a, b, c, lc, lr, lA = self._clusters
+        w = torch.empty(len(P), dtype=torch.float64)
+        fw(len(P), len(self.faces), P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), len(lr), start.data_ptr(),
+           lc.data_ptr(), lr.data_ptr(), lA.data_ptr(), float(self.FAR_FIELD), w.data_ptr(), torch.get_num_threads())
+        return q, order[fi], w
+
+    def _closest_clustered(self, P: Tensor) -> tuple[Tensor, Tensor] | None:
+        """Closest points ``(P, 3)`` and their triangles in cluster order ``(P,)`` of contiguous
+        float64 CPU points ``P (P, 3)`` by the clustered C kernel (exact), or ``None`` where it is
+        not built."""
+        fq = _kernel("tdcr_closest_point_clustered")
+        if fq is None:
+            return None
+        order, start, a, b, c, lc, lr, _ = self._clusters
         q = torch.empty_like(P)
         fi = torch.empty(len(P), dtype=torch.int64)
-        w = torch.empty(len(P), dtype=torch.float64)
-        F, L, nt = len(self.faces), len(lr), torch.get_num_threads()
-        fq(len(P), F, P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), L, start.data_ptr(), lc.data_ptr(),
-           lr.data_ptr(), q.data_ptr(), fi.data_ptr(), nt)
-        fw(len(P), F, P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), L, start.data_ptr(), lc.data_ptr(),
-           lr.data_ptr(), lA.data_ptr(), float(self.FAR_FIELD), w.data_ptr(), nt)
-        return q, order[fi], w
+        fq(len(P), len(self.faces), P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), len(lr), start.data_ptr(),
+           lc.data_ptr(), lr.data_ptr(), q.data_ptr(), fi.data_ptr(), torch.get_num_threads())
+        return q, fi
 
     def signed_depth(self, p, native: bool = True):
         """Outside the cavity is tissue: the distance to the closest mesh point, positive where

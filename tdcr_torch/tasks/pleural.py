@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import math
 import sys
-from pathlib import Path
 from dataclasses import dataclass
 
 import torch
@@ -69,12 +68,9 @@ class PleuralTask(Task):
         and ``mesh_transform`` (its frame), or the stand-in anatomy."""
         kw = super().config_arguments(d, source, base_dir)
         if d.get("mesh") is not None:
-            mp = Path(str(d["mesh"]))
-            if not mp.is_absolute() and base_dir is not None and not mp.exists():
-                mp = base_dir / mp
             scale = config.number(d.get("mesh_scale", 1.0), source, "mesh_scale")
             try:
-                kw["mesh"] = TriangleMesh.from_file(mp, scale=scale, transform=d.get("mesh_transform"))
+                kw["mesh"] = config.mesh_file(d["mesh"], scale, d.get("mesh_transform"), base_dir)
             except ValueError as e:
                 raise ValueError(f"{source}: {e}") from None
         elif d.get("mesh_scale") not in (None, 1, 1.0) or d.get("mesh_transform") is not None:

@@ -27,14 +27,13 @@ sample is projected onto the placed environment, so a context's start lies on it
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Mapping
 
 import torch
 
 from . import config
 from .base import ContextField, Protocol, Task
-from .geometry import Sphere, SphereUnion, Surface, TriangleMesh
+from .geometry import Sphere, SphereUnion, Surface
 
 __all__ = ["SceneTask"]
 
@@ -168,12 +167,9 @@ def _environment(v, src, base_dir) -> Surface:
         raise config.fail(src, "environment", "expected one of {mesh: FILE (mesh_scale, mesh_transform)}, "
                           "{plane: {origin, width, height}}, {spheres: [{center, radius}, ...]}")
     if "mesh" in v:
-        mp = Path(str(v["mesh"]))
-        if not mp.is_absolute() and base_dir is not None and not mp.exists():
-            mp = base_dir / mp
         scale = config.number(v.get("mesh_scale", 1.0), src, "environment.mesh_scale")
         try:
-            return TriangleMesh.from_file(mp, scale=scale, transform=v.get("mesh_transform"))
+            return config.mesh_file(v["mesh"], scale, v.get("mesh_transform"), base_dir)
         except ValueError as e:
             raise ValueError(f"{src}: field 'environment.mesh': {e}") from None
     if "plane" in v:
