@@ -91,7 +91,9 @@ def test_context_cli_units_frame_out_and_errors(tmp_path, capsys):
                         (["--task", "pleural", "--scan", str(scan)], "--scan"),  # mm read as m: poor fit
                         (["--task", "pleural", "--scan", str(scan), "--scan-scale", "0.001", "--start", "1,2"],
                          "--start"),
-                        (["--task", "pleural", "--scan", str(scan), "--scan-scale", "-1"], "--scan-scale")):
+                        (["--task", "pleural", "--scan", str(scan), "--scan-scale", "-1"], "--scan-scale"),
+                        (["--task", "pleural", "--scan", str(scan), "--scan-transform", "1 2 x"], "--scan-transform"),
+                        (["--task", "pleural", "--scan", str(scan), "--scan-transform", "1 2 3"], "--scan-transform")):
         assert main(["context", *argv]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and field in err[0], (argv, err)

@@ -64,7 +64,10 @@ def read_scan(path, scale: float = 1.0, transform=None, max_points: int = 20000)
         raise ValueError(f"--scan: {path}: expected at least 10 finite points, got {len(P)}")
     if len(P) > max_points:
         P = P[np.linspace(0, len(P) - 1, max_points).astype(np.int64)]
-    T = parse_transform(transform)
+    try:
+        T = parse_transform(transform)
+    except ValueError as e:  # named for the mesh option it also parses
+        raise ValueError(f"--scan-transform: {str(e).split(': ', 1)[-1]}") from None
     P = (P * float(scale)) @ T[:3, :3].T + T[:3, 3]
     return torch.as_tensor(P, dtype=torch.float64)
 
