@@ -74,7 +74,7 @@ def test_strain_jacobian_is_the_residuals_derivative(plane, pleural):
     for rob in (plane, pleural):
         q = random_q(rob, 3, seed=8)
         tau, ell, _ = rob.split_q(q)
-        r, rd = routing(rob.theta_c, rob.dist_c, rob._grid(ell, rob.spec.backbone.n_nodes, rob.n_colloc)[2])
+        r, rd = routing(rob.theta_c, rob.dist_c, rob._segment_grids(ell, rob.spec.backbone.n_nodes, rob.n_colloc)[0].sigma)
         g = torch.Generator().manual_seed(1)
         x = statics.linear_strain_guess(tau, r, rob.kse, rob.kbt)
         x = x + 0.05 * torch.randn(x.shape, generator=g, dtype=torch.float64)

@@ -16,7 +16,7 @@ from conftest import assert_fused_fk_matches_eager, random_q
 def _strain_problem(robot, B, seed):
     q = random_q(robot, B, seed=seed)
     tau, ell, _ = robot.split_q(q)
-    r, rd = routing(robot.theta_c, robot.dist_c, robot._grid(ell, 21, 0)[2])
+    r, rd = routing(robot.theta_c, robot.dist_c, robot._segment_grids(ell, 21, 0)[0].sigma)
     x = statics.linear_strain_guess(tau, r, robot.kse, robot.kbt)
     x = x + 0.05 * torch.randn(x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype)
     return tau, r, rd, x
@@ -43,7 +43,7 @@ def test_fused_newton_step_equals_reference_newton_step(name, request):
 def test_fused_pose_and_speeds_equal_reference(plane):
     q = random_q(plane, 5, seed=2)
     tau, _, _ = plane.split_q(q)
-    r, rd = routing(plane.theta_c, plane.dist_c, plane._grid(None, 21, 0)[2])
+    r, rd = routing(plane.theta_c, plane.dist_c, plane._segment_grids(None, 21, 0)[0].sigma)
     x = statics.solve_strains(tau, r, rd, plane.kse, plane.kbt).x  # (B, 41, 6)
     h = torch.full((5, 1), 0.01, dtype=x.dtype)
     Rj, tj = se3_exp(*magnus4_simpson(x[:, 0:-1:2], x[:, 1::2], x[:, 2::2], h))
@@ -66,6 +66,7 @@ needs_compiler = pytest.mark.skipif(not kernels.compile_available(), reason="no 
     ("paper_plane", torch.float64, 1e-13),
     ("paper_pleural", torch.float64, 1e-13),
     ("paper_plane", torch.float32, 2e-6),
+    ("rao2021_two_segment", torch.float64, 1e-13),
 ])
 def test_compiled_fk_equals_eager_fk(robot_file, dtype, tol):
     """backend="inductor" (TorchInductor kernels for the gradient-free parts) gives the eager FK's

@@ -21,7 +21,7 @@ pytestmark = pytest.mark.skipif(not native.available(torch.float64), reason="no 
 def _strain_problem(robot, B, seed, S=21):
     q = random_q(robot, B, seed=seed)
     tau, ell, _ = robot.split_q(q)
-    r, rd = routing(robot.theta_c, robot.dist_c, robot._grid(ell, S, 0)[2])
+    r, rd = routing(robot.theta_c, robot.dist_c, robot._segment_grids(ell, S, 0)[0].sigma)
     x = statics.linear_strain_guess(tau, r, robot.kse, robot.kbt)
     x = x + 0.05 * torch.randn(x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype)
     return tau, r, rd, x
@@ -147,6 +147,9 @@ def test_native_exp_series_switch_is_continuous():
     ("paper_pleural", torch.float64, 1e-13),
     ("paper_plane", torch.float32, 2e-6),
     ("paper_pleural", torch.float32, 2e-6),
+    ("rao2021_two_segment", torch.float64, 1e-13),
+    # float32 on the benchmark robot: 80 pose steps of up to 0.1 rad each (rotations agree to 2.6e-6)
+    ("rao2021_two_segment", torch.float32, 5e-6),
 ])
 def test_native_fk_equals_eager_fk(robot_file, dtype, tol):
     """backend="c" on the CPU (the C kernels) gives the eager FK's results: every output field,

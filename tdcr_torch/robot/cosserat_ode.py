@@ -2,7 +2,10 @@
 
 Integrated with :func:`torchdiffeq.odeint` (adaptive ``dopri5`` by default) over the exposed
 backbone. Without external load the base strains come from the local equilibrium at the base
-(the tip boundary condition then holds by construction). With a tip force ``F`` and moment ``M``
+(the tip boundary condition then holds by construction). A multi-segment robot is integrated
+segment by segment with the tendons that run through each, and at a termination the strains
+jump so that the section's wrench plus the pull of the tendons through it is continuous
+(:func:`_jump`). With a tip force ``F`` and moment ``M``
 (base frame, N and N m) the base strains are found by shooting (Newton on the six base strains
 with an autograd Jacobian) so that the tip satisfies
 
@@ -29,7 +32,7 @@ from torchdiffeq import odeint
 from .lie import hat, rot_z
 from .robot import TendonRobot
 from .routing import routing
-from .statics import solve_strains, tendon_tangents
+from .statics import solve_strains, strain_jacobian, strain_residual, tendon_tangents
 
 __all__ = ["fk_ode", "rucker_rhs"]
 
@@ -68,22 +71,65 @@ def rucker_rhs(robot: TendonRobot, tau: Tensor, sigma: Tensor, R: Tensor, v: Ten
     return p_dot, R_dot, vu_dot[:, :3], vu_dot[:, 3:]
 
 
-def _integrate(robot, tau, ell, R0, x0, S, method, rtol, atol, max_steps=None):
+def _segments(robot: TendonRobot, ell: Tensor):
+    """The exposed part of every segment, ``(lo, hi, loaded)`` with material arc lengths
+    ``(B,)`` and ``loaded (B, N)`` 1 for the tendons that run through it (as the fast path,
+    :meth:`TendonRobot._segment_grids`)."""
+    base = robot.length - ell
+    out = []
+    for a, b, _ in robot.spec.segments:
+        lo, hi = torch.clamp_min(base, a), torch.clamp_min(base, b)
+        out.append((lo, hi, (robot._ends > lo[:, None]).to(ell.dtype)))
+    return out
+
+
+def _jump(robot: TendonRobot, x: Tensor, tau_in: Tensor, tau_out: Tensor, sigma: Tensor, iters: int = 20) -> Tensor:
+    """Strains ``(B, 6)`` just distal of a tendon termination at ``sigma (B,)``: the rod's internal
+    wrench plus the pull of the tendons through the section (``strain_residual``) is continuous
+    there, so ``F(x⁺; τ_out) = F(x⁻; τ_in)`` (Rucker & Webster 2011: the ending tendons' point
+    force and moment at their last disk balance the wrench they stop carrying). Newton,
+    recorded (the reference path's derivative)."""
+    r, rd = routing(robot.theta_c, robot.dist_c, sigma[:, None])
+    target = strain_residual(x[:, None], tau_in, r, rd, robot.kse, robot.kbt)
+    y = x[:, None]
+    for _ in range(iters):
+        F = strain_residual(y, tau_out, r, rd, robot.kse, robot.kbt) - target
+        J = strain_jacobian(y, tau_out, r, rd, robot.kse, robot.kbt)
+        dy = torch.linalg.solve(J, F[..., None])[..., 0]
+        y = y - dy
+        if float(dy.detach().abs().max()) < 1e-15 * max(1.0, float(y.detach().abs().max())):
+            break
+    return y[:, 0]
+
+
+def _integrate(robot, tau, ell, R0, x0, counts, method, rtol, atol, max_steps=None):
+    """The state ``(p, R, v, u)`` at ``counts[k]`` equally spaced points of every segment (both
+    ends), integrated segment by segment with the loading tendons' tensions and the jump
+    conditions at every termination; ``(B, Σ counts − K + 1, 18)`` (a boundary once, the
+    proximal limit)."""
     B = tau.shape[0]
-    L = robot.length
-
-    def f(t, y):
-        R = y[:, 3:12].reshape(B, 3, 3)
-        sigma = (L - ell) + ell * t
-        pd, Rd, vd, ud = rucker_rhs(robot, tau, sigma, R, y[:, 12:15], y[:, 15:18])
-        return ell[:, None] * torch.cat((pd, Rd.reshape(B, 9), vd, ud), -1)
-
-    y0 = torch.cat((torch.zeros(B, 3, dtype=tau.dtype, device=tau.device), R0.reshape(B, 9), x0), -1)
-    ts = torch.linspace(0, 1, S, dtype=tau.dtype, device=tau.device)
     adaptive = method in ("dopri5", "dopri8", "bosh3", "adaptive_heun")
-    opts = ({"max_num_steps": int(max_steps)} if max_steps else {}) if adaptive else {"step_size": 1.0 / (S - 1)}
-    ys = odeint(f, y0, ts, method=method, rtol=rtol, atol=atol, options=opts)
-    return ys.transpose(0, 1)  # (B, S, 18)
+    y = torch.cat((torch.zeros(B, 3, dtype=tau.dtype, device=tau.device), R0.reshape(B, 9), x0), -1)
+    segs = _segments(robot, ell)
+    out = []
+    for k, ((lo, hi, loaded), n) in enumerate(zip(segs, counts)):
+        tk = tau * loaded
+        length = hi - lo
+        if k:  # across the termination at lo: the strains jump
+            prev = segs[k - 1][2]
+            y = torch.cat((y[:, :12], _jump(robot, y[:, 12:], tau * prev, tk, lo)), -1)
+
+        def f(t, y, tk=tk, lo=lo, length=length):
+            R = y[:, 3:12].reshape(B, 3, 3)
+            pd, Rd, vd, ud = rucker_rhs(robot, tk, lo + length * t, R, y[:, 12:15], y[:, 15:18])
+            return length[:, None] * torch.cat((pd, Rd.reshape(B, 9), vd, ud), -1)
+
+        ts = torch.linspace(0, 1, n, dtype=tau.dtype, device=tau.device)
+        opts = ({"max_num_steps": int(max_steps)} if max_steps else {}) if adaptive else {"step_size": 1.0 / (n - 1)}
+        ys = odeint(f, y, ts, method=method, rtol=rtol, atol=atol, options=opts).transpose(0, 1)
+        out.append(ys if not k else ys[:, 1:])
+        y = ys[:, -1]
+    return out[0] if len(out) == 1 else torch.cat(out, 1)  # (B, S, 18)
 
 
 class _Diverged(Exception):
@@ -103,7 +149,8 @@ def _bounded(fn):
 
 
 def _tip_residual(robot, tau, yL, F, M):
-    """Tip boundary-condition residual in body-frame force/moment units, ``(B, 6)``."""
+    """Tip boundary-condition residual in body-frame force/moment units, ``(B, 6)``; ``tau`` the
+    tensions of the tendons that reach the tip (the others zero)."""
     R = yL[:, 3:12].reshape(-1, 3, 3)
     v, u = yL[:, 12:15], yL[:, 15:18]
     sigma = torch.full_like(tau[:, 0], robot.length)
@@ -167,7 +214,9 @@ def fk_ode(
     R0 = rot_z(beta) if beta is not None else torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3)
     sigma0 = (robot.length - ell)[:, None]
     r0, rd0 = routing(robot.theta_c, robot.dist_c, sigma0)
-    x0 = solve_strains(tau, r0, rd0, robot.kse, robot.kbt).x[:, 0]
+    segs = _segments(robot, ell)
+    x0 = solve_strains(tau * segs[0][2], r0, rd0, robot.kse, robot.kbt).x[:, 0]
+    tau_tip = tau * segs[-1][2]
     loaded = tip_force is not None or tip_moment is not None
     zeros = torch.zeros(B, 3, dtype=q.dtype, device=q.device)
     F = zeros if tip_force is None else torch.as_tensor(tip_force, dtype=q.dtype, device=q.device).expand(B, 3)
@@ -177,8 +226,8 @@ def fk_ode(
         x0, lam, its, message = _shoot(robot, tau.detach(), ell.detach(), R0.detach(), x0.detach(), F.detach(),
                                        M.detach(), method, rtol, atol, shooting_tol, shooting_iters, max_steps,
                                        time_limit_s)
-    ys = _integrate(robot, tau, ell, R0, x0, S, method, rtol, atol)
-    res = _tip_residual(robot, tau, ys[:, -1], lam * F, lam * M).abs().amax(-1)
+    ys = _integrate(robot, tau, ell, R0, x0, robot.node_counts(S), method, rtol, atol)
+    res = _tip_residual(robot, tau_tip, ys[:, -1], lam * F, lam * M).abs().amax(-1)
     if not loaded:
         converged = torch.ones_like(res, dtype=torch.bool)
     else:  # the state carries the whole load and satisfies the tip condition
@@ -204,35 +253,41 @@ def _shoot(robot, tau, ell, R0, x, F, M, method, rtol, atol, tol, iters, max_ste
     t0 = time.perf_counter()
     total = 0
 
-    def residual(x, lam, grad):
+    def residual(x, lam, grad=False):
         def run():
-            ys = _integrate(robot, tau, ell, R0, x, 2, method, rtol, atol, max_steps)
-            return _tip_residual(robot, tau, ys[:, -1], lam * F, lam * M)
-        if not grad:
-            with torch.no_grad():
-                return _bounded(run)
-        return _bounded(run)
+            ys = _integrate(robot, tau, ell, R0, x, (2,) * len(robot.spec.segments), method, rtol, atol, max_steps)
+            return _tip_residual(robot, tau * _segments(robot, ell)[-1][2], ys[:, -1], lam * F, lam * M)
+        with torch.set_grad_enabled(grad):
+            return _bounded(run)
+
+    def jacobian(x, lam):
+        """``∂r/∂x (B, 6, 6)`` of the integration as it runs (autograd; a row depends on its own
+        base strains only, so the six reverse passes are one vmapped pass)."""
+        xg = x.clone().requires_grad_(True)
+        r = residual(xg, lam, True)
+        eye = torch.eye(6, dtype=r.dtype, device=r.device)[:, None].expand(6, *r.shape)
+        return torch.autograd.grad(r, xg, grad_outputs=eye, is_grads_batched=True)[0].transpose(0, 1)
 
     def newton(x, lam):
-        """Damped Newton at load fraction ``lam``: ``(x, converged)``."""
+        """Damped Newton at load fraction ``lam``: ``(x, converged)``. Three damped steps in a
+        row mean the load step is too large for Newton's basin: it gives up, and the
+        continuation takes a smaller one."""
         nonlocal total
         try:
-            res = residual(x, lam, False)
+            res = residual(x, lam)
         except _Diverged:
             return x, False
+        damped = 0
         for _ in range(iters):
             if float(res.abs().max()) < tol:
                 return x, True
             if time.perf_counter() - t0 > time_limit_s:
                 return x, False
             total += 1
-            xg = x.clone().requires_grad_(True)
-            with torch.enable_grad():
-                try:
-                    r = residual(xg, lam, True)
-                except _Diverged:
-                    return x, False
-                J = torch.stack([torch.autograd.grad(r[:, k].sum(), xg, retain_graph=k < 5)[0] for k in range(6)], 1)
+            try:
+                J = jacobian(x, lam)
+            except _Diverged:
+                return x, False
             try:
                 dx = torch.linalg.solve(J, res[..., None])[..., 0]
             except RuntimeError:  # a singular Jacobian
@@ -241,7 +296,7 @@ def _shoot(robot, tau, ell, R0, x, F, M, method, rtol, atol, tol, iters, max_ste
             step = torch.ones(len(x), 1, dtype=x.dtype)
             for _ in range(8):  # backtracking per row until the residual falls
                 try:
-                    r_try = residual(x - step * dx, lam, False)
+                    r_try = residual(x - step * dx, lam)
                     ok = r_try.norm(dim=-1) < norm
                 except _Diverged:
                     r_try, ok = None, torch.zeros(len(x), dtype=torch.bool)
@@ -251,6 +306,9 @@ def _shoot(robot, tau, ell, R0, x, F, M, method, rtol, atol, tol, iters, max_ste
             else:
                 return x, False
             x, res = x - step * dx, r_try
+            damped = damped + 1 if bool((step < 1).any()) else 0
+            if damped == 3 and float(res.abs().max()) >= tol:
+                return x, False
         return x, bool(float(res.abs().max()) < tol)
 
     xs, ok = newton(x, 1.0)

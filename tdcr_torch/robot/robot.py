@@ -6,7 +6,9 @@ length (:mod:`tdcr_torch.robot.statics`), all points at once (at every integrati
 then follows from
 ``p' = R v, R' = R û`` by exact SE(3) exponentials of a fourth-order Magnus expansion on the
 node grid (:func:`tdcr_torch.robot.lie.magnus4_simpson`). Constant strains (a straight tendon) are
-integrated exactly. The full Rucker ODE reference path, which also takes tip loads, is
+integrated exactly. A multi-segment robot (tendons that end before the tip,
+:attr:`~tdcr_torch.robot.spec.RobotSpec.segments`) runs these stages segment by segment, with a
+node on every termination (:meth:`TendonRobot.node_counts`). The full Rucker ODE reference path, which also takes tip loads, is
 :func:`tdcr_torch.robot.cosserat_ode.fk_ode`.
 
 Backends (``TendonRobot(backend=...)``): every stage of that path (routing, strain solve, pose
@@ -40,6 +42,33 @@ from .spec import RobotSpec, load_robot
 __all__ = ["FKResult", "TendonRobot", "BACKENDS"]
 
 
+@dataclass(frozen=True)
+class _SegmentGrid:
+    """One segment's strain-solve points. ``B|1`` is 1 when they are shared by the batch.
+
+    Attributes:
+        h: node spacing ``(B|1,)`` (m).
+        s, sigma: exposed and material arc length of the solve points ``(B|1, P)`` (m).
+        M: ``(2S_k − 1, P)`` interpolation to the half-step grid, or ``None`` (the points are the
+            grid).
+        w: Clenshaw–Curtis weights ``(P,)`` on ``[0, 1]``, or ``None``.
+        n_nodes: the segment's nodes ``S_k``, both ends included.
+        s_nodes, sigma_nodes: arc lengths of its nodes ``(B|1, S_k)`` (m).
+        loaded: ``(B|1, N)`` 1 for the tendons that run through the segment, 0 for those ended
+            before it; ``None`` when all do.
+    """
+
+    h: Tensor
+    s: Tensor
+    sigma: Tensor
+    M: Tensor | None
+    w: Tensor | None
+    n_nodes: int
+    s_nodes: Tensor
+    sigma_nodes: Tensor
+    loaded: Tensor | None
+
+
 @dataclass
 class FKResult:
     """Forward-kinematics output. ``...`` is the batch shape of ``q``; ``S`` nodes; ``N`` tendons.
@@ -50,8 +79,11 @@ class FKResult:
         rotations: node frames ``(..., S, 3, 3)`` (columns: body axes in the base frame).
         s: exposed arc length of the nodes, ``(..., S)`` (m), from 0 at the base to ``ℓ``.
         sigma: material coordinate of the nodes ``σ = L − ℓ + s``, ``(..., S)`` (m).
-        v, u: body-frame linear and angular strains at the nodes, ``(..., S, 3)`` (1, 1/m).
-        tendon_lengths: length of each tendon's path over the exposed backbone ``(..., N)`` (m).
+        v, u: body-frame linear and angular strains at the nodes, ``(..., S, 3)`` (1, 1/m); at
+            a tendon termination (a multi-segment robot) the proximal limit, the ending tendons
+            still loading it, as at the tip.
+        tendon_lengths: length of each tendon's path over the exposed backbone, up to its end
+            ``(..., N)`` (m).
         backbone_length: deformed exposed backbone length ``∫|v| ds`` ``(...)`` (m).
         residual: last Newton correction of the strain solve, max-norm relative to
             ``max(1, |x|_∞)`` ``(...)``.
@@ -128,6 +160,7 @@ class TendonRobot(nn.Module):
         self.register_buffer("dist_c", poly_coeffs([t.distance for t in spec.tendons], **kw), persistent=False)
         self.register_buffer("kse", torch.tensor(bb.stiffness_se, **kw), persistent=False)
         self.register_buffer("kbt", torch.tensor(bb.stiffness_bt, **kw), persistent=False)
+        self.register_buffer("_ends", torch.tensor(spec.tendon_ends, **kw), persistent=False)
         lo = [0.0] * spec.n_tendons
         hi = [t.max_tension for t in spec.tendons]
         if spec.insertion:
@@ -237,46 +270,92 @@ class TendonRobot(nn.Module):
         return q
 
     # ------------------------------------------------------------------ grids
-    def _grid(self, ell: Tensor | None, S: int, n_colloc: int):
-        """Strain-solve points and their map to the half-step integration grid.
+    def node_counts(self, S: int) -> tuple[int, ...]:
+        """Backbone nodes per segment (:attr:`RobotSpec.segments`) for ``S`` nodes in all: each
+        segment gets ``S_k − 1`` of the ``S − 1`` intervals in proportion to its material length
+        (largest remainder, at least one), so every tendon termination is a node. Consecutive
+        segments share their boundary node: ``Σ S_k = S + K − 1``. ``(S,)`` for one segment."""
+        segs = self.spec.segments
+        if len(segs) == 1:
+            return (S,)
+        key = ("counts", S)
+        if key not in self._grid_cache:
+            K = len(segs)
+            if S - 1 < K:
+                raise ValueError(f"n_nodes: a robot with {K} segments needs at least {K + 1} nodes, got {S}")
+            share = [(b - a) / self.length * (S - 1) for a, b, _ in segs]
+            n = [max(1, int(math.floor(x + 1e-9))) for x in share]
+            while sum(n) < S - 1:
+                n[max(range(K), key=lambda i: share[i] - n[i])] += 1
+            while sum(n) > S - 1:
+                n[max((i for i in range(K) if n[i] > 1), key=lambda i: n[i] - share[i])] -= 1
+            self._grid_cache[key] = tuple(k + 1 for k in n)
+        return self._grid_cache[key]
 
-        Returns ``h (B|1,)`` segment length, ``s, sigma (B|1, P)`` exposed/material arc length of
-        the solve points, ``M (2S−1, P)`` or ``None`` (interpolation to the integration grid;
-        ``None`` when the solve points *are* the grid) and ``w (P,)`` or ``None``
-        (Clenshaw–Curtis weights on ``[0, 1]``). Without insertion the points are the same for
-        every configuration (``B|1 = 1``).
-        """
+    def _segment_grids(self, ell: Tensor | None, S: int, n_colloc: int) -> list["_SegmentGrid"]:
+        """The strain-solve points of every segment and their map to its half-step integration
+        grid (:class:`_SegmentGrid`). Without insertion they are the same for every configuration
+        (``B|1 = 1``) and kept. With insertion a segment spans the exposed part of its material
+        interval, ``[max(a, L − ℓ), max(b, L − ℓ)]``: a segment inside the base has zero length
+        (its nodes sit at the base), and the tendons it loads are those with ``end > L − ℓ``."""
         L = self.length
-        G = 2 * S - 1
-        colloc = 0 < n_colloc < G
-        key = (S, n_colloc if colloc else 0, self.dtype, self.device)
-        if key not in self._grid_cache:
-            kw = dict(dtype=self.dtype, device=self.device)
-            if colloc:
-                frac = torch.tensor(lobatto_points(n_colloc), **kw)
-                M = torch.tensor(interp_matrix(n_colloc, np.linspace(0.0, 1.0, G)), **kw)
-                w = torch.tensor(clenshaw_curtis_weights(n_colloc), **kw)
-            else:
-                frac, M, w = torch.linspace(0, 1, G, **kw), None, None
-            sp = (frac * L)[None]
-            self._grid_cache[key] = (frac, M, w, (torch.full((1,), L / (S - 1), **kw), sp, sp))
-        frac, M, w, fixed = self._grid_cache[key]
-        if ell is None:
-            return (*fixed, M, w)
-        s = ell[:, None] * frac  # exposed arc length
-        sigma = (L - ell)[:, None] + s
-        return ell / (S - 1), s, sigma, M, w
+        segs = self.spec.segments
+        single = len(segs) == 1
+        kw = dict(dtype=self.dtype, device=self.device)
+        out = []
+        base = None if ell is None or single else L - ell
+        for k, ((a, b, loaded), Sk) in enumerate(zip(segs, self.node_counts(S))):
+            G = 2 * Sk - 1
+            nc = n_colloc if 0 < n_colloc < G else 0
+            key = (k, Sk, nc, self.dtype, self.device)
+            if key not in self._grid_cache:
+                if nc:
+                    frac = torch.tensor(lobatto_points(nc), **kw)
+                    M = torch.tensor(interp_matrix(nc, np.linspace(0.0, 1.0, G)), **kw)
+                    w = torch.tensor(clenshaw_curtis_weights(nc), **kw)
+                else:
+                    frac, M, w = torch.linspace(0, 1, G, **kw), None, None
+                lin = torch.linspace(0, 1, Sk, **kw)
+                sp = (a + frac * (b - a))[None] if k else (frac * b)[None]
+                nodes = sp[:, ::2] if M is None else (a + lin * (b - a))[None]
+                mask = None if all(loaded) else torch.tensor(loaded, **kw)[None]
+                fixed = _SegmentGrid(torch.full((1,), (b - a) / (Sk - 1), **kw), sp, sp, M, w, Sk, nodes, nodes, mask)
+                self._grid_cache[key] = (frac, lin, fixed)
+            frac, lin, fixed = self._grid_cache[key]
+            if ell is None:
+                out.append(fixed)
+                continue
+            if single:  # the whole exposed backbone
+                s = ell[:, None] * frac
+                sigma = (L - ell)[:, None] + s
+                h = ell / (Sk - 1)
+                lb = h * (Sk - 1)
+                s_nodes = s[:, ::2] if fixed.M is None else lb[:, None] * lin
+                sig_nodes = sigma[:, ::2] if fixed.M is None else (L - lb)[:, None] + s_nodes
+                out.append(_SegmentGrid(h, s, sigma, fixed.M, fixed.w, Sk, s_nodes, sig_nodes, None))
+                continue
+            lo = torch.clamp_min(base, a)
+            length = torch.clamp_min(base, b) - lo
+            start = lo - base  # exposed arc length where the segment begins (B,)
+            s = start[:, None] + length[:, None] * frac
+            h = length / (Sk - 1)
+            s_nodes = s[:, ::2] if fixed.M is None else start[:, None] + length[:, None] * lin
+            mask = (self._ends > lo[:, None]).to(self.dtype)
+            out.append(_SegmentGrid(h, s, base[:, None] + s, fixed.M, fixed.w, Sk, s_nodes, base[:, None] + s_nodes,
+                                    mask))
+        return out
 
-    def _routing(self, backend: Backend, ell: Tensor | None, sigma: Tensor, S: int, n_colloc: int) -> list[Tensor]:
-        """The routing at the solve points in the kernels' layout (:func:`routing_soa`). Without
-        insertion it is the same for every configuration: computed once per grid by the reference
-        routing (:func:`tdcr_torch.robot.routing.routing`) and kept; with insertion it depends on
-        ``ℓ`` and is the backend's (differentiable in ``ℓ``)."""
+    def _routing(self, backend: Backend, ell: Tensor | None, grid: "_SegmentGrid", k: int, n_colloc: int
+                 ) -> list[Tensor]:
+        """The routing at segment ``k``'s solve points in the kernels' layout
+        (:func:`routing_soa`). Without insertion it is the same for every configuration: computed
+        once per grid by the reference routing (:func:`tdcr_torch.robot.routing.routing`) and
+        kept; with insertion it depends on ``ℓ`` and is the backend's (differentiable in ``ℓ``)."""
         if ell is not None:
-            return backend.routing(self.theta_c, self.dist_c, sigma)
-        key = ("parts", S, n_colloc, self.dtype, self.device)
+            return backend.routing(self.theta_c, self.dist_c, grid.sigma)
+        key = ("parts", k, grid.n_nodes, n_colloc, self.dtype, self.device)
         if key not in self._grid_cache:
-            self._grid_cache[key] = routing_soa(*routing(self.theta_c, self.dist_c, sigma))
+            self._grid_cache[key] = routing_soa(*routing(self.theta_c, self.dist_c, grid.sigma))
         return self._grid_cache[key]
 
     # ------------------------------------------------------------------ FK
@@ -352,31 +431,57 @@ class TendonRobot(nn.Module):
 
     def _fk_flat(self, q: Tensor, S: int, n_colloc: int, grad_mode: GradMode, tol: float, max_iter: int) -> dict:
         """FK of configurations ``q (B, n_q)``: every stage on the backend (the eager one for
-        recorded higher derivatives, :meth:`Backend.for_graph`)."""
+        recorded higher derivatives, :meth:`Backend.for_graph`), segment by segment from the base
+        (one segment unless tendons end before the tip). Each segment solves the strains with
+        the tensions of the tendons that run through it (the others' set to zero, which is
+        exactly their absence from the equilibrium), and its pose chain starts at the frame the
+        previous one ended in; the strains jump at a termination, so no chain or quadrature
+        crosses one."""
         B = q.shape[0]
         tau, ell, beta = self.split_q(q)
         be = self._backend.for_graph(torch.is_grad_enabled() and q.requires_grad, grad_mode)
-        h, s_pts, sigma, M, w = self._grid(ell, S, n_colloc)
-        parts = self._routing(be, ell, sigma, S, n_colloc)
-        xs, step, iterations = be.strain_solve(tau, parts, self.kse, self.kbt, tol, max_iter, grad_mode)  # (6, B, P)
-        P = xs.shape[2]
-        if M is None:  # (6, P, B) batch last, one copy; nodes and midpoints are strided views
-            xt = xs.transpose(1, 2).contiguous()
-            nodes, mids = xt[:, ::2], xt[:, 1::2]
-        else:  # (6, K, B) batch last for the segment kernel: (Mn @ Xc) per strain component
-            Mn, Mm = self._node_mid_maps(M)
-            xb = xs.permute(2, 0, 1).reshape(P, 6 * B)
-            nodes = (Mn @ xb).reshape(S, 6, B).transpose(0, 1)
-            mids = (Mm @ xb).reshape(S - 1, 6, B).transpose(0, 1)  # strided views: read in place by the kernel
-        R0 = torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3) if beta is None else rot_z(beta)
-        Rs, ps = be.pose_chain(nodes, mids, h, R0)
-        na, nv = be.tendon_speeds(xs, parts)
-        lengths, bb_len, s_nodes, sig_nodes = self._lengths(na, nv, s_pts, sigma, w, h.expand(B)[:, None], S)
-        nodes_aos = nodes.permute(2, 1, 0)
+        R = torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3) if beta is None else rot_z(beta)
+        p = None
+        cols: dict[str, list[Tensor]] = {k: [] for k in ("R", "p", "x", "s", "sigma")}
+        lengths = bb_len = step = None
+        iterations = 0
+        for k, g in enumerate(self._segment_grids(ell, S, n_colloc)):
+            parts = self._routing(be, ell, g, k, n_colloc)
+            tk = tau if g.loaded is None else tau * g.loaded
+            xs, st, it = be.strain_solve(tk, parts, self.kse, self.kbt, tol, max_iter, grad_mode)  # (6, B, P)
+            P = xs.shape[2]
+            Sk = g.n_nodes
+            if g.M is None:  # (6, P, B) batch last, one copy; nodes and midpoints are strided views
+                xt = xs.transpose(1, 2).contiguous()
+                nodes, mids = xt[:, ::2], xt[:, 1::2]
+            else:  # (6, K, B) batch last for the segment kernel: (Mn @ Xc) per strain component
+                Mn, Mm = self._node_mid_maps(g.M)
+                xb = xs.permute(2, 0, 1).reshape(P, 6 * B)
+                nodes = (Mn @ xb).reshape(Sk, 6, B).transpose(0, 1)
+                mids = (Mm @ xb).reshape(Sk - 1, 6, B).transpose(0, 1)  # strided views: read in place by the kernel
+            Rs, ps = be.pose_chain(nodes, mids, g.h, R)
+            if p is not None:
+                ps = ps + p[:, None]
+            R, p = Rs[:, -1], ps[:, -1]
+            na, nv = be.tendon_speeds(xs, parts)
+            lk, bk = self._lengths(na, nv, g.w, g.h.expand(B)[:, None], Sk)
+            if g.loaded is not None:
+                lk = lk * g.loaded
+            lengths, bb_len = (lk, bk) if lengths is None else (lengths + lk, bb_len + bk)
+            step = st if step is None else torch.maximum(step, st)
+            iterations = max(iterations, it)
+            first = 1 if k else 0  # the boundary node is the previous segment's (the proximal limit)
+            cols["R"].append(Rs[:, first:])
+            cols["p"].append(ps[:, first:])
+            cols["x"].append(nodes.permute(2, 1, 0)[:, first:])
+            cols["s"].append(g.s_nodes[:, first:])
+            cols["sigma"].append(g.sigma_nodes[:, first:])
+        cat = {k: v[0] if len(v) == 1 else torch.cat(v, 1) for k, v in cols.items()}
+        ps, x = cat["p"], cat["x"]
         return dict(
-            tip=ps[:, -1], positions=ps, rotations=Rs,
-            s=s_nodes.expand(B, S), sigma=sig_nodes.expand(B, S),
-            v=nodes_aos[..., :3], u=nodes_aos[..., 3:],
+            tip=ps[:, -1], positions=ps, rotations=cat["R"],
+            s=cat["s"].expand(B, S), sigma=cat["sigma"].expand(B, S),
+            v=x[..., :3], u=x[..., 3:],
             tendon_lengths=lengths, backbone_length=bb_len,
             residual=step, iterations=iterations,
         )
@@ -385,20 +490,16 @@ class TendonRobot(nn.Module):
         """Rows of the interpolation matrix at the nodes and at the segment midpoints."""
         return M[::2].contiguous(), M[1::2].contiguous()
 
-    def _lengths(self, na, nv, s_pts, sigma, w, hb, S: int):
-        """Tendon lengths ``(B, N)``, backbone length ``(B,)`` and node arc lengths from the
-        integrands ``|ṗ_i| (N, B, P)`` and ``|v| (B, P)``: Simpson on the grid, Clenshaw–Curtis
-        on the collocation points."""
+    def _lengths(self, na, nv, w, hb, S: int):
+        """A segment's share of the tendon lengths ``(B, N)`` and of the backbone length
+        ``(B,)`` from the integrands ``|ṗ_i| (N, B, P)`` and ``|v| (B, P)``: Simpson on the grid,
+        Clenshaw–Curtis on the collocation points; ``hb (B, 1)`` the node spacing."""
         if w is None:  # Simpson on the grid
             simpson = (na[..., 0:-1:2] + 4 * na[..., 1::2] + na[..., 2::2]).sum(-1).T * (hb / 6)
             bb_len = (nv[:, 0:-1:2] + 4 * nv[:, 1::2] + nv[:, 2::2]).sum(1) * (hb[:, 0] / 6)
-            return simpson, bb_len, s_pts[:, ::2], sigma[:, ::2]
-        lb = hb * (S - 1)  # exposed length = (S-1) h
-        simpson = (na @ w).T * lb
-        bb_len = (nv @ w) * lb[:, 0]
-        s_nodes = lb * torch.linspace(0, 1, S, dtype=na.dtype, device=na.device)
-        sig_nodes = (self.length - lb) + s_nodes
-        return simpson, bb_len, s_nodes, sig_nodes
+            return simpson, bb_len
+        lb = hb * (S - 1)  # exposed length of the segment = (S-1) h
+        return (na @ w).T * lb, (nv @ w) * lb[:, 0]
 
     def forward(self, q: Tensor) -> Tensor:
         """Tip position ``(..., 3)`` for configurations ``(..., n_q)``."""

@@ -9,6 +9,10 @@ material coordinate, so all derivatives of the tip position follow from the FK s
 
       ∂p_tip/∂τ_n = ∫_0^ℓ R ∂v/∂τ_n + (R ∂u/∂τ_n) × (p_tip − p) ds     (Simpson on the nodes);
 
+  on a multi-segment robot the integral is a sum over the segments (the strains jump at a
+  termination, so no Simpson panel crosses one), ``∂x/∂τ_n = 0`` where tendon ``n`` has ended,
+  and a segment's first node takes the strains just distal of the termination;
+
 * insertion ``ℓ``: more material leaves the base with the strains it already has (they depend on
   the material coordinate only), i.e. a segment ``ds`` is prepended at the base:
   ``∂p_tip/∂ℓ = R_0 v(0) + (R_0 u(0)) × p_tip``;
@@ -29,6 +33,8 @@ import torch
 from torch import Tensor
 
 from .robot import FKResult, TendonRobot
+from .routing import routing
+from .statics import solve_strains
 
 __all__ = ["tip_jacobian_sensitivity"]
 
@@ -67,20 +73,35 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
         tau, ell, beta = robot.split_q(q)
         B, S = res.positions.shape[:2]
         x = torch.cat((res.v, res.u), -1)  # (B, S, 6) at the nodes
-        dx = robot.backend.strain_tangents(x, tau, robot.theta_c, robot.dist_c, res.sigma, ell is None, robot.kse,
-                                           robot.kbt)  # (N, 6, B, S)
         # R δv + (R δu) × (p_tip − p) = R (δv + δu × d̃), d̃ = Rᵀ (p_tip − p) the lever arm in the
         # body frame: the cross product on (N, B, S) component planes, one rotation per node
         R = res.rotations  # (B, S, 3, 3)
         d = (R.mT @ (res.tip[:, None] - res.positions)[..., None])[..., 0].permute(2, 0, 1)  # (3, B, S)
-        a, b = dx[:, :3], dx[:, 3:]  # (N, 3, B, S)
-        c = torch.stack((a[:, 0] + b[:, 1] * d[2] - b[:, 2] * d[1],
-                         a[:, 1] + b[:, 2] * d[0] - b[:, 0] * d[2],
-                         a[:, 2] + b[:, 0] * d[1] - b[:, 1] * d[0]), 1)  # (N, 3, B, S)
-        h = res.s[:, 1] - res.s[:, 0]  # (B,)
-        ws = _simpson_weights(S, x.dtype, x.device)
-        Rw = (R * (ws * h[:, None])[..., None, None]).permute(0, 2, 1, 3).reshape(B, 3, 3 * S)  # [i, (s, j)]
-        cols = [Rw @ c.permute(2, 3, 1, 0).reshape(B, 3 * S, -1)]  # Σ_s Σ_j R_ij w_s h c_j -> (B, 3, N)
+        total = 0
+        o = 0  # the segment's first node; segments share their boundary node (FK keeps its proximal limit)
+        for g in robot._segment_grids(ell, S, robot.n_colloc):
+            Sk = g.n_nodes
+            sl = slice(o, o + Sk)
+            tk = tau if g.loaded is None else tau * g.loaded
+            xk = x[:, sl]
+            if o:  # the distal limit at the termination: the local equilibrium of the tendons that go on
+                r, rd = routing(robot.theta_c, robot.dist_c, res.sigma[:, o:o + 1])
+                x0 = solve_strains(tk, r, rd, robot.kse, robot.kbt, x0=xk[:, :1]).x
+                xk = torch.cat((x0, xk[:, 1:]), 1)
+            dx = robot.backend.strain_tangents(xk, tk, robot.theta_c, robot.dist_c, res.sigma[:, sl], ell is None,
+                                               robot.kse, robot.kbt)  # (N, 6, B, Sk)
+            if g.loaded is not None:  # a tendon ended before the segment does not move it
+                dx = dx * g.loaded.T[:, None, :, None]
+            a, b, dk = dx[:, :3], dx[:, 3:], d[:, :, sl]  # (N, 3, B, Sk)
+            c = torch.stack((a[:, 0] + b[:, 1] * dk[2] - b[:, 2] * dk[1],
+                             a[:, 1] + b[:, 2] * dk[0] - b[:, 0] * dk[2],
+                             a[:, 2] + b[:, 0] * dk[1] - b[:, 1] * dk[0]), 1)  # (N, 3, B, Sk)
+            h = res.s[:, o + 1] - res.s[:, o]  # (B,)
+            ws = _simpson_weights(Sk, x.dtype, x.device)
+            Rw = (R[:, sl] * (ws * h[:, None])[..., None, None]).permute(0, 2, 1, 3).reshape(B, 3, 3 * Sk)
+            total = total + Rw @ c.permute(2, 3, 1, 0).reshape(B, 3 * Sk, -1)  # Σ_s Σ_j R_ij w_s h c_j -> (B, 3, N)
+            o += Sk - 1
+        cols = [total]
         tip = res.tip
         if ell is not None:
             R0 = R[:, 0]

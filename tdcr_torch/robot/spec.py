@@ -9,7 +9,10 @@ passes through the cross-section at material arc length ``σ`` at the body-frame
 
 where ``θ_i`` and ``D_i`` are polynomials in ``σ`` given lowest order first (``C`` and ``D`` in the
 lab's TOML files). A straight tendon is ``θ = [θ0]``; a helix is ``θ = [θ0, k]`` (``k`` rad/m, so
-``k·L / 2π`` revolutions over the backbone). Every tendon terminates at the tip ``σ = L``.
+``k·L / 2π`` revolutions over the backbone). A tendon terminates at its ``end`` (the material arc
+length of its last disk, default the tip ``σ = L``): at ``σ`` only the tendons with ``end > σ`` load
+the backbone, so a robot whose tendons end at several places is a multi-segment robot
+(:attr:`RobotSpec.segments`).
 
 Configuration ``q = [τ_1 .. τ_N, ℓ, β]``: tensions (N, ``0 ≤ τ_i ≤ max_tension``), then the exposed
 (inserted) backbone length ``ℓ`` (m) when insertion is enabled, then the base rotation ``β`` (rad,
@@ -62,8 +65,8 @@ class Backbone:
         n_nodes: number ``S ≥ 2`` of backbone nodes (``S − 1`` integration segments over the
             exposed length).
         n_colloc: Chebyshev–Lobatto points at which FK solves the strains (interpolated to the
-            integration grid); ``0`` (default) solves at every one of the ``2S − 1`` grid
-            points. See :mod:`tdcr_torch.robot.collocation` for when collocation pays off.
+            integration grid), on each segment of a multi-segment robot; ``0`` (default) solves
+            at every one of the ``2S − 1`` grid points. See :mod:`tdcr_torch.robot.collocation` for when collocation pays off.
     """
 
     length: float
@@ -110,6 +113,8 @@ class Tendon:
         max_tension: upper tension bound (N); the lower bound is 0.
         min_length, max_length: optional tendon displacement bounds (m) from the lab's files;
             carried for reference, not enforced by FK/IK.
+        end: material arc length ``σ`` (m, from the base of the backbone) where the tendon
+            terminates, ``0 < end < L``; ``None`` (the default) is the tip ``L``.
     """
 
     theta: tuple[float, ...]
@@ -117,6 +122,7 @@ class Tendon:
     max_tension: float
     min_length: float | None = None
     max_length: float | None = None
+    end: float | None = None
 
     @property
     def is_straight(self) -> bool:
@@ -157,6 +163,21 @@ class RobotSpec:
         return self.n_tendons + int(self.insertion) + int(self.rotation)
 
     @property
+    def tendon_ends(self) -> tuple[float, ...]:
+        """Where each tendon terminates, material arc length ``σ`` (m); ``L`` for the tip."""
+        L = self.backbone.length
+        return tuple(L if t.end is None else t.end for t in self.tendons)
+
+    @property
+    def segments(self) -> tuple[tuple[float, float, tuple[bool, ...]], ...]:
+        """The backbone cut at every tendon termination: ``(start, stop, loaded)`` per segment in
+        material arc length (m, from the base), ``loaded[i]`` whether tendon ``i`` runs through it
+        (``end_i ≥ stop``). One segment ``(0, L, all true)`` when every tendon ends at the tip."""
+        ends = self.tendon_ends
+        cuts = [0.0, *sorted(set(e for e in ends if e < self.backbone.length)), self.backbone.length]
+        return tuple((a, b, tuple(e >= b for e in ends)) for a, b in zip(cuts[:-1], cuts[1:]))
+
+    @property
     def q_names(self) -> list[str]:
         names = [f"tau{i + 1}" for i in range(self.n_tendons)]
         if self.insertion:
@@ -193,6 +214,8 @@ class RobotSpec:
                 td["min_length"] = t.min_length
             if t.max_length is not None:
                 td["max_length"] = t.max_length
+            if t.end is not None:
+                td["end"] = t.end
             d["tendons"].append(td)
         if self.insertion and self.insertion_range is not None:
             d["insertion"]["min"], d["insertion"]["max"] = self.insertion_range
@@ -279,16 +302,27 @@ def _poly_eval(c: tuple[float, ...], s: float) -> float:
     return sum(ck * s**k for k, ck in enumerate(c))
 
 
+def _tendon_end(ctx: _Ctx, v: Any, fld: str, L: float) -> float | None:
+    """A tendon's ``end`` (``0 < end ≤ L``); the tip (``end = L``, to rounding) is ``None``, so a
+    spec that names it has the same digest as one that does not."""
+    if v is None:
+        return None
+    e = ctx.number(v, fld, positive=True)
+    if e > L * (1 + 1e-12):
+        raise ctx.fail(fld, f"must be <= the backbone length {L} m, got {v!r}")
+    return None if e >= L * (1 - 1e-12) else e
+
+
 def _finish(ctx: _Ctx, spec: RobotSpec) -> RobotSpec:
     """Cross-field checks."""
     if spec.backbone.inner_radius >= spec.backbone.outer_radius:
         raise ctx.fail("backbone.inner_radius", "must be smaller than the outer radius")
     L = spec.backbone.length
-    for i, t in enumerate(spec.tendons):
-        # D(σ) must stay positive along the backbone (checked on a fine grid).
+    for i, (t, end) in enumerate(zip(spec.tendons, spec.tendon_ends)):
+        # D(σ) must stay positive where the tendon runs (checked on a fine grid).
         for k in range(101):
-            if not _poly_eval(t.distance, L * k / 100) > 0:
-                raise ctx.fail(f"tendons[{i}].distance", "D(s) must stay > 0 for s in [0, L]")
+            if not _poly_eval(t.distance, end * k / 100) > 0:
+                raise ctx.fail(f"tendons[{i}].distance", "D(s) must stay > 0 for s in [0, end]")
     if spec.insertion:
         lo, hi = spec.insertion_range  # type: ignore[misc]
         if not (0 < lo <= hi <= L):
@@ -300,7 +334,7 @@ def _finish(ctx: _Ctx, spec: RobotSpec) -> RobotSpec:
 
 _BACKBONE_KEYS = {"length", "outer_radius", "inner_radius", "youngs_modulus", "poisson_ratio", "n_nodes",
                   "length_discretization", "n_colloc"}
-_TENDON_KEYS = {"theta", "distance", "max_tension", "min_length", "max_length"}
+_TENDON_KEYS = {"theta", "distance", "max_tension", "min_length", "max_length", "end"}
 
 
 def robot_from_dict(d: Mapping[str, Any], source: str | None = None) -> RobotSpec:
@@ -320,6 +354,7 @@ def robot_from_dict(d: Mapping[str, Any], source: str | None = None) -> RobotSpe
         tendons:                     # r = D(s) [sin θ(s), cos θ(s), 0]
           - {theta: [0.0], distance: [0.01], max_tension: 20.0}
           - {theta: [1.5708, 20.0], distance: [0.01], max_tension: 20.0}   # helix, 20 rad/m
+          - {theta: [0.0], distance: [0.01], max_tension: 20.0, end: 0.1}  # ends at σ = 0.1 m
         insertion: {enabled: true, min: 0.05, max: 0.2}                    # optional
         rotation: {enabled: true}                                          # optional
         collision_radius: 0.015                                            # optional
@@ -369,6 +404,7 @@ def robot_from_dict(d: Mapping[str, Any], source: str | None = None) -> RobotSpe
             max_tension=ctx.number(t["max_tension"], f + ".max_tension", positive=True),
             min_length=None if t.get("min_length") is None else ctx.number(t["min_length"], f + ".min_length"),
             max_length=None if t.get("max_length") is None else ctx.number(t["max_length"], f + ".max_length"),
+            end=_tendon_end(ctx, t.get("end"), f + ".end", L),
         ))
     ins = ctx.table(d.get("insertion", {"enabled": False}), "insertion")
     ctx.check_keys(ins, "insertion", {"enabled", "min", "max"}, {"enabled"})
