@@ -312,3 +312,83 @@ def test_ik_on_the_benchmark_robot(rao, jacobian):
     res = solve_ik(rao, targets, jacobian=jacobian)
     assert bool(res.converged.all()), res.error.max()
     assert res.error.max() < 1e-5
+
+
+# ----------------------------------------------------------------------------- tools on the benchmark robot
+
+
+def test_cli_fk_and_ik_on_the_benchmark_robot(capsys):
+    import json
+
+    from tdcr_torch.cli import main
+
+    assert main(["fk", "--robot", "rao2021_two_segment", "--q", "4,0,0,0,2,0"]) == 0
+    fk = json.loads(capsys.readouterr().out)
+    target = fk["tip"]
+    assert main(["ik", "--robot", "rao2021_two_segment", "--target", ",".join(map(str, target))]) == 0
+    ik = json.loads(capsys.readouterr().out)
+    assert ik["converged"] and ik["error"] < 1e-5
+
+
+def test_eight_task_for_the_benchmark_robot_is_reachable():
+    """Every corner of eight_rao2021's context box with the largest eight, and random contexts:
+    the whole ideal curve is reached by IK to 1e-4 m (the placement's check)."""
+    from tdcr_torch.robot.ik import solve_ik_trajectory
+    from tdcr_torch.tasks import load_task
+
+    e = load_task("eight_rao2021")
+    assert e.robot == "rao2021_two_segment" or getattr(e.robot, "name", None) == "rao2021_two_segment"
+    robot = TendonRobot(e.robot)
+    ks = []
+    for a in (-0.04, 0.04):
+        for b in (-0.02, 0.02):
+            p = e.plane.from_plane(torch.tensor([a, 0.0, b], dtype=torch.float64))
+            ks.append(torch.cat((p, torch.tensor([0.04, 0.04, 1.0], dtype=torch.float64))))
+    ks = torch.cat((torch.stack(ks), e.sample_contexts(4, torch.Generator().manual_seed(3))))
+    curves = torch.stack([e.ideal_curve(k, 21) for k in ks])
+    start = solve_ik(robot, curves[:, 0], restarts=8)
+    traj = solve_ik_trajectory(robot, curves[:, 1:], start.q, restarts=8)
+    assert max(float(start.error.max()), float(traj.error.max())) < 1e-4
+
+
+def test_benchmark_robot_demos_fit_plan_and_teleop(tmp_path, capsys):
+    """demos -> fit -> plan on configs/tasks/eight_rao2021.yaml, and a teleoperated recording
+    on it (the session's IK follows the handle along the curve)."""
+    import json
+
+    from tdcr_torch.cli import main
+    from tdcr_torch.demos import load_dataset
+    from tdcr_torch.tasks import load_task
+    from tdcr_torch.teleop.session import TeleopSession
+
+    data = tmp_path / "data"
+    assert main(["demos", "generate", "--task", "eight_rao2021", "--n", "8", "--out", str(data), "--quiet"]) == 0
+    assert main(["demos", "generate", "--task", "eight_rao2021", "--n", "2", "--split", "test", "--seed", "1",
+                 "--out", str(data), "--quiet"]) == 0
+    ds = load_dataset(data)
+    assert len(ds) == 10 and all(d.meta["task"] == "eight" for d in ds)
+    robot = TendonRobot("rao2021_two_segment")
+    for d in ds:
+        assert float((robot.fk(d.q).tip - d.tip).abs().max()) < 1e-12
+    assert main(["fit", "--config", "eight_rao2021/ridge", "--data.data_dir", str(data), "--trainer.default_root_dir",
+                 str(tmp_path), "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"),
+                 "--trainer.enable_progress_bar", "false"]) == 0
+    ck = sorted((tmp_path / "runs").rglob("last.ckpt"))[0]
+    k = ds.contexts("test")[0]
+    capsys.readouterr()
+    assert main(["plan", "--ckpt", str(ck), "--context=" + ",".join(map(str, k.tolist())),
+                 "--out", str(tmp_path / "plan.json")]) == 0
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    assert len(plan["waypoints"]) == 9 and max(plan["ik_error"]) < 1e-4
+    s = TeleopSession(load_task("eight_rao2021"), tmp_path / "rec", n=1)
+    s.record(now=0.0)
+    for i, p in enumerate(s.ideal_curve(80)):
+        s.set_handle(p)
+        s.tick(now=0.05 * (i + 1))
+    s.stop()
+    rec = load_dataset(tmp_path / "rec")
+    assert len(rec) == 1 and rec[0].meta["source"] == "teleoperated"
+    # the robot followed the handle: a tick is a few warm-started LM iterations, and a 1.5 mm handle
+    # step sometimes needs more on this robot (0.22 mm behind at worst, measured), caught up next tick
+    lag = (rec[0].tip - rec[0].target).norm(dim=-1)
+    assert float(lag.max()) < 5e-4 and float(lag.median()) < 1e-5
