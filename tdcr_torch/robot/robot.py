@@ -114,6 +114,20 @@ class FKResult:
                            for f in fields(self)})
 
 
+def _join(parts: list[Tensor]) -> Tensor:
+    """``torch.cat(parts, 1)`` by copies into one allocation (for ``(B, S_k, 3, 3)`` pieces
+    torch.cat's strided kernel is several times slower than the copies)."""
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    out = first.new_empty(first.shape[0], sum(p.shape[1] for p in parts), *first.shape[2:])
+    o = 0
+    for p in parts:
+        out[:, o:o + p.shape[1]] = p
+        o += p.shape[1]
+    return out
+
+
 class TendonRobot(nn.Module):
     """A tendon-driven continuum robot built from a :class:`RobotSpec`.
 
@@ -473,11 +487,11 @@ class TendonRobot(nn.Module):
             first = 1 if k else 0  # the boundary node is the previous segment's (the proximal limit)
             cols["R"].append(Rs[:, first:])
             cols["p"].append(ps[:, first:])
-            cols["x"].append(nodes.permute(2, 1, 0)[:, first:])
+            cols["x"].append(nodes[:, first:])  # (6, S_k, B): joined in this layout, then viewed as (B, S, 6)
             cols["s"].append(g.s_nodes[:, first:])
             cols["sigma"].append(g.sigma_nodes[:, first:])
-        cat = {k: v[0] if len(v) == 1 else torch.cat(v, 1) for k, v in cols.items()}
-        ps, x = cat["p"], cat["x"]
+        cat = {k: _join(v) for k, v in cols.items()}
+        ps, x = cat["p"], cat["x"].permute(2, 1, 0)
         return dict(
             tip=ps[:, -1], positions=ps, rotations=cat["R"],
             s=cat["s"].expand(B, S), sigma=cat["sigma"].expand(B, S),

@@ -19,7 +19,7 @@ backbone:
   youngs_modulus: 54.0e9 # Pa (NiTi)
   poisson_ratio: 0.3
   n_nodes: 81            # 5 mm segments; a node on the termination at 0.2 m
-  n_colloc: 8            # Chebyshev strain-solve points per segment (straight tendons: the
+  n_colloc: 4            # Chebyshev strain-solve points per segment (straight tendons: the
                          # strains are constant within a segment without load)
 tendons:
   # segment 1: end at its last disk, σ = 0.2 m
