@@ -352,8 +352,9 @@ def test_eight_task_for_the_benchmark_robot_is_reachable():
 
 
 def test_benchmark_robot_demos_fit_plan_and_teleop(tmp_path, capsys):
-    """demos -> fit -> plan on configs/tasks/eight_rao2021.yaml, and a teleoperated recording
-    on it (the session's IK follows the handle along the curve)."""
+    """demos -> fit (ridge, and the network through the robot) -> plan on
+    configs/tasks/eight_rao2021.yaml, and a teleoperated recording on it (the session's IK
+    follows the handle along the curve)."""
     import json
 
     from tdcr_torch.cli import main
@@ -374,6 +375,12 @@ def test_benchmark_robot_demos_fit_plan_and_teleop(tmp_path, capsys):
                  str(tmp_path), "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"),
                  "--trainer.enable_progress_bar", "false"]) == 0
     ck = sorted((tmp_path / "runs").rglob("last.ckpt"))[0]
+    # training through the robot (L_config + L_exec through the differentiable IK), two epochs
+    assert main(["fit", "--config", "eight_rao2021/mlp_robot", "--data.data_dir", str(data),
+                 "--trainer.default_root_dir", str(tmp_path), "--trainer.logger.init_args.save_dir",
+                 str(tmp_path / "runs_robot"), "--trainer.enable_progress_bar", "false", "--trainer.max_epochs", "2"]) == 0
+    raw = torch.load(sorted((tmp_path / "runs_robot").rglob("last.ckpt"))[0], map_location="cpu", weights_only=True)
+    assert all(bool(torch.isfinite(v).all()) for v in raw["state_dict"].values())
     k = ds.contexts("test")[0]
     capsys.readouterr()
     assert main(["plan", "--ckpt", str(ck), "--context=" + ",".join(map(str, k.tolist())),
@@ -392,3 +399,22 @@ def test_benchmark_robot_demos_fit_plan_and_teleop(tmp_path, capsys):
     # step sometimes needs more on this robot (0.22 mm behind at worst, measured), caught up next tick
     lag = (rec[0].tip - rec[0].target).norm(dim=-1)
     assert float(lag.max()) < 5e-4 and float(lag.median()) < 1e-5
+
+
+@pytest.mark.parametrize("mode", ["unroll", "truncated", "implicit"])
+def test_differentiable_ik_on_the_benchmark_robot(rao, mode):
+    """Every backward mode of the differentiable IK through the segment-wise FK: for reachable
+    targets the executed tip follows the target, d tip / d target = I to the mode's accuracy
+    (measured with 24 steps: implicit 2e-8; unroll 1.5e-5; truncated, the last 24 damped steps
+    from the solution, 1.4e-3, approaching I geometrically in the steps: 3.3e-2 with 12)."""
+    from tdcr_torch.robot.ik import ik_unrolled
+
+    q = random_q(rao, 3, seed=6, frac=0.4)
+    targets = rao.fk(q).tip.detach().requires_grad_(True)
+    q0 = (q + 0.05 * torch.randn(q.shape, generator=torch.Generator().manual_seed(7), dtype=q.dtype)).clamp(0, 10)
+    sol, tip = ik_unrolled(rao, targets, q0 if mode == "unroll" else None, steps=24, backward_mode=mode,
+                           with_tip=True)
+    assert (tip - targets).norm(dim=-1).max() < 1e-4
+    J = torch.stack([torch.autograd.grad(tip[:, k].sum(), targets, retain_graph=True)[0] for k in range(3)], 1)
+    tol = {"implicit": 1e-6, "unroll": 1e-4, "truncated": 1e-2}[mode]
+    assert (J - torch.eye(3, dtype=J.dtype)).abs().max() < tol, J

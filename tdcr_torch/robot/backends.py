@@ -134,15 +134,16 @@ class InductorBackend(Backend):
         from ._fused.inductor import compiled
 
         step_fn = compiled("newton_step")
-        ts = tau.T[..., None].contiguous()
-        xs = linear_strain_guess_soa(tau, parts[0], parts[1], kse, kbt)
-        step = torch.full(tau.shape[:-1], float("inf"), dtype=tau.dtype, device=tau.device)
-        it = 0
-        while it < max_iter:
-            xs, step = step_fn(xs, ts, *parts, kse, kbt)
-            it += 1
-            if float(step.max()) < tol:
-                break
+        with torch.no_grad():  # one grad mode for the compiled kernels: no recompile per caller's mode
+            ts = tau.T[..., None].contiguous()
+            xs = linear_strain_guess_soa(tau, parts[0], parts[1], kse, kbt)
+            step = torch.full(tau.shape[:-1], float("inf"), dtype=tau.dtype, device=tau.device)
+            it = 0
+            while it < max_iter:
+                xs, step = step_fn(xs, ts, *parts, kse, kbt)
+                it += 1
+                if float(step.max()) < tol:
+                    break
         return xs, step, it
 
     def pose_chain(self, nodes, mids, h, R0):
@@ -151,22 +152,25 @@ class InductorBackend(Backend):
         from ._fused.inductor import compiled, pose_chain
 
         B = nodes.shape[-1]
-        return pose_chain(nodes[:, :-1].contiguous(), mids.contiguous(), nodes[:, 1:].contiguous(),
-                          h.expand(B)[:, None].T, R0, exp_fn=compiled("segment_exp"))
+        with torch.no_grad():
+            return pose_chain(nodes[:, :-1].contiguous(), mids.contiguous(), nodes[:, 1:].contiguous(),
+                              h.expand(B)[:, None].T, R0, exp_fn=compiled("segment_exp"))
 
     def tendon_speeds(self, xs, parts):
         if _records(xs, *parts):
             return super().tendon_speeds(xs, parts)
         from ._fused.inductor import compiled
 
-        return compiled("tendon_speeds")(xs.contiguous(), *parts)
+        with torch.no_grad():
+            return compiled("tendon_speeds")(xs.contiguous(), *parts)
 
     def strain_tangents(self, x, tau, theta_c, dist_c, sigma, shared, kse, kbt):
         from ._fused.inductor import compiled
 
-        r, rd = routing(theta_c, dist_c, sigma)  # (B, S, N, 3)
-        return compiled("strain_tangents")(x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(),
-                                           *routing_soa(r, rd), kse, kbt)
+        with torch.no_grad():
+            r, rd = routing(theta_c, dist_c, sigma)  # (B, S, N, 3)
+            return compiled("strain_tangents")(x.permute(2, 0, 1).contiguous(), tau.T[..., None].contiguous(),
+                                               *routing_soa(r, rd), kse, kbt)
 
 
 class CBackend(Backend):

@@ -255,4 +255,22 @@ def compiled(name: str):
     makes later processes faster; times in the README)."""
     fn = {"newton_step": newton_step, "strain_tangents": strain_tangents, "tendon_speeds": tendon_speeds,
           "segment_exp": segment_exp}[name]
-    return torch.compile(fn, dynamic=True, fullgraph=True, options=_OPTIONS)
+    kernel = torch.compile(fn, dynamic=True, fullgraph=True, options=_OPTIONS)
+
+    @functools.wraps(fn)
+    def run(*args):
+        # one compiled variant per tendon count, dtype and routing layout (shared or per
+        # configuration): a process with a few robots needs more than dynamo's default 8. Set
+        # for the call and restored (6 µs; config.patch costs 160 µs a call).
+        cfg = torch._dynamo.config
+        old = cfg.recompile_limit
+        cfg.recompile_limit = max(old, _RECOMPILE_LIMIT)
+        try:
+            return kernel(*args)
+        finally:
+            cfg.recompile_limit = old
+
+    return run
+
+
+_RECOMPILE_LIMIT = 64
