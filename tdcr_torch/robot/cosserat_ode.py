@@ -72,15 +72,8 @@ def rucker_rhs(robot: TendonRobot, tau: Tensor, sigma: Tensor, R: Tensor, v: Ten
 
 
 def _segments(robot: TendonRobot, ell: Tensor):
-    """The exposed part of every segment, ``(lo, hi, loaded)`` with material arc lengths
-    ``(B,)`` and ``loaded (B, N)`` 1 for the tendons that run through it (as the fast path,
-    :meth:`TendonRobot._segment_grids`)."""
-    base = robot.length - ell
-    out = []
-    for a, b, _ in robot.spec.segments:
-        lo, hi = torch.clamp_min(base, a), torch.clamp_min(base, b)
-        out.append((lo, hi, (robot._ends > lo[:, None]).to(ell.dtype)))
-    return out
+    """:meth:`TendonRobot.exposed_segments` for ``ell (B,)``, with ``loaded`` always a tensor."""
+    return [(lo, hi, torch.ones_like(robot._ends)[None] if m is None else m) for lo, hi, m in robot.exposed_segments(ell)]
 
 
 def _jump(robot: TendonRobot, x: Tensor, tau_in: Tensor, tau_out: Tensor, sigma: Tensor, iters: int = 20) -> Tensor:

@@ -306,19 +306,44 @@ class TendonRobot(nn.Module):
             self._grid_cache[key] = tuple(k + 1 for k in n)
         return self._grid_cache[key]
 
+    def exposed_segments(self, ell: Tensor | None) -> list[tuple]:
+        """Per segment (:attr:`RobotSpec.segments`): the material arc lengths ``lo, hi`` (m) where
+        its exposed part begins and ends, and ``loaded`` (``(B|1, N)``, 1 for the tendons that run
+        through it; ``None`` when all do). Without insertion (``ell`` None) these are the spec's
+        constants. With insertion ``ell (B,)`` they are ``max(a, L − ℓ), max(b, L − ℓ)``
+        ``(B,)``: a segment inside the base has zero length, and it loads the tendons with
+        ``end > L − ℓ``. The one place the fast path, its sensitivities and ``fk_ode`` get the
+        segments from."""
+        segs = self.spec.segments
+        if ell is None:
+            key = ("loaded", self.dtype, self.device)
+            if key not in self._grid_cache:
+                self._grid_cache[key] = [None if all(m) else torch.tensor(m, dtype=self.dtype, device=self.device)[None]
+                                         for _, _, m in segs]
+            return [(a, b, m) for (a, b, _), m in zip(segs, self._grid_cache[key])]
+        base = self.length - ell
+        if len(segs) == 1:
+            return [(base, torch.full_like(base, self.length), None)]
+        out = []
+        for a, b, _ in segs:
+            lo = torch.clamp_min(base, a)
+            out.append((lo, torch.clamp_min(base, b), (self._ends > lo[:, None]).to(self.dtype)))
+        return out
+
     def _segment_grids(self, ell: Tensor | None, S: int, n_colloc: int) -> list["_SegmentGrid"]:
         """The strain-solve points of every segment and their map to its half-step integration
         grid (:class:`_SegmentGrid`). Without insertion they are the same for every configuration
-        (``B|1 = 1``) and kept. With insertion a segment spans the exposed part of its material
-        interval, ``[max(a, L − ℓ), max(b, L − ℓ)]``: a segment inside the base has zero length
-        (its nodes sit at the base), and the tendons it loads are those with ``end > L − ℓ``."""
+        (``B|1 = 1``) and kept. With insertion a segment spans its exposed part
+        (:meth:`exposed_segments`; one inside the base has its nodes at the base)."""
         L = self.length
         segs = self.spec.segments
         single = len(segs) == 1
         kw = dict(dtype=self.dtype, device=self.device)
         out = []
-        base = None if ell is None or single else L - ell
-        for k, ((a, b, loaded), Sk) in enumerate(zip(segs, self.node_counts(S))):
+        fixed_segs = self.exposed_segments(None)
+        exposed = None if ell is None or single else self.exposed_segments(ell)
+        base = None if exposed is None else L - ell
+        for k, ((a, b, loaded), Sk) in enumerate(zip(fixed_segs, self.node_counts(S))):
             G = 2 * Sk - 1
             nc = n_colloc if 0 < n_colloc < G else 0
             key = (k, Sk, nc, self.dtype, self.device)
@@ -332,8 +357,7 @@ class TendonRobot(nn.Module):
                 lin = torch.linspace(0, 1, Sk, **kw)
                 sp = (a + frac * (b - a))[None] if k else (frac * b)[None]
                 nodes = sp[:, ::2] if M is None else (a + lin * (b - a))[None]
-                mask = None if all(loaded) else torch.tensor(loaded, **kw)[None]
-                fixed = _SegmentGrid(torch.full((1,), (b - a) / (Sk - 1), **kw), sp, sp, M, w, Sk, nodes, nodes, mask)
+                fixed = _SegmentGrid(torch.full((1,), (b - a) / (Sk - 1), **kw), sp, sp, M, w, Sk, nodes, nodes, loaded)
                 self._grid_cache[key] = (frac, lin, fixed)
             frac, lin, fixed = self._grid_cache[key]
             if ell is None:
@@ -348,13 +372,12 @@ class TendonRobot(nn.Module):
                 sig_nodes = sigma[:, ::2] if fixed.M is None else (L - lb)[:, None] + s_nodes
                 out.append(_SegmentGrid(h, s, sigma, fixed.M, fixed.w, Sk, s_nodes, sig_nodes, None))
                 continue
-            lo = torch.clamp_min(base, a)
-            length = torch.clamp_min(base, b) - lo
+            lo, hi, mask = exposed[k]
+            length = hi - lo
             start = lo - base  # exposed arc length where the segment begins (B,)
             s = start[:, None] + length[:, None] * frac
             h = length / (Sk - 1)
             s_nodes = s[:, ::2] if fixed.M is None else start[:, None] + length[:, None] * lin
-            mask = (self._ends > lo[:, None]).to(self.dtype)
             out.append(_SegmentGrid(h, s, base[:, None] + s, fixed.M, fixed.w, Sk, s_nodes, base[:, None] + s_nodes,
                                     mask))
         return out

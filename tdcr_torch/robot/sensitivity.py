@@ -79,10 +79,9 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
         d = (R.mT @ (res.tip[:, None] - res.positions)[..., None])[..., 0].permute(2, 0, 1)  # (3, B, S)
         total = 0
         o = 0  # the segment's first node; segments share their boundary node (FK keeps its proximal limit)
-        for g in robot._segment_grids(ell, S, robot.n_colloc):
-            Sk = g.n_nodes
+        for Sk, (_, _, loaded) in zip(robot.node_counts(S), robot.exposed_segments(ell)):
             sl = slice(o, o + Sk)
-            tk = tau if g.loaded is None else tau * g.loaded
+            tk = tau if loaded is None else tau * loaded
             xk = x[:, sl]
             if o:  # the distal limit at the termination: the local equilibrium of the tendons that go on
                 r, rd = routing(robot.theta_c, robot.dist_c, res.sigma[:, o:o + 1])
@@ -90,8 +89,8 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
                 xk = torch.cat((x0, xk[:, 1:]), 1)
             dx = robot.backend.strain_tangents(xk, tk, robot.theta_c, robot.dist_c, res.sigma[:, sl], ell is None,
                                                robot.kse, robot.kbt)  # (N, 6, B, Sk)
-            if g.loaded is not None:  # a tendon ended before the segment does not move it
-                dx = dx * g.loaded.T[:, None, :, None]
+            if loaded is not None:  # a tendon ended before the segment does not move it
+                dx = dx * loaded.T[:, None, :, None]
             a, b, dk = dx[:, :3], dx[:, 3:], d[:, :, sl]  # (N, 3, B, Sk)
             c = torch.stack((a[:, 0] + b[:, 1] * dk[2] - b[:, 2] * dk[1],
                              a[:, 1] + b[:, 2] * dk[0] - b[:, 0] * dk[2],
