@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from bench_busy import one_core_busy  # noqa: E402
+from bench_kinematics import _time  # noqa: E402
 from tdcr_torch.robot import TendonRobot, load_robot, robot_from_dict  # noqa: E402
 from tdcr_torch.robot.cosserat_ode import fk_ode  # noqa: E402
 from tdcr_torch.utils.io import write_json_atomic  # noqa: E402
@@ -53,16 +54,6 @@ def _robots() -> tuple[TendonRobot, TendonRobot]:
 
 def _q(B: int, seed: int, hi: float = 5.0) -> torch.Tensor:
     return hi * torch.rand(B, 6, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-
-
-def _median_time(fn, repeat: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def _throughput(two: TendonRobot, one: TendonRobot, repeat: int) -> dict:
@@ -96,7 +87,7 @@ def _gradients(rob: TendonRobot, repeat: int) -> dict:
             r = rob.fk(qg)
             ((r.tip * w).sum() + r.tendon_lengths.sum()).backward()
 
-        f, fb = _median_time(fwd, repeat), _median_time(fwd_bwd, repeat)
+        f, fb = _time(fwd, repeat), _time(fwd_bwd, repeat)
         out[str(B)] = {"forward_ms": 1e3 * f, "forward_backward_ms": 1e3 * fb, "ratio": fb / f}
     return out
 

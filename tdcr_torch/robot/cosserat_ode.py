@@ -32,7 +32,7 @@ from torchdiffeq import odeint
 from .lie import hat, rot_z
 from .robot import TendonRobot
 from .routing import routing
-from .statics import solve_strains, strain_jacobian, strain_residual, tendon_tangents
+from .statics import _residual_and_jacobian, solve_strains, strain_residual, tendon_tangents
 
 __all__ = ["fk_ode", "rucker_rhs"]
 
@@ -86,9 +86,8 @@ def _jump(robot: TendonRobot, x: Tensor, tau_in: Tensor, tau_out: Tensor, sigma:
     target = strain_residual(x[:, None], tau_in, r, rd, robot.kse, robot.kbt)
     y = x[:, None]
     for _ in range(iters):
-        F = strain_residual(y, tau_out, r, rd, robot.kse, robot.kbt) - target
-        J = strain_jacobian(y, tau_out, r, rd, robot.kse, robot.kbt)
-        dy = torch.linalg.solve(J, F[..., None])[..., 0]
+        F, J, _ = _residual_and_jacobian(y, tau_out, r, rd, robot.kse, robot.kbt)
+        dy = torch.linalg.solve(J, (F - target)[..., None])[..., 0]
         y = y - dy
         if float(dy.detach().abs().max()) < 1e-15 * max(1.0, float(y.detach().abs().max())):
             break
@@ -246,10 +245,12 @@ def _shoot(robot, tau, ell, R0, x, F, M, method, rtol, atol, tol, iters, max_ste
     t0 = time.perf_counter()
     total = 0
 
+    tau_tip = tau * _segments(robot, ell)[-1][2]
+
     def residual(x, lam, grad=False):
         def run():
             ys = _integrate(robot, tau, ell, R0, x, (2,) * len(robot.spec.segments), method, rtol, atol, max_steps)
-            return _tip_residual(robot, tau * _segments(robot, ell)[-1][2], ys[:, -1], lam * F, lam * M)
+            return _tip_residual(robot, tau_tip, ys[:, -1], lam * F, lam * M)
         with torch.set_grad_enabled(grad):
             return _bounded(run)
 
