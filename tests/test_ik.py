@@ -214,3 +214,55 @@ def test_q_difference_wraps_beta(pleural, plane):
     assert float(pleural.wrap_q(torch.tensor([[0, 0, 0, 0.1, 4.0]], dtype=torch.float64))[0, -1]) == 4.0 - 2 * math.pi
     x = torch.rand(3, 5, dtype=torch.float64)
     assert torch.equal(plane.q_difference(x, x * 0.5), x - x * 0.5)  # no rotation: plain difference
+
+
+def test_host_lm_step_equals_the_tensor_step(plane, pleural):
+    """The single-target LM step on host floats (ik._lm_step_host) is ik._lm_step: the same frozen
+    set at the bounds, scaling, solve and projection (β wrapped), to rounding: 1e-15 times the
+    condition number of the damped system (1e-9 damping on a rank-3 Jacobian makes it ~1e9)
+    relative to the step."""
+    from tdcr_torch.robot.ik import _lm_step, _lm_step_host
+
+    for robot in (plane, pleural):
+        g = torch.Generator().manual_seed(4)
+        for k in range(20):
+            q = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(1, robot.n_q, generator=g,
+                                                                            dtype=torch.float64)
+            if k % 3 == 0:  # some variables on their bounds
+                q[0, 0], q[0, 1] = robot.q_lower[0], robot.q_upper[1]
+            J = torch.randn(1, 3, robot.n_q, generator=g, dtype=torch.float64) * 0.01
+            e = torch.randn(1, 3, generator=g, dtype=torch.float64) * 1e-3
+            lam = [1e-9, 1e-2, 10.0][k % 3]
+            want = _lm_step(robot, q, J, e, torch.tensor([lam], dtype=torch.float64))
+            got = torch.tensor([_lm_step_host(robot, q[0].tolist(), J[0].tolist(), e[0].tolist(), lam)],
+                               dtype=torch.float64)
+            d = robot.q_difference(got, want).abs().max()
+            JtJ = J[0].T @ J[0]
+            cond = float(torch.linalg.cond(JtJ + lam * torch.diag(JtJ.diagonal().clamp_min(1e-12 * JtJ.diagonal().max()))))
+            step = float(robot.q_difference(want, q).abs().max())
+            assert d <= 1e-15 * cond * max(step, 1e-3), (k, float(d), cond, step)
+
+
+@pytest.mark.parametrize("which", ["plane", "pleural"])
+def test_single_target_solve_equals_the_batched_loop(which, plane, pleural):
+    """One target on the one-call backend runs ik._lm_one (scalar control flow, FK and Jacobian
+    from one native call); it takes the batched loop's iterations and reaches its solution (to
+    1e-9 in q), warm and cold, and a bad warm start stays unconverged the same way."""
+    robot = {"plane": plane, "pleural": pleural}[which]
+    g = torch.Generator().manual_seed(2)
+    q = robot.q_lower + (robot.q_upper - robot.q_lower) * (0.1 + 0.8 * torch.rand(6, robot.n_q, generator=g,
+                                                                                  dtype=torch.float64))
+    with torch.no_grad():
+        tips = robot.fk(q).tip
+    targets = tips + 2e-3 * torch.randn(6, 3, generator=g, dtype=torch.float64)
+    for i in range(6):
+        q0 = q[(i + 1) % 6] if i % 2 else q[i]  # far and near warm starts
+        a = solve_ik(robot, targets[i], q0, restarts=0)
+        robot.backend.fused = False  # the batched loop on the per-stage FK and the torch Jacobian
+        try:
+            b = solve_ik(robot, targets[i], q0, restarts=0)
+        finally:
+            del robot.backend.fused
+        assert int(a.iterations) == int(b.iterations) and bool(a.converged) == bool(b.converged)
+        assert robot.q_difference(a.q, b.q).abs().max() < 1e-9
+        assert abs(float(a.error) - float(b.error)) < 1e-12

@@ -192,3 +192,171 @@ def test_native_bad_input_named():
         native.tendon_speeds(x.float(), *[torch.zeros(2, 1, 3, dtype=torch.float64)] * 4)
     with pytest.raises(ValueError, match="backend: expected"):
         TendonRobot(ROOT / "configs/robots/paper_plane.yaml", backend="fast")
+
+
+# ----------------------------------------------------------------------------- the one-call forward
+_FIELDS = ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length", "residual")
+
+
+def _stages(robot, q, **kw):
+    """The same FK by the per-stage operators (what an FK with a graph runs)."""
+    robot.backend.fused = False
+    try:
+        with torch.no_grad():
+            return robot.fk(q, **kw)
+    finally:
+        del robot.backend.fused
+
+
+def _multisegment_with_insertion():
+    from tdcr_torch.robot.spec import robot_from_dict
+
+    return TendonRobot(robot_from_dict(dict(
+        backbone=dict(length=0.3, outer_radius=0.0008, youngs_modulus=54e9, poisson_ratio=0.3, n_nodes=61, n_colloc=9),
+        tendons=[dict(theta=[0.0], distance=[0.01], max_tension=10, end=0.13),
+                 dict(theta=[2.1], distance=[0.01], max_tension=10, end=0.13),
+                 dict(theta=[1.571, 10.0], distance=[0.01], max_tension=10, end=0.22),
+                 dict(theta=[-1.571, -10.0], distance=[0.01, -0.01], max_tension=10),
+                 dict(theta=[3.0], distance=[0.01], max_tension=10)],
+        insertion=dict(enabled=True, min=0.05, max=0.3), rotation=dict(enabled=True))))
+
+
+@pytest.mark.parametrize("name", ["paper_plane", "paper_pleural", "rao2021_two_segment", "multi_insertion"])
+@pytest.mark.parametrize("kw", [{}, {"n_colloc": 0}, {"n_nodes": 23}])
+def test_one_call_forward_equals_the_stages(name, kw):
+    """An FK without a graph is one native call (tdcr::fk_forward, csrc/fk.c); it gives the
+    per-stage operators' results field by field (1e-13 relative to max(1, |x|)), the same
+    convergence flags and iterations, for full and partial blocks of 16 configurations, with
+    collocation and on the grid, one and two segments, insertion hiding terminations."""
+    robot = _multisegment_with_insertion() if name == "multi_insertion" else TendonRobot(name)
+    assert robot.backend.fused
+    for B in (1, 16, 37):
+        q = random_q(robot, B, seed=B, frac=0.6)
+        if name == "multi_insertion":
+            q[: B // 2, 5] = 0.06 + 0.1 * torch.rand(B // 2, generator=torch.Generator().manual_seed(B),
+                                                     dtype=torch.float64)
+        with torch.no_grad():
+            a = robot.fk(q, **kw)
+        b = _stages(robot, q, **kw)
+        for f in _FIELDS:
+            x, y = getattr(a, f), getattr(b, f)
+            assert x.shape == y.shape and x.dtype == y.dtype, f
+            assert (x - y).abs().max() <= 1e-13 * max(1.0, float(y.abs().max())), f
+        assert torch.equal(a.converged, b.converged) and bool(a.converged.all())
+        assert a.iterations == b.iterations
+
+
+def test_one_call_forward_batch_shapes_threads_and_limits():
+    """Any batch shape (a single configuration, (2, 3, n_q), an empty batch); the same results
+    bitwise on one thread and on two (the blocks are independent); a Newton limit too small to
+    converge reports it as the stages do; a graph runs the stages (with their backward)."""
+    robot = TendonRobot("paper_pleural")
+    q = random_q(robot, 6, seed=4)
+    with torch.no_grad():
+        flat = robot.fk(q)
+        one = robot.fk(q[2])
+        grid = robot.fk(q.reshape(2, 3, -1))
+        empty = robot.fk(q[:0])
+    assert one.tip.shape == (3,) and one.positions.shape == flat.positions.shape[1:] and one.residual.shape == ()
+    assert torch.equal(one.positions, flat.positions[2]) and torch.equal(one.s, flat.s[2])
+    assert grid.rotations.shape == (2, 3) + flat.rotations.shape[1:] and grid.converged.shape == (2, 3)
+    assert torch.equal(grid.u.reshape(flat.u.shape), flat.u)
+    assert empty.tip.shape == (0, 3) and empty.tendon_lengths.shape == (0, 3)
+    big = random_q(robot, 300, seed=5)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        with torch.no_grad():
+            a = robot.fk(big)
+        torch.set_num_threads(2)
+        with torch.no_grad():
+            b = robot.fk(big)
+    finally:
+        torch.set_num_threads(threads)
+    for f in _FIELDS:
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    with torch.no_grad():
+        lim = robot.fk(big[:20], max_iter=1)
+    ref = _stages(robot, big[:20], max_iter=1)
+    assert not bool(lim.converged.any()) and torch.equal(lim.converged, ref.converged) and lim.iterations == 1
+    assert torch.allclose(lim.residual, ref.residual, rtol=1e-12, atol=0)
+    qg = q.clone().requires_grad_(True)
+    res = robot.fk(qg)
+    assert res.tip.grad_fn is not None and torch.autograd.grad(res.tip.sum(), qg)[0].abs().max() > 0
+
+
+def test_one_call_forward_operator():
+    """tdcr::fk_forward is a registered operator with its autograd formula: torch.library.opcheck
+    of schema, fake and autograd registration, with and without a graph; gradcheck of the FK
+    through it (central differences); torch.compile traces it (an FK inside a compiled
+    function equals the eager one)."""
+    from tdcr_torch.robot._fused import ops  # noqa: F401
+
+    robot = TendonRobot("rao2021_two_segment")
+    layout, consts, _, _ = robot._fused_plan(81, robot.n_colloc)
+    q = random_q(robot, 5, seed=1, frac=0.5)
+    for jacobian, save in ((False, False), (True, False), (False, True)):
+        args = (q.clone().requires_grad_(save), layout, consts, robot.n_tendons, 81, False, 1e-12, 30, 1, jacobian,
+                save)
+        torch.library.opcheck(torch.ops.tdcr.fk_forward.default, args,
+                              test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    out = torch.ops.tdcr.fk_forward(q, layout, consts, robot.n_tendons, 81, False, 1e-12, 30, 1, True, False)
+    assert out[1].shape == (5, 81, 3) and out[6].dtype == torch.bool and int(out[9]) >= 1
+    assert out[10].shape == (5, 3, 6)
+    plane = TendonRobot("paper_plane")
+    qg = random_q(plane, 2, seed=3, frac=0.5).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: (plane.fk(x).tip, plane.fk(x).tendon_lengths), (qg,), eps=1e-6,
+                                    atol=1e-8, rtol=1e-5)
+
+    def tip(qq):
+        with torch.no_grad():
+            return robot.fk(qq).tip
+
+    compiled = torch.compile(tip, backend="aot_eager")
+    assert torch.equal(compiled(q), tip(q))
+
+
+@pytest.mark.parametrize("name", ["paper_plane", "rao2021_two_segment", "multi_rotation", "paper_plane_f32"])
+def test_one_call_backward_equals_the_stages(name):
+    """With a graph, a robot without insertion records one operator (tdcr::fk_forward) whose
+    backward is one C call (tdcr::fk_backward): the gradient of a random functional of every
+    differentiable output equals the per-stage operators' to 1e-12 relative (float32: 1e-4), with
+    collocation and on the grid, one and two segments, base rotation; a robot with insertion
+    records the stages."""
+    from tdcr_torch.robot.spec import robot_from_dict
+
+    dtype = torch.float32 if name.endswith("f32") else torch.float64
+    if name == "multi_rotation":
+        spec = _multisegment_with_insertion().spec
+        robot = TendonRobot(robot_from_dict({**spec.to_dict(), "insertion": {"enabled": False}}))
+    else:
+        robot = TendonRobot(name.removesuffix("_f32"), dtype=dtype)
+    fields = ("tip", "positions", "rotations", "v", "u", "tendon_lengths", "backbone_length")
+    for kw in ({}, {"n_colloc": 0}):
+        q = random_q(robot, 19, seed=6, frac=0.5)
+        qa = q.clone().requires_grad_(True)
+        a = robot.fk(qa, **kw)
+        g = torch.Generator().manual_seed(1)
+        w = {f: torch.randn(getattr(a, f).shape, generator=g, dtype=torch.float64).to(dtype) for f in fields}
+        (ga,) = torch.autograd.grad(sum((getattr(a, f) * w[f]).sum() for f in fields), qa)
+        robot.backend.fused = False
+        try:
+            qb = q.clone().requires_grad_(True)
+            b = robot.fk(qb, **kw)
+            (gb,) = torch.autograd.grad(sum((getattr(b, f) * w[f]).sum() for f in fields), qb)
+        finally:
+            del robot.backend.fused
+        tol = 1e-12 if dtype == torch.float64 else 1e-4
+        assert (ga - gb).abs().max() <= tol * float(gb.abs().max()), kw
+    names, stack, seen = set(), [a.tip.grad_fn], set()
+    while stack:
+        fn = stack.pop()
+        if fn is None or id(fn) in seen:
+            continue
+        seen.add(id(fn))
+        names.add(fn.name())
+        stack += [f for f, _ in fn.next_functions]
+    assert any("fk_forward" in n for n in names), names
+    pleural = TendonRobot("paper_pleural")
+    res = pleural.fk(random_q(pleural, 3, seed=2).requires_grad_(True))
+    assert res.tip.grad_fn is not None  # the stages, with insertion

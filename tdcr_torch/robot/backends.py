@@ -50,11 +50,14 @@ class Backend:
         name: the registry name.
         higher_order: exact second derivatives through the FK (``grad_mode="unroll"``).
         chunk_points: integration points per FK chunk (bounds the memory of one chunk).
+        fused: an FK that records no graph runs :meth:`fk_forward` (one call) instead of the
+            stages.
     """
 
     name = "eager"
     higher_order = True
     chunk_points = 16384
+    fused = False
 
     @classmethod
     def unavailable(cls, dtype: torch.dtype, device_type: str, n_tendons: int) -> str | None:
@@ -68,6 +71,17 @@ class Backend:
         if graph and grad_mode is GradMode.UNROLL and not self.higher_order:
             return EagerBackend()
         return self
+
+    def fk_forward(self, q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool,
+                   tol: float, max_iter: int, nthreads: int, jacobian: bool = False) -> tuple[Tensor, ...]:
+        """The whole FK forward of ``q (B, n_q)`` in one call, from the robot's plan
+        (``TendonRobot._fused_plan``), for backends with ``fused``: rotations ``(B, S, 3, 3)``,
+        positions ``(B, S, 3)``, node strains ``(B, S, 6)``, tendon lengths ``(B, N)``, backbone
+        length ``(B,)``, residual ``(B,)``, converged ``(B,)``, with insertion the nodes' ``s``,
+        ``σ`` ``(B, S)`` (else anything: the robot has them), the most Newton iterations
+        (``int()`` of it), and with ``jacobian`` the tip Jacobian by forward sensitivities
+        ``(B, 3, n_q)``. No graph."""
+        raise NotImplementedError(f"backend {self.name!r} has no one-call forward")
 
     def routing(self, theta_c: Tensor, dist_c: Tensor, sigma: Tensor) -> list[Tensor]:
         """Routing components ``[r_x, r_y, ṙ_x, ṙ_y]``, each ``(N, B, P)``, at material arc
@@ -181,6 +195,7 @@ class CBackend(Backend):
     name = "c"
     higher_order = False
     chunk_points = 2**20
+    fused = True
 
     @classmethod
     def unavailable(cls, dtype, device_type, n_tendons):
@@ -190,6 +205,20 @@ class CBackend(Backend):
             return ("'c' needs the robot on the CPU and a C compiler (cc/gcc/clang) for the native kernels; use "
                     "backend='auto', 'inductor' or 'eager'")
         return None
+
+    def fk_forward(self, q, layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads, jacobian=False):
+        """``tdcr::fk_forward`` (:mod:`tdcr_torch.robot._fused.ops`). Run eagerly without a graph,
+        the operator's implementation is called without the dispatcher, whose cost is half the C
+        call's for one configuration; recording a graph or traced by ``torch.compile``, the
+        operator (with its backward, ``tdcr::fk_backward``)."""
+        from ._fused import native, ops  # noqa: F401  (registers torch.ops.tdcr)
+
+        graph = _records(q)
+        if graph or torch.compiler.is_compiling():
+            return torch.ops.tdcr.fk_forward(q, layout, consts, n_tendons, n_nodes, insertion, float(tol),
+                                             int(max_iter), int(nthreads), bool(jacobian), graph)[:11]
+        return native.fk_forward(q, layout, consts, n_tendons, n_nodes, insertion, float(tol), int(max_iter),
+                                 int(nthreads), bool(jacobian))[:11]
 
     def routing(self, theta_c, dist_c, sigma):
         from ._fused import ops  # noqa: F401  (registers torch.ops.tdcr)

@@ -98,7 +98,8 @@ def _check_target(robot: TendonRobot, target, name="target") -> Tensor:
 
 
 def _lm_step(robot, q, J, err_vec, lam):
-    """One bounded LM step. Shapes: q (B, n), J (B, 3, n), err_vec (B, 3), lam (B,)."""
+    """One bounded LM step. Shapes: q (B, n), J (B, 3, n), err_vec (B, 3), lam (B,) (or a float
+    for all)."""
     g = (J.mT @ err_vec[..., None])[..., 0]  # descent direction for q
     lo, hi = robot.q_lower, robot.q_upper
     frozen = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
@@ -108,7 +109,7 @@ def _lm_step(robot, q, J, err_vec, lam):
     JtJ = Jf.mT @ Jf
     diag = torch.diagonal(JtJ, dim1=-2, dim2=-1)
     scale = diag.clamp_min(1e-12 * diag.amax(-1, keepdim=True).clamp_min(1e-30))
-    A = JtJ + torch.diag_embed(lam[:, None] * scale)
+    A = JtJ + torch.diag_embed((lam[:, None] if isinstance(lam, Tensor) else lam) * scale)
     rhs = (Jf.mT @ err_vec[..., None])[..., 0]
     dq = torch.linalg.solve(A, rhs[..., None])[..., 0]
     return project_q(robot, q + dq)
@@ -130,6 +131,8 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
     """
     sens = JacobianMode.resolve(jacobian, "jacobian") is JacobianMode.SENSITIVITY
     B = x.shape[0]
+    if B == 1 and sens and robot.backend.fused:
+        return _lm_one(robot, x, q, tol, max_iter, lam0, n_nodes, start)
     lam = torch.full((B,), lam0, dtype=robot.dtype, device=robot.device)
     iters = torch.zeros(B, dtype=torch.long, device=robot.device)
     if start is not None:  # tip and Jacobian at q known (a warm start from an earlier solve)
@@ -173,6 +176,91 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
             else:
                 J[idx[need]] = _jac_from_graph(tip_g, qg)[need]
     return q, tip, err, iters, J, fresh
+
+
+def _lm_step_host(robot, q: list, J: list, e: list, lam: float) -> list:
+    """:func:`_lm_step` for one configuration on host floats (float64): ``q (n)``, ``J (3, n)``,
+    ``e (3)`` lists; the same frozen set, column scaling, solve (LU with partial pivoting) and
+    projection; ``None`` for an exactly singular system (the caller takes the tensor step, which
+    reports it). Some thirty tensor operations on 3 × n numbers cost more than the FK they
+    steer."""
+    n = len(q)
+    lo, hi = robot._q_box_host
+    rot = robot.spec.rotation
+    g = [J[0][i] * e[0] + J[1][i] * e[1] + J[2][i] * e[2] for i in range(n)]
+    live = [not ((q[i] <= lo[i] and g[i] < 0) or (q[i] >= hi[i] and g[i] > 0)) or (rot and i == n - 1)
+            for i in range(n)]
+    Jf = [[J[r][i] if live[i] else 0.0 for i in range(n)] for r in range(3)]
+    A = [[Jf[0][i] * Jf[0][j] + Jf[1][i] * Jf[1][j] + Jf[2][i] * Jf[2][j] for j in range(n)] for i in range(n)]
+    floor = 1e-12 * max(max(A[i][i] for i in range(n)), 1e-30)
+    for i in range(n):
+        A[i][i] += lam * max(A[i][i], floor)
+    b = [Jf[0][i] * e[0] + Jf[1][i] * e[1] + Jf[2][i] * e[2] for i in range(n)]
+    for j in range(n):  # Gaussian elimination with partial pivoting (LAPACK's gesv, as torch.linalg.solve)
+        p = max(range(j, n), key=lambda r: abs(A[r][j]))
+        if A[p][j] == 0:
+            return None
+        if p != j:
+            A[j], A[p], b[j], b[p] = A[p], A[j], b[p], b[j]
+        for r in range(j + 1, n):
+            f = A[r][j] / A[j][j]
+            if f:
+                Ar, Aj = A[r], A[j]
+                for c in range(j, n):
+                    Ar[c] -= f * Aj[c]
+                b[r] -= f * b[j]
+    dq = [0.0] * n
+    for i in reversed(range(n)):
+        dq[i] = (b[i] - sum(A[i][k] * dq[k] for k in range(i + 1, n))) / A[i][i]
+    out = [min(max(q[i] + dq[i], lo[i]), hi[i]) for i in range(n)]
+    if rot:  # β: the raw value wrapped (lie.wrap_angle; Python's % is torch.remainder's floored modulo)
+        out[-1] = (q[-1] + dq[-1] + math.pi) % (2 * math.pi) - math.pi
+    return out
+
+
+def _lm_one(robot, x, q, tol, max_iter, lam0, n_nodes, start):
+    """:func:`_lm` for one target (``x (1, 3)``, ``q (1, n_q)``) on a backend with a one-call
+    forward: the same iteration, the same damping schedule and stopping rule, with its control
+    flow on host scalars (no index tensors), and every trial's FK and Jacobian from one native
+    call (:meth:`TendonRobot.fk_and_tip_jacobian`), so that an accepted step needs no second
+    call. The Jacobian returned is always the one at the returned ``q``. A single warm-started
+    solve (the demonstrator's and teleop's tick, the planner's motion) is mostly this loop's
+    overhead. Tests check it against :func:`_lm` on the batched path."""
+    if start is not None:
+        tip, J = start[0].clone(), start[1].clone()
+    else:
+        res, J = robot.fk_and_tip_jacobian(q, n_nodes=n_nodes)
+        tip = res.tip
+    host = robot.dtype == torch.float64  # the step on host floats (float32: the tensor step, in its rounding)
+    xl = x[0].tolist()
+
+    def error(t):
+        tl = t.reshape(3).tolist()
+        e = [xl[0] - tl[0], xl[1] - tl[1], xl[2] - tl[2]]
+        return math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), e
+
+    err, e = error(tip)
+    lam, iters = float(lam0), 0
+    if not host:  # the batched loop keeps lam in the robot's dtype
+        lam = float(torch.tensor(lam, dtype=robot.dtype))
+    for _ in range(max_iter):
+        if not (err > tol and lam < 1e8):
+            break
+        step = _lm_step_host(robot, q[0].tolist(), J[0].tolist(), e, lam) if host else None
+        q_try = _lm_step(robot, q, J, x - tip, lam) if step is None else torch.tensor([step], dtype=robot.dtype)
+        res, J_try = robot.fk_and_tip_jacobian(q_try, n_nodes=n_nodes)
+        err_try, e_try = error(res.tip)
+        iters += 1
+        if err_try < err:
+            q, tip, err, e, J = q_try, res.tip, err_try, e_try, J_try
+            lam = max(lam / 3, 1e-9)
+        else:
+            lam = lam * 4
+        if not host:
+            lam = float(torch.tensor(lam, dtype=robot.dtype))
+    kw = dict(dtype=robot.dtype, device=robot.device)
+    return (q, tip, torch.tensor([err], **kw), torch.tensor([iters], dtype=torch.long, device=robot.device), J,
+            torch.ones(1, dtype=torch.bool, device=robot.device))
 
 
 def seed_table(robot: TendonRobot, n: int = 2048, seed: int = 0) -> tuple[Tensor, Tensor]:

@@ -23,6 +23,7 @@ when rotation is enabled); metres, newtons, radians.
 from __future__ import annotations
 
 import math
+import sys
 
 from dataclasses import dataclass, fields
 
@@ -31,7 +32,7 @@ from torch import Tensor, nn
 
 import numpy as np
 
-from ..utils.threads import threads_for
+from ..utils.threads import thread_count, threads_for
 from .collocation import clenshaw_curtis_weights, interp_matrix, lobatto_points
 from .backends import BACKENDS, Backend, resolve_backend
 from .lie import rot_z, wrap_angle
@@ -40,6 +41,8 @@ from .routing import poly_coeffs, routing, routing_soa
 from .spec import RobotSpec, load_robot
 
 __all__ = ["FKResult", "TendonRobot", "BACKENDS"]
+
+_HOST_CHECK = 256  # configurations up to this many numbers are checked on the host (TendonRobot._in_box)
 
 
 @dataclass(frozen=True)
@@ -186,6 +189,8 @@ class TendonRobot(nn.Module):
         self.register_buffer("q_lower", torch.tensor(lo, **kw), persistent=False)
         self.register_buffer("q_upper", torch.tensor(hi, **kw), persistent=False)
         self._grid_cache: dict = {}
+        self._plans: dict = {}  # (S, n_colloc) -> _fused_plan, for the current dtype and device
+        self._box: dict = {}  # check_bounds -> the configuration box, for _in_box
         self.n_colloc = spec.backbone.n_colloc if n_colloc is None else int(n_colloc)
 
     # ------------------------------------------------------------------ properties
@@ -264,6 +269,8 @@ class TendonRobot(nn.Module):
             )
         if q.dtype != self.dtype:
             raise ValueError(f"{name}: dtype {q.dtype} does not match the robot's {self.dtype}")
+        if q.numel() <= _HOST_CHECK and q.device.type == "cpu" and self._in_box(q, check_bounds):
+            return q
         if not bool(torch.isfinite(q).all()):
             raise ValueError(f"{name}: contains NaN or inf")
         if check_bounds:
@@ -282,6 +289,44 @@ class TendonRobot(nn.Module):
             if bool((ell <= 0).any()) or bool((ell > self.length * (1 + 1e-9)).any()):
                 raise ValueError(f"{name}: insertion must lie in (0, L = {self.length}] m (range [{lo}, {hi}])")
         return q
+
+    @property
+    def _q_box_host(self) -> tuple[list, list]:
+        """``q_lower``, ``q_upper`` as host float lists (kept): for host-side steps on one
+        configuration."""
+        box = self._box.get("host")
+        if box is None:
+            box = self._box["host"] = (self.q_lower.tolist(), self.q_upper.tolist())
+        return box
+
+    def _in_box(self, q: Tensor, check_bounds: bool) -> bool:
+        """Whether every row of a small CPU ``q`` passes :meth:`check_q`, read on the host as
+        Python floats (one copy instead of a dozen tensor operations: what a single
+        configuration's FK spends on its checks). ``False`` sends :meth:`check_q` to its tensor
+        checks, which name what is wrong."""
+        box = self._box.get(check_bounds)
+        if box is None:
+            big, N = sys.float_info.max, self.n_tendons
+            hi_t = [t.max_tension for t in self.spec.tendons]
+            lo = [-1e-9 * h for h in hi_t] if check_bounds else [-big] * N
+            hi = [h * (1 + 1e-9) for h in hi_t] if check_bounds else [big] * N
+            if self.spec.insertion:  # (0, L]
+                lo.append(5e-324)
+                hi.append(self.length * (1 + 1e-9))
+            if self.spec.rotation:
+                lo.append(-big)
+                hi.append(big)
+            box = self._box[check_bounds] = tuple(zip(lo, hi))
+        rows = q.tolist()
+        if q.ndim == 1:
+            rows = [rows]
+        elif q.ndim > 2:
+            rows = q.reshape(-1, self.n_q).tolist()
+        for row in rows:
+            for v, (a, b) in zip(row, box):
+                if not a <= v <= b:  # NaN and inf fail too
+                    return False
+        return True
 
     # ------------------------------------------------------------------ grids
     def node_counts(self, S: int) -> tuple[int, ...]:
@@ -439,7 +484,10 @@ class TendonRobot(nn.Module):
         if tol is None:
             tol = 1e-12 if self.dtype == torch.float64 else 1e-5
         batch = q.shape[:-1]
-        qf = q.reshape(-1, self.n_q)
+        qf = q if q.ndim == 2 else q.reshape(-1, self.n_q)
+        if self._backend.fused and (not (q.requires_grad and torch.is_grad_enabled())
+                                    or (grad_mode is GradMode.IMPLICIT and not self.spec.insertion)):
+            return self._fk_fused(qf, batch, S, nc, tol, max_iter)
         if chunk_size is None:
             chunk_size = max(1, self._backend.chunk_points // (2 * S - 1))
         with threads_for(qf.shape[0] * (2 * S - 1)):  # small batches: one thread (utils/threads.py)
@@ -464,6 +512,8 @@ class TendonRobot(nn.Module):
         """``.to()``, ``.double()``, ...: the backend is resolved again for the new dtype and device."""
         out = super()._apply(fn, recurse)
         self._backend = resolve_backend(self.backend_request, self.dtype, self.device, self.n_tendons)
+        self._plans = {}
+        self._box = {}
         return out
 
     def _fk_flat(self, q: Tensor, S: int, n_colloc: int, grad_mode: GradMode, tol: float, max_iter: int) -> dict:
@@ -522,6 +572,99 @@ class TendonRobot(nn.Module):
             tendon_lengths=lengths, backbone_length=bb_len,
             residual=step, iterations=iterations,
         )
+
+    def _fk_fused(self, qf: Tensor, batch: tuple, S: int, n_colloc: int, tol: float, max_iter: int,
+                  jacobian: bool = False):
+        """FK of ``qf (B, n_q)`` recording no graph, by the backend's one-call forward
+        (:meth:`~tdcr_torch.robot.backends.Backend.fk_forward`) from :meth:`_fused_plan`; with
+        ``jacobian`` also the tip Jacobian ``(..., 3, n_q)`` from the same call (returns
+        ``(FKResult, J)``). A single configuration's FK is mostly this function's own overhead:
+        it does as few tensor operations as it can."""
+        B = qf.shape[0]
+        plan = self._plans.get((S, n_colloc))
+        if plan is None:
+            plan = self._plans[(S, n_colloc)] = self._fused_plan(S, n_colloc)
+        layout, consts, s_c, sig_c = plan
+        ins = self.spec.insertion
+        work = B * (2 * S - 1)
+        out = list(self._backend.fk_forward(qf, layout, consts, self.n_tendons, S, ins, tol, max_iter,
+                                            thread_count(work), jacobian))
+        J = out.pop()
+        if not ins:
+            out[7:9] = (s_c, sig_c) if B == 1 else (s_c.expand(B, S), sig_c.expand(B, S))
+        if len(batch) != 1:
+            out[:9] = [t.reshape(tuple(batch) + t.shape[1:]) for t in out[:9]]
+        Rs, ps, x, lengths, bb, step, conv, s, sigma, iters = out
+        res = FKResult(tip=ps.select(-2, -1), positions=ps, rotations=Rs, s=s, sigma=sigma, v=x.narrow(-1, 0, 3),
+                       u=x.narrow(-1, 3, 3), tendon_lengths=lengths, backbone_length=bb, residual=step,
+                       converged=conv, iterations=int(iters))
+        if jacobian:
+            return res, (J if len(batch) == 1 else J.reshape(tuple(batch) + J.shape[1:]))
+        return res
+
+    def fk_and_tip_jacobian(self, q: Tensor, *, n_nodes: int | None = None) -> tuple[FKResult, Tensor] | None:
+        """FK of ``q (..., n_q)`` and its tip Jacobian by forward sensitivities
+        ``(..., 3, n_q)`` (:func:`tdcr_torch.robot.sensitivity.tip_jacobian_sensitivity`) in one
+        native call, where the backend has one (``fused``); ``None`` otherwise. No graph."""
+        if not self._backend.fused:
+            return None
+        q = self.check_q(q)
+        S = int(self.spec.backbone.n_nodes if n_nodes is None else n_nodes)
+        nc = self.n_colloc if self.n_colloc < 2 * S - 1 else 0
+        tol = 1e-12 if self.dtype == torch.float64 else 1e-5
+        qf = q if q.ndim == 2 else q.reshape(-1, self.n_q)
+        return self._fk_fused(qf.detach(), q.shape[:-1], S, nc, tol, 30, jacobian=True)
+
+    def _fused_plan(self, S: int, n_colloc: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """What the one-call forward (``csrc/fk.c``) reads, for ``S`` nodes and ``n_colloc``
+        solve points: ``layout`` (int64: a header, then one record per segment of offsets into
+        ``consts``) and ``consts`` (the stiffnesses, ``L``, the tendon ends, the routing
+        polynomials and per segment its solve-point fractions, node fractions, interpolation
+        matrix, quadrature weights, shared routing and loaded tendons: the same grids as
+        :meth:`_segment_grids`), and the nodes' ``s``, ``σ`` ``(1, S)`` without insertion.
+        Built once per grid and kept."""
+        key = ("fused", S, n_colloc, self.dtype, self.device)
+        if key in self._grid_cache:
+            return self._grid_cache[key]
+        pool: list[Tensor] = []
+        size = 0
+
+        def put(t) -> int:
+            nonlocal size
+            t = torch.as_tensor(t, dtype=self.dtype).reshape(-1).cpu()
+            pool.append(t)
+            size += t.numel()
+            return size - t.numel()
+
+        put(self.kse), put(self.kbt), put([self.length])
+        KC = max(self.theta_c.shape[1], self.dist_c.shape[1])
+        pad = torch.nn.functional.pad
+        head = [self.n_tendons, KC, len(self.spec.segments), S, int(self.spec.insertion), int(self.spec.rotation),
+                self.n_q, put(self._ends), put(pad(self.theta_c, (0, KC - self.theta_c.shape[1]))),
+                put(pad(self.dist_c, (0, KC - self.dist_c.shape[1]))), 0, 0, 0, 0]
+        recs, s_nodes, sig_nodes = [], [], []
+        o0 = 0
+        for k, (g, (a, b, _)) in enumerate(zip(self._segment_grids(None, S, n_colloc), self.spec.segments)):
+            Sk = g.n_nodes
+            G = 2 * Sk - 1
+            nc = n_colloc if 0 < n_colloc < G else 0
+            frac, lin, _ = self._grid_cache[(k, Sk, nc, self.dtype, self.device)]
+            P = frac.numel()
+            parts = self._routing(self._backend, None, g, k, n_colloc)
+            node_parts = routing_soa(*routing(self.theta_c, self.dist_c, g.sigma_nodes))  # for the tip Jacobian
+            recs.append([P, G, Sk, o0, -1 if g.M is None else put(g.M), -1 if g.w is None else put(g.w), put(frac),
+                         put(lin), put(torch.stack([c.reshape(-1, P) for c in parts])),
+                         -1 if g.loaded is None else put(g.loaded), put([a]), put([b]), put(g.h),
+                         put(torch.stack([c.reshape(-1, Sk) for c in node_parts])), head[13]])
+            head[10], head[11], head[12], head[13] = max(head[10], P, Sk), max(head[11], G), head[12] + Sk, head[13] + P
+            first = 1 if k else 0
+            s_nodes.append(g.s_nodes[:, first:])
+            sig_nodes.append(g.sigma_nodes[:, first:])
+            o0 += Sk - 1
+        layout = torch.tensor(head + [v for r in recs for v in r], dtype=torch.int64)
+        plan = (layout, torch.cat(pool), torch.cat(s_nodes, 1), torch.cat(sig_nodes, 1))
+        self._grid_cache[key] = plan
+        return plan
 
     def _node_mid_maps(self, M: Tensor) -> tuple[Tensor, Tensor]:
         """Rows of the interpolation matrix at the nodes and at the segment midpoints."""

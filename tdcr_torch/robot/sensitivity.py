@@ -67,8 +67,15 @@ def tip_jacobian_sensitivity(robot: TendonRobot, q: Tensor, *, n_nodes: int | No
 
     Returns:
         ``tip (B, 3)`` and ``J (B, 3, n_q)`` (columns ordered as ``q``), without autograd graphs.
+
+    Where the backend has a one-call forward (``"c"``), FK and Jacobian are one native call
+    (:meth:`TendonRobot.fk_and_tip_jacobian`, the same formulas in ``csrc/fk.c``; ``fk`` is then
+    not needed: recomputing it there costs less than the torch operations below).
     """
     with torch.no_grad():
+        both = robot.fk_and_tip_jacobian(q, n_nodes=n_nodes)
+        if both is not None:
+            return both[0].tip, both[1]
         res = robot.fk(q, n_nodes=n_nodes) if fk is None else fk
         tau, ell, beta = robot.split_q(q)
         B, S = res.positions.shape[:2]

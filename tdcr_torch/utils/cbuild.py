@@ -56,6 +56,20 @@ def _cpu_id() -> str:
         return platform.processor() or platform.machine()
 
 
+def _source_bytes(src_path: Path, seen: frozenset = frozenset()) -> bytes:
+    """The source and, recursively, the local files it includes (``#include "name"``, beside it):
+    what the build's cache key must cover."""
+    src = src_path.read_bytes()
+    out = [src]
+    for line in src.splitlines():
+        parts = line.strip().split(b'"')
+        if line.lstrip().startswith(b"#include") and len(parts) >= 3:
+            inc = src_path.parent / parts[1].decode()
+            if inc.exists() and inc not in seen:
+                out.append(_source_bytes(inc, seen | {src_path}))
+    return b"\0".join(out)
+
+
 def build(src_path: Path, defines: dict, cc: str | None = None) -> Path:
     """Compile ``src_path`` with ``-D`` ``defines`` unless a cached build exists; returns the
     library's path. Raises ``RuntimeError`` if no compiler or no flag set works."""
@@ -63,7 +77,7 @@ def build(src_path: Path, defines: dict, cc: str | None = None) -> Path:
     if cc is None:
         raise RuntimeError("no C compiler found ($CC, cc, gcc, clang)")
     src_path = Path(src_path)
-    src = src_path.read_bytes()
+    src = _source_bytes(src_path)
     dflags = [f"-D{k}={v}" for k, v in sorted(defines.items())]
     tag = "_".join([src_path.stem] + [str(v) for _, v in sorted(defines.items())])
     err = ""

@@ -20,27 +20,39 @@ from typing import Iterator
 
 import torch
 
-__all__ = ["threads_for", "min_work_per_thread"]
+__all__ = ["threads_for", "thread_count", "min_work_per_thread"]
 
 
 def min_work_per_thread() -> int:
     """Items per thread below which fewer threads are used (``TDCR_MIN_WORK_PER_THREAD``, default 8192)."""
     raw = os.environ.get("TDCR_MIN_WORK_PER_THREAD", "8192")
-    try:
-        n = int(raw)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise ValueError(f"TDCR_MIN_WORK_PER_THREAD: expected a whole number >= 1, got {raw!r}")
+    n = _PARSED.get(raw)
+    if n is None:  # parsed once per value: a single configuration's FK asks on every call
+        try:
+            n = int(raw)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"TDCR_MIN_WORK_PER_THREAD: expected a whole number >= 1, got {raw!r}")
+        _PARSED[raw] = n
     return n
+
+
+_PARSED: dict[str, int] = {}
+
+
+def thread_count(work: int) -> int:
+    """``min(threads, work // min_work_per_thread())``, at least one: the threads a call with
+    ``work`` items should use (for kernels that take a thread count instead of torch's)."""
+    return max(1, min(torch.get_num_threads(), int(work) // min_work_per_thread()))
 
 
 @contextmanager
 def threads_for(work: int) -> Iterator[int]:
-    """Run the block on ``min(threads, work // min_work_per_thread())`` threads (at least one);
-    yields the count used. Nested uses only ever lower the count."""
+    """Run the block on :func:`thread_count` threads; yields the count used. Nested uses only
+    ever lower the count."""
     cur = torch.get_num_threads()
-    want = max(1, min(cur, int(work) // min_work_per_thread()))
+    want = thread_count(work)
     if want >= cur:
         yield cur
         return

@@ -13,7 +13,10 @@ operators of :mod:`tdcr_torch.robot._fused.ops`:
 * :func:`tendon_speeds` — the integrands of the tendon and backbone lengths;
 * :func:`pose_chain` — fourth-order Magnus step, exact SE(3) exponential and composition along
   the rod in one pass (segments outside, a block of configurations inside), writing the FK's
-  output layout.
+  output layout;
+* :func:`fk_forward` — the whole FK forward in one call: these stages, the linear guess, the
+  interpolation to the node grid and the quadrature of the lengths, segment by segment, per
+  block of configurations (``csrc/fk.c``, which includes the sources of the others).
 
 They compute what :mod:`tdcr_torch.robot._fused.inductor` (TorchInductor) computes; tests check both
 against the eager FK. Why C: a Newton step that keeps its 21 Jacobian entries in registers is one
@@ -57,11 +60,14 @@ _SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
                                ctypes.c_int],
     "pose_chain_backward": [_I64, _I64, _P, _I64, _I64, _P, _I64, _I64, _P, _I64, _P, _P, _P, _P, _P, _P, _P, _P,
                             ctypes.c_int],
+    "fk_forward": [_I64, _P, _P, _P, ctypes.c_double, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
+    "fk_backward": [_I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
 }
+_RESTYPES = {"fk_forward": ctypes.c_int64, "fk_backward": ctypes.c_int64}  # the others return nothing
 _SOURCES = {"pose_chain": "pose_chain.c", "newton_solve": "strain_local.c", "strain_tangents": "strain_local.c",
             "tendon_speeds": "strain_local.c", "routing": "routing.c", "strain_adjoint": "strain_local.c",
             "pose_chain_backward": "pose_chain.c", "tendon_speeds_backward": "strain_local.c",
-            "routing_backward": "routing.c"}
+            "routing_backward": "routing.c", "fk_forward": "fk.c", "fk_backward": "fk.c"}
 
 
 @functools.lru_cache(maxsize=None)
@@ -69,7 +75,7 @@ def _lib(kernel: str, real: str, n_tendons: int = 0):
     defines = {"REAL": real} if n_tendons == 0 else {"REAL": real, "NT": n_tendons}
     fn = getattr(cbuild.load(_CSRC / _SOURCES[kernel], defines), f"tdcr_{kernel}")
     fn.argtypes = _SIGNATURES[kernel]
-    fn.restype = None
+    fn.restype = _RESTYPES.get(kernel)
     return fn
 
 
@@ -324,3 +330,66 @@ def pose_chain(nodes: Tensor, mids: Tensor, h: Tensor, R0: Tensor) -> tuple[Tens
                                    R0.data_ptr(), R0.stride(0) if B > 1 else 9, Rs.data_ptr(), ps.data_ptr(),
                                    torch.get_num_threads())
     return Rs, ps
+
+
+def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool, tol: float,
+               max_iter: int, nthreads: int, jacobian: bool = False, save: bool = False) -> tuple:
+    """The FK forward of configurations ``q (B, n_q)`` in one C call
+    (``csrc/fk.c``), from the robot's plan (``layout`` int64 and ``consts``, built by
+    ``TendonRobot._fused_plan`` for ``n_nodes`` nodes), on up to ``nthreads`` threads.
+
+    Returns rotations ``(B, S, 3, 3)``, positions ``(B, S, 3)``, node strains ``(B, S, 6)``,
+    tendon lengths ``(B, N)``, backbone length ``(B,)``, the last relative Newton correction
+    ``(B,)`` (largest over the segments), whether it is at most ``10 tol`` ``(B,)`` (bool), with
+    ``insertion`` the nodes' exposed and material arc lengths ``(B, S)`` each (else ``None``),
+    the most Newton iterations (an ``int``) and with ``jacobian`` the tip Jacobian by forward
+    sensitivities ``(B, 3, n_q)`` (:func:`tdcr_torch.robot.sensitivity.tip_jacobian_sensitivity`;
+    else ``None``), and with ``save`` the solve-point strains ``(B, ΣP_k, 6)`` that
+    :func:`fk_backward` reads (else ``None``). No autograd graph."""
+    dt = q.dtype
+    B, S, N = q.shape[0], n_nodes, n_tendons
+    if q.device.type != "cpu" or dt not in _TYPES or consts.dtype != dt:
+        raise ValueError(f"native fk_forward: needs float32/float64 CPU configurations and constants of one dtype, "
+                         f"got {q.dtype} on {q.device} and {consts.dtype}")
+    q = q.contiguous()
+    Rs, ps, xo = torch.empty(B, S, 3, 3, dtype=dt), torch.empty(B, S, 3, dtype=dt), torch.empty(B, S, 6, dtype=dt)
+    lengths, bb, step = torch.empty(B, N, dtype=dt), torch.empty(B, dtype=dt), torch.empty(B, dtype=dt)
+    conv = torch.empty(B, dtype=torch.bool)
+    s_out = sig_out = None
+    if insertion:
+        s_out, sig_out = torch.empty(B, S, dtype=dt), torch.empty(B, S, dtype=dt)
+    J = torch.empty(B, 3, q.shape[1], dtype=dt) if jacobian else None
+    xs = torch.empty(B, int(layout[_L_SP]), 6, dtype=dt) if save else None
+    iters = _lib("fk_forward", _TYPES[dt], N)(
+        B, q.data_ptr(), layout.data_ptr(), consts.data_ptr(), tol, max_iter, Rs.data_ptr(), ps.data_ptr(),
+        xo.data_ptr(), lengths.data_ptr(), bb.data_ptr(), step.data_ptr(), conv.data_ptr(),
+        s_out.data_ptr() if insertion else None, sig_out.data_ptr() if insertion else None,
+        J.data_ptr() if jacobian else None, xs.data_ptr() if save else None, nthreads)
+    if iters < 0:
+        raise MemoryError("native fk_forward: could not allocate its work arrays")
+    return Rs, ps, xo, lengths, bb, step, conv, s_out, sig_out, iters, J, xs
+
+
+_L_SP = 13  # the layout header's entry with the total of solve points (csrc/fk.c: L_SP)
+
+
+def fk_backward(q: Tensor, layout: Tensor, consts: Tensor, xs: Tensor, Rs: Tensor, ps: Tensor, gR: Tensor | None,
+                gp: Tensor | None, gx: Tensor | None, glen: Tensor | None, gbb: Tensor | None,
+                nthreads: int) -> Tensor:
+    """Backward of :func:`fk_forward` (no insertion) in one C call (``csrc/fk.c``): from the
+    forward's ``q (B, n_q)``, saved solve-point strains ``xs``, rotations ``Rs``, positions ``ps``
+    and the cotangents of rotations ``(B, S, 3, 3)``, positions ``(B, S, 3)``, node strains
+    ``(B, S, 6)``, tendon lengths ``(B, N)`` and backbone length ``(B,)`` (``None``: zero), the
+    cotangent of ``q`` ``(B, n_q)``."""
+    dt = q.dtype
+    q = q.contiguous()
+    args = [t if t is None else t.contiguous() for t in (gR, gp, gx, glen, gbb)]
+    gq = torch.empty_like(q)
+    rc = _lib("fk_backward", _TYPES[dt], int(layout[0]))(
+        q.shape[0], q.data_ptr(), layout.data_ptr(), consts.data_ptr(), xs.data_ptr(), Rs.data_ptr(), ps.data_ptr(),
+        *(None if t is None else t.data_ptr() for t in args), gq.data_ptr(), nthreads)
+    if rc == -2:
+        raise ValueError("native fk_backward: a robot with insertion is recorded with the per-stage operators")
+    if rc < 0:
+        raise MemoryError("native fk_backward: could not allocate its work arrays")
+    return gq

@@ -14,6 +14,11 @@ formulas), so the fast path and the reference path are one computation to torch:
   ``r̈`` (C); none to the routing's coefficients.
 * ``tdcr::tendon_speeds(x, rx, ry, rdx, rdy) -> (|ṗ_n| (N, B, P), |v| (B, P))`` — the length
   integrands (C), backward in C.
+* ``tdcr::fk_forward(q, layout, consts, ...) -> (Rs, ps, x, lengths, bb, step, converged, s, sigma,
+  iterations, J)`` — the whole FK forward (and, asked for, the tip Jacobian by forward
+  sensitivities) in one C call
+  (:func:`tdcr_torch.robot._fused.native.fk_forward`), for an FK that records no graph; no
+  autograd formula (a graph runs the per-stage operators).
 * ``tdcr::pose_chain(nodes, mids, h, R0) -> (Rs, ps)`` — Magnus steps, SE(3) exponentials and
   their composition (:func:`tdcr_torch.robot._fused.native.pose_chain`). Backward: the adjoint sweep of
   the composition from the tip (``tdcr::pose_chain_adjoint``, C), then the exponential's and the
@@ -38,7 +43,7 @@ from torch import Tensor
 from . import native
 from ..statics import linear_strain_guess_soa
 
-__all__ = ["strain_solve", "pose_chain", "routing", "tendon_speeds"]  # called as torch.ops.tdcr.*
+__all__ = ["strain_solve", "pose_chain", "routing", "tendon_speeds", "fk_forward"]  # called as torch.ops.tdcr.*
 
 
 def _routing_cotangents(grs: list[Tensor], rx: Tensor, B: int, want: bool) -> list[Tensor]:
@@ -182,6 +187,84 @@ def _speeds_backward(ctx, gna, gnv):
 
 
 tendon_speeds.register_autograd(_speeds_backward, setup_context=_speeds_setup)
+
+
+# ---------------------------------------------------------------------- the whole forward
+# Defined with torch.library.Library rather than custom_op: the op runs once per FK, and for a single
+# configuration custom_op's Python wrapper (autograd and dynamo layers) costs about as much as the
+# C computation (23 vs 6.5 us dispatch, measured); it has no autograd formula to carry.
+_LIB = torch.library.Library("tdcr", "FRAGMENT")
+_LIB.define("fk_forward(Tensor q, Tensor layout, Tensor consts, int n_tendons, int n_nodes, bool insertion, "
+            "float tol, int max_iter, int nthreads, bool jacobian, bool save) -> (Tensor, Tensor, Tensor, Tensor, "
+            "Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)")
+_LIB.define("fk_backward(Tensor q, Tensor layout, Tensor consts, Tensor xs, Tensor Rs, Tensor ps, Tensor? gR, "
+            "Tensor? gp, Tensor? gx, Tensor? glen, Tensor? gbb, int nthreads) -> Tensor")
+
+
+def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool, tol: float,
+               max_iter: int, nthreads: int, jacobian: bool, save: bool) -> tuple[Tensor, ...]:
+    """``tdcr::fk_forward``: the FK forward of ``q (B, n_q)`` in one C call
+    (:func:`tdcr_torch.robot._fused.native.fk_forward`): rotations ``(B, S, 3, 3)``, positions
+    ``(B, S, 3)``, node strains ``(B, S, 6)``, tendon lengths ``(B, N)``, backbone length
+    ``(B,)``, residual ``(B,)``, converged ``(B,)`` (bool), with ``insertion`` the nodes' ``s``,
+    ``σ`` ``(B, S)`` (else empty), the most Newton iterations ``()`` (int64), with ``jacobian``
+    the tip Jacobian by forward sensitivities ``(B, 3, n_q)``, with ``save`` the solve-point
+    strains ``(B, ΣP_k, 6)`` (else empty). Differentiable in ``q`` for a robot without
+    insertion (``save`` is then what the backward reads): the backward is ``tdcr::fk_backward``,
+    one C call."""
+    out = native.fk_forward(q.contiguous(), layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads,
+                            jacobian, save)
+    e = q.new_empty(0)
+    return (*out[:7], out[7] if insertion else e, out[8] if insertion else q.new_empty(0), torch.tensor(out[9]),
+            out[10] if jacobian else q.new_empty(0), out[11] if save else q.new_empty(0))
+
+
+_LIB.impl("fk_forward", fk_forward, "CPU")
+
+
+@torch.library.register_fake("tdcr::fk_forward", lib=_LIB)
+def _(q, layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads, jacobian, save):
+    B, S, N = q.shape[0], n_nodes, n_tendons
+    sz = (B, S) if insertion else (0,)
+    sp = torch.library.get_ctx().new_dynamic_size() if save else 0
+    return (q.new_empty(B, S, 3, 3), q.new_empty(B, S, 3), q.new_empty(B, S, 6), q.new_empty(B, N), q.new_empty(B),
+            q.new_empty(B), q.new_empty(B, dtype=torch.bool), q.new_empty(sz), q.new_empty(sz),
+            q.new_empty((), dtype=torch.int64), q.new_empty((B, 3, q.shape[1]) if jacobian else (0,)),
+            q.new_empty((B, sp, 6) if save else (0,)))
+
+
+def fk_backward(q: Tensor, layout: Tensor, consts: Tensor, xs: Tensor, Rs: Tensor, ps: Tensor, gR: Optional[Tensor],
+                gp: Optional[Tensor], gx: Optional[Tensor], glen: Optional[Tensor], gbb: Optional[Tensor],
+                nthreads: int) -> Tensor:
+    """``tdcr::fk_backward``: the cotangent of ``q`` from those of ``fk_forward``'s rotations,
+    positions, node strains, tendon and backbone lengths (``None``: zero), in one C call
+    (:func:`tdcr_torch.robot._fused.native.fk_backward`)."""
+    return native.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, nthreads)
+
+
+_LIB.impl("fk_backward", fk_backward, "CPU")
+
+
+@torch.library.register_fake("tdcr::fk_backward", lib=_LIB)
+def _(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, nthreads):
+    return torch.empty_like(q)
+
+
+def _fk_setup(ctx, inputs, output):
+    q, layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads, jacobian, save = inputs
+    if insertion or not save:
+        raise RuntimeError("tdcr::fk_forward: differentiable only without insertion and with save=True")
+    ctx.save_for_backward(q, layout, consts, output[11], output[0], output[1])
+    ctx.nthreads = nthreads
+
+
+def _fk_backward(ctx, gR, gp, gx, glen, gbb, *_):
+    q, layout, consts, xs, Rs, ps = ctx.saved_tensors
+    gq = torch.ops.tdcr.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, ctx.nthreads)
+    return (gq,) + (None,) * 10
+
+
+torch.library.register_autograd("tdcr::fk_forward", _fk_backward, setup_context=_fk_setup, lib=_LIB)
 
 
 # ---------------------------------------------------------------------- pose chain

@@ -24,6 +24,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stddef.h>
 
 #ifndef REAL
 #define REAL double
@@ -38,11 +39,13 @@ static const double CB[8] = {1.0 / 2, -1.0 / 24, 1.0 / 720, -1.0 / 40320, 1.0 / 
 static const double CC[8] = {1.0 / 6, -1.0 / 120, 1.0 / 5040, -1.0 / 362880, 1.0 / 39916800,
                              -1.0 / 6227020800.0, 1.0 / 1307674368000.0, -1.0 / 355687428096000.0};
 
+/* Configurations lo..hi-1 of the chain, from g_0 = (R0, p0) (p0 NULL: the origin; batch strides
+ * r0s, p0s), writing node j of configuration b at Rs + (b S + j) 9 and ps + (b S + j) 3: S >= K + 1
+ * is the outputs' node stride (a segment of a longer rod, tdcr_fk_forward). */
 static void chain_range(int64_t lo, int64_t hi, int64_t B, int64_t K, const REAL *nodes, int64_t ncs,
                         int64_t njs, const REAL *mids, int64_t mcs, int64_t mjs, const REAL *h, int64_t hs,
-                        const REAL *R0, int64_t r0s, REAL *Rs, REAL *ps)
+                        const REAL *R0, int64_t r0s, const REAL *p0, int64_t p0s, int64_t S, REAL *Rs, REAL *ps)
 {
-    const int64_t S = K + 1;
     REAL R[9][BLK], p[3][BLK], rho[3][BLK], phi[3][BLK], cA[BLK], cB[BLK], cC[BLK];
     for (int64_t b0 = lo; b0 < hi; b0 += BLK) {
         const int n = (int)(hi - b0 < BLK ? hi - b0 : BLK);
@@ -50,7 +53,7 @@ static void chain_range(int64_t lo, int64_t hi, int64_t B, int64_t K, const REAL
             const REAL *r0 = R0 + (b0 + b) * r0s;
             REAL *Ro = Rs + (b0 + b) * S * 9, *po = ps + (b0 + b) * S * 3;
             for (int c = 0; c < 9; ++c) R[c][b] = Ro[c] = r0[c];
-            for (int c = 0; c < 3; ++c) p[c][b] = po[c] = 0;
+            for (int c = 0; c < 3; ++c) p[c][b] = po[c] = p0 ? p0[(b0 + b) * p0s + c] : 0;
         }
         for (int64_t j = 0; j < K; ++j) {
             const REAL *a = nodes + j * njs + b0, *e = nodes + (j + 1) * njs + b0, *m = mids + j * mjs + b0;
@@ -131,7 +134,7 @@ void tdcr_pose_chain(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64
 #pragma omp parallel for num_threads(nthreads) schedule(dynamic, 1)
     for (int64_t w = 0; w < (blocks + per - 1) / per; ++w) {
         const int64_t lo = w * per * BLK, hi = lo + per * BLK < B ? lo + per * BLK : B;
-        chain_range(lo, hi, B, K, nodes, ncs, njs, mids, mcs, mjs, h, hs, R0, r0s, Rs, ps);
+        chain_range(lo, hi, B, K, nodes, ncs, njs, mids, mcs, mjs, h, hs, R0, r0s, NULL, 0, K + 1, Rs, ps);
     }
 }
 
@@ -158,23 +161,24 @@ static inline void cross3(const REAL *a, const REAL *b, REAL *o)
 
 static inline REAL dot3(const REAL *a, const REAL *b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
 
-void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64_t njs, const REAL *mids,
-                              int64_t mcs, int64_t mjs, const REAL *h, int64_t hs, const REAL *restrict Rs,
-                              const REAL *restrict ps, const REAL *restrict gR, const REAL *restrict gp,
-                              REAL *restrict g_nodes, REAL *restrict g_mids, REAL *restrict gh,
-                              REAL *restrict gR0, int nthreads)
+/* Configurations b0 .. b0+nl-1 (nl <= BLK) of the backward sweep. Rs, ps (node stride So) are the
+ * forward's; gR, gp (node stride gS; NULL: zero) the cotangents of the node poses; g_nodes
+ * (6, K+1, gB) and g_mids (6, K, gB) are written at batch index b, gh (b), gR0 (b, 9) and, when
+ * not NULL, gp0 (b, 3): the cotangent of a chain's starting position (the sum of the positions'). */
+static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *nodes, int64_t ncs, int64_t njs,
+                                 const REAL *mids, int64_t mcs, int64_t mjs, const REAL *h, int64_t hs,
+                                 const REAL *Rs, const REAL *ps, int64_t So, const REAL *gR, const REAL *gp,
+                                 int64_t gS, REAL *g_nodes, int64_t gB, REAL *g_mids, REAL *gh, REAL *gR0, REAL *gp0)
 {
-    const int64_t S = K + 1, nblk = (B + BLK - 1) / BLK;
-#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 4)
-    for (int64_t blk = 0; blk < nblk; ++blk) {
+    const int64_t S = K + 1;
+    {
     /* a block of BLK configurations side by side: the strains of a segment are one cache line
      * per component for the block (the batch index is contiguous) */
-    const int64_t b0 = blk * BLK, nl = B - b0 < BLK ? B - b0 : BLK;
     REAL Gs[BLK][9], gs[BLK][3], carrys[BLK][6], ghs[BLK];
     for (int64_t l = 0; l < nl; ++l) {
         const int64_t b = b0 + l;
-        for (int q = 0; q < 9; ++q) Gs[l][q] = gR ? gR[(b * S + K) * 9 + q] : 0;
-        for (int q = 0; q < 3; ++q) gs[l][q] = gp ? gp[(b * S + K) * 3 + q] : 0;
+        for (int q = 0; q < 9; ++q) Gs[l][q] = gR ? gR[(b * gS + K) * 9 + q] : 0;
+        for (int q = 0; q < 3; ++q) gs[l][q] = gp ? gp[(b * gS + K) * 3 + q] : 0;
         for (int q = 0; q < 6; ++q) carrys[l][q] = 0;
         ghs[l] = 0;
     }
@@ -182,8 +186,8 @@ void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t n
         for (int64_t l = 0; l < nl; ++l) {
             const int64_t b = b0 + l;
             REAL *G = Gs[l], *g = gs[l], *carry = carrys[l];
-            const REAL *gRb = gR ? gR + b * S * 9 : 0, *gpb = gp ? gp + b * S * 3 : 0;
-            const REAL *Rb = Rs + b * S * 9, *pb = ps + b * S * 3;
+            const REAL *gRb = gR ? gR + b * gS * 9 : 0, *gpb = gp ? gp + b * gS * 3 : 0;
+            const REAL *Rb = Rs + b * So * 9, *pb = ps + b * So * 3;
             const REAL hb = h[b * hs], w = hb / 6, c = hb * hb / 12;
             const REAL *R = Rb + j * 9, *Rn = Rb + (j + 1) * 9;
             REAL A[9], bt[3], Ab[9], bb[3], dp[3];
@@ -266,20 +270,37 @@ void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t n
                 gu1[i] = w * phib[i] + c * (x3[i] + x4[i]);
             }
             for (int i = 0; i < 3; ++i) { /* node j+1: this segment's end, plus the next segment's start (carry) */
-                g_nodes[i * S * B + (j + 1) * B + b] = carry[i] + gv1[i];
-                g_nodes[(3 + i) * S * B + (j + 1) * B + b] = carry[3 + i] + gu1[i];
+                g_nodes[i * S * gB + (j + 1) * gB + b] = carry[i] + gv1[i];
+                g_nodes[(3 + i) * S * gB + (j + 1) * gB + b] = carry[3 + i] + gu1[i];
                 carry[i] = gv0[i]; carry[3 + i] = gu0[i];
-                g_mids[i * K * B + j * B + b] = 4 * w * rhob[i];
-                g_mids[(3 + i) * K * B + j * B + b] = 4 * w * phib[i];
+                g_mids[i * K * gB + j * gB + b] = 4 * w * rhob[i];
+                g_mids[(3 + i) * K * gB + j * gB + b] = 4 * w * phib[i];
             }
             ghs[l] += dot3(rhob, sv) / 6 + hb / 6 * dot3(rhob, bv) + dot3(phib, su) / 6 + hb / 6 * dot3(phib, bu);
         }
     }
     for (int64_t l = 0; l < nl; ++l) {
         const int64_t b = b0 + l;
-        for (int i = 0; i < 6; ++i) g_nodes[i * S * B + b] = carrys[l][i];
+        for (int i = 0; i < 6; ++i) g_nodes[i * S * gB + b] = carrys[l][i];
         gh[b] = ghs[l];
         for (int q = 0; q < 9; ++q) gR0[b * 9 + q] = Gs[l][q];
+        if (gp0)
+            for (int q = 0; q < 3; ++q) gp0[b * 3 + q] = gs[l][q];
     }
+    }
+}
+
+void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64_t njs, const REAL *mids,
+                              int64_t mcs, int64_t mjs, const REAL *h, int64_t hs, const REAL *restrict Rs,
+                              const REAL *restrict ps, const REAL *restrict gR, const REAL *restrict gp,
+                              REAL *restrict g_nodes, REAL *restrict g_mids, REAL *restrict gh,
+                              REAL *restrict gR0, int nthreads)
+{
+    const int64_t nblk = (B + BLK - 1) / BLK;
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 4)
+    for (int64_t blk = 0; blk < nblk; ++blk) {
+        const int64_t b0 = blk * BLK, nl = B - b0 < BLK ? B - b0 : BLK;
+        chain_backward_block(b0, nl, K, nodes, ncs, njs, mids, mcs, mjs, h, hs, Rs, ps, K + 1, gR, gp, K + 1, g_nodes,
+                             B, g_mids, gh, gR0, NULL);
     }
 }
