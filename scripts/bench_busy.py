@@ -6,7 +6,9 @@ core busy (a spinning Python loop), median of ``--repeat`` runs each, as JSON.
 
 Workloads: ``demos``: ``tdcr demos generate --task eight --n 10`` (small batches: the demonstrator
 tracks 10 targets per IK step); ``ik1``: 200 single-target cold IK solves; ``fk4096``: FK of 4096
-configurations (large batches, where both cores pay off). Each runs in a fresh subprocess.
+configurations (large batches, where both cores pay off). Each runs in a fresh subprocess that
+imports tdcr_torch before torch (so the package's ``OMP_WAIT_POLICY=PASSIVE`` default applies, as
+in the ``tdcr`` command).
 The issue's target: <= 1.6x slowdown with one core taken.
 """
 
@@ -29,12 +31,12 @@ ROOT = Path(__file__).resolve().parents[1]
 WORKLOADS = {
     "demos": "from tdcr_torch.demos import generate; import tempfile; "
              "generate('eight', n=10, seed=0, out=tempfile.mkdtemp() + '/d', progress=False)",
-    "ik1": "import torch; from tdcr_torch.robot import TendonRobot; from tdcr_torch.robot.ik import solve_ik; "
+    "ik1": "import tdcr_torch, torch; from tdcr_torch.robot import TendonRobot; from tdcr_torch.robot.ik import solve_ik; "
            "r = TendonRobot('paper_plane'); g = torch.Generator().manual_seed(0); "
            "q = r.q_lower + (r.q_upper - r.q_lower) * torch.rand(200, r.n_q, generator=g, dtype=r.dtype); "
            "x = r.fk(q).tip; solve_ik(r, x[0]); import time; t = time.perf_counter(); "
            "[solve_ik(r, x[i]) for i in range(200)]; print('T', time.perf_counter() - t)",
-    "fk4096": "import torch; from tdcr_torch.robot import TendonRobot; r = TendonRobot('paper_plane'); "
+    "fk4096": "import tdcr_torch, torch; from tdcr_torch.robot import TendonRobot; r = TendonRobot('paper_plane'); "
               "g = torch.Generator().manual_seed(0); "
               "q = r.q_lower + (r.q_upper - r.q_lower) * torch.rand(4096, r.n_q, generator=g, dtype=r.dtype); "
               "r.fk(q); import time; t = time.perf_counter(); [r.fk(q) for _ in range(10)]; "

@@ -24,7 +24,8 @@ with a graph still runs) — interleaved over ``--rounds`` rounds:
   the same round, and its mean LM iterations.
 
 Times are wall clock on this machine (two cores); the ratios are what the targets are stated
-in (the host's speed drifts 2-4x between days).
+in (the host's speed drifts 2-4x between days). tdcr_torch is imported before torch, so its
+``OMP_WAIT_POLICY=PASSIVE`` default applies.
 """
 
 from __future__ import annotations
@@ -38,10 +39,10 @@ import sys
 import time
 from pathlib import Path
 
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import tdcr_torch  # noqa: E402,F401  (before torch: the package's OpenMP wait policy, as in the `tdcr` command)
+import torch  # noqa: E402
 from bench_busy import one_core_busy  # noqa: E402
 from tdcr_torch.robot import TendonRobot  # noqa: E402
 from tdcr_torch.robot.ik import solve_ik  # noqa: E402

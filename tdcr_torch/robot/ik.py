@@ -120,7 +120,8 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
 
     Each trial point is evaluated by one FK; its Jacobian is formed only if some trial was
     accepted and its target is still active, so rejected steps and the final, converged step
-    cost no Jacobian. ``jacobian="sensitivity"``: forward sensitivities from the trial's FK
+    cost no Jacobian (on a backend with a one-call forward the trial's FK and Jacobian are one
+    native call, cheaper than a second call for the accepted ones). ``jacobian="sensitivity"``: forward sensitivities from the trial's FK
     solution (:mod:`tdcr_torch.robot.sensitivity`, no graph); ``"autograd"``: the trial FK
     records a graph and one vmapped backward gives the Jacobian. ``start``: the tip and Jacobian
     at ``q``, if known. ``final_jacobian``: form the Jacobian at every accepted point (from the
@@ -150,7 +151,11 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
         idx = active.nonzero()[:, 0]
         qa, xa = q[idx], x[idx]
         q_try = _lm_step(robot, qa, J[idx], xa - tip[idx], lam[idx])
-        if sens:
+        J_try = None
+        if sens and robot.backend.fused:  # the trial's FK and Jacobian in one native call
+            res, J_try = robot.fk_and_tip_jacobian(q_try, n_nodes=n_nodes)
+            tip_try = res.tip
+        elif sens:
             with torch.no_grad():
                 res = robot.fk(q_try, n_nodes=n_nodes)
             tip_try = res.tip
@@ -171,7 +176,9 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
         fresh[acc] = False
         fresh[idx[need]] = True
         if bool(need.any()):
-            if sens:
+            if J_try is not None:
+                J[idx[need]] = J_try[need]
+            elif sens:
                 J[idx[need]] = tip_jacobian_sensitivity(robot, q_try[need], n_nodes=n_nodes, fk=res.index(need))[1]
             else:
                 J[idx[need]] = _jac_from_graph(tip_g, qg)[need]

@@ -256,6 +256,7 @@ def _fk_setup(ctx, inputs, output):
         raise RuntimeError("tdcr::fk_forward: differentiable only without insertion and with save=True")
     ctx.save_for_backward(q, layout, consts, output[11], output[0], output[1])
     ctx.nthreads = nthreads
+    ctx.set_materialize_grads(False)  # an output the loss does not use passes None, not zeros to read
 
 
 def _fk_backward(ctx, gR, gp, gx, glen, gbb, *_):

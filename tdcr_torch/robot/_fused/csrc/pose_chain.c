@@ -170,27 +170,75 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
                                  const REAL *Rs, const REAL *ps, int64_t So, const REAL *gR, const REAL *gp,
                                  int64_t gS, REAL *g_nodes, int64_t gB, REAL *g_mids, REAL *gh, REAL *gR0, REAL *gp0)
 {
+    /* up to BLK configurations side by side in the vector lanes (structure of arrays: the lane
+     * index last); per segment, from the tip, two vectorized passes: the twist and the
+     * exponential's coefficients (their series; the rare large angles then by sin/cos per lane),
+     * then the composition's and the segment's vector-Jacobian products */
     const int64_t S = K + 1;
-    {
-    /* a block of BLK configurations side by side: the strains of a segment are one cache line
-     * per component for the block (the batch index is contiguous) */
-    REAL Gs[BLK][9], gs[BLK][3], carrys[BLK][6], ghs[BLK];
+    static const REAL zero[9] = {0};
+    /* absent cotangents read as zeros through a stride-0 pointer (no branch in the lane loops) */
+    const REAL *gRz = gR ? gR : zero, *gpz = gp ? gp : zero;
+    const int64_t gRs = gR ? gS * 9 : 0, gRj = gR ? 9 : 0, gps = gp ? gS * 3 : 0, gpj = gp ? 3 : 0;
+    REAL Gs[9][BLK], gs[3][BLK], carry[6][BLK], ghs[BLK];
+    REAL PH[3][BLK], RH[3][BLK], HB[BLK], cA[BLK], cB[BLK], cC[BLK], dA[BLK], dB[BLK], dC[BLK];
     for (int64_t l = 0; l < nl; ++l) {
         const int64_t b = b0 + l;
-        for (int q = 0; q < 9; ++q) Gs[l][q] = gR ? gR[(b * gS + K) * 9 + q] : 0;
-        for (int q = 0; q < 3; ++q) gs[l][q] = gp ? gp[(b * gS + K) * 3 + q] : 0;
-        for (int q = 0; q < 6; ++q) carrys[l][q] = 0;
+        for (int q = 0; q < 9; ++q) Gs[q][l] = gRz[b * gRs + K * gRj + q];
+        for (int q = 0; q < 3; ++q) gs[q][l] = gpz[b * gps + K * gpj + q];
+        for (int q = 0; q < 6; ++q) carry[q][l] = 0;
         ghs[l] = 0;
     }
     for (int64_t j = K - 1; j >= 0; --j) {
+        int big = 0;
+#pragma omp simd reduction(+ : big)
         for (int64_t l = 0; l < nl; ++l) {
             const int64_t b = b0 + l;
-            REAL *G = Gs[l], *g = gs[l], *carry = carrys[l];
-            const REAL *gRb = gR ? gR + b * gS * 9 : 0, *gpb = gp ? gp + b * gS * 3 : 0;
-            const REAL *Rb = Rs + b * So * 9, *pb = ps + b * So * 3;
             const REAL hb = h[b * hs], w = hb / 6, c = hb * hb / 12;
+            HB[l] = hb;
+            REAL v0[3], u0[3], v1[3], u1[3], vm[3], um[3];
+            for (int i = 0; i < 3; ++i) {
+                v0[i] = nodes[i * ncs + j * njs + b]; u0[i] = nodes[(3 + i) * ncs + j * njs + b];
+                v1[i] = nodes[i * ncs + (j + 1) * njs + b]; u1[i] = nodes[(3 + i) * ncs + (j + 1) * njs + b];
+                vm[i] = mids[i * mcs + j * mjs + b]; um[i] = mids[(3 + i) * mcs + j * mjs + b];
+            }
+            REAL c1[3], c2[3], bu[3];
+            cross3(u0, v1, c1); cross3(u1, v0, c2); cross3(u0, u1, bu);
+            for (int i = 0; i < 3; ++i) {
+                RH[i][l] = (v0[i] + 4 * vm[i] + v1[i]) * w + c * (c1[i] - c2[i]);
+                PH[i][l] = (u0[i] + 4 * um[i] + u1[i]) * w + c * bu[i];
+            }
+            const REAL t2 = PH[0][l] * PH[0][l] + PH[1][l] * PH[1][l] + PH[2][l] * PH[2][l];
+            REAL sa = (REAL)CA[7], sb = (REAL)CB[7], sc = (REAL)CC[7];
+            for (int k = 6; k >= 0; --k) {
+                sa = sa * t2 + (REAL)CA[k]; sb = sb * t2 + (REAL)CB[k]; sc = sc * t2 + (REAL)CC[k];
+            }
+            REAL da = 7 * (REAL)CA[7], db = 7 * (REAL)CB[7], dc = 7 * (REAL)CC[7];
+            for (int k = 6; k >= 1; --k) {
+                da = da * t2 + k * (REAL)CA[k]; db = db * t2 + k * (REAL)CB[k]; dc = dc * t2 + k * (REAL)CC[k];
+            }
+            cA[l] = sa; cB[l] = sb; cC[l] = sc; dA[l] = da; dB[l] = db; dC[l] = dc;
+            big += t2 >= (REAL)0.25;
+        }
+        if (big)
+            for (int64_t l = 0; l < nl; ++l) {
+                const REAL t2 = PH[0][l] * PH[0][l] + PH[1][l] * PH[1][l] + PH[2][l] * PH[2][l];
+                if (t2 >= (REAL)0.25) {
+                    const REAL t = sqrt(t2), sn = sin(t), co = cos(t);
+                    cA[l] = sn / t; cB[l] = (1 - co) / t2; cC[l] = (t - sn) / (t2 * t);
+                    dA[l] = (cC[l] - cB[l]) / 2; dB[l] = (cA[l] - 2 * cB[l]) / (2 * t2);
+                    dC[l] = (cB[l] - 3 * cC[l]) / (2 * t2);
+                }
+            }
+#pragma omp simd
+        for (int64_t l = 0; l < nl; ++l) {
+            const int64_t b = b0 + l;
+            const REAL *gRb = gRz + b * gRs + j * gRj, *gpb = gpz + b * gps + j * gpj;
+            const REAL *Rb = Rs + b * So * 9, *pb = ps + b * So * 3;
+            const REAL hb = HB[l], w = hb / 6, c = hb * hb / 12;
             const REAL *R = Rb + j * 9, *Rn = Rb + (j + 1) * 9;
-            REAL A[9], bt[3], Ab[9], bb[3], dp[3];
+            REAL A[9], bt[3], Ab[9], bb[3], dp[3], G[9], g[3];
+            for (int q = 0; q < 9; ++q) G[q] = Gs[q][l];
+            for (int q = 0; q < 3; ++q) g[q] = gs[q][l];
             for (int q = 0; q < 3; ++q) dp[q] = pb[(j + 1) * 3 + q] - pb[j * 3 + q];
             for (int i = 0; i < 3; ++i) {
                 bt[i] = R[i] * dp[0] + R[3 + i] * dp[1] + R[6 + i] * dp[2];
@@ -200,14 +248,11 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
                     Ab[3 * i + k] = R[i] * G[k] + R[3 + i] * G[3 + k] + R[6 + i] * G[6 + k]; /* gA = R^T GR */
                 }
             }
-            REAL Gn[9];
             for (int i = 0; i < 3; ++i)
                 for (int k = 0; k < 3; ++k)
-                    Gn[3 * i + k] = (gRb ? gRb[j * 9 + 3 * i + k] : 0) + G[3 * i] * A[3 * k] + G[3 * i + 1] * A[3 * k + 1] +
-                                    G[3 * i + 2] * A[3 * k + 2] + g[i] * bt[k];
-            for (int q = 0; q < 9; ++q) G[q] = Gn[q];
-            if (gpb)
-                for (int q = 0; q < 3; ++q) g[q] += gpb[j * 3 + q];
+                    Gs[3 * i + k][l] = gRb[3 * i + k] + G[3 * i] * A[3 * k] +
+                                       G[3 * i + 1] * A[3 * k + 1] + G[3 * i + 2] * A[3 * k + 2] + g[i] * bt[k];
+            for (int q = 0; q < 3; ++q) gs[q][l] = g[q] + gpb[q];
             /* the segment's twist */
             REAL v0[3], u0[3], v1[3], u1[3], vm[3], um[3];
             for (int i = 0; i < 3; ++i) {
@@ -220,25 +265,10 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
             for (int i = 0; i < 3; ++i) {
                 bv[i] = c1[i] - c2[i];
                 sv[i] = v0[i] + 4 * vm[i] + v1[i]; su[i] = u0[i] + 4 * um[i] + u1[i];
-                rho[i] = sv[i] * w + c * bv[i]; phi[i] = su[i] * w + c * bu[i];
+                rho[i] = RH[i][l]; phi[i] = PH[i][l];
             }
             const REAL t2 = dot3(phi, phi);
-            REAL cA, cB, cC, dA, dB, dC;
-            if (t2 < (REAL)0.25) {
-                REAL sa = (REAL)CA[7], sb = (REAL)CB[7], sc = (REAL)CC[7];
-                for (int k = 6; k >= 0; --k) {
-                    sa = sa * t2 + (REAL)CA[k]; sb = sb * t2 + (REAL)CB[k]; sc = sc * t2 + (REAL)CC[k];
-                }
-                REAL da = 7 * (REAL)CA[7], db = 7 * (REAL)CB[7], dc = 7 * (REAL)CC[7];
-                for (int k = 6; k >= 1; --k) {
-                    da = da * t2 + k * (REAL)CA[k]; db = db * t2 + k * (REAL)CB[k]; dc = dc * t2 + k * (REAL)CC[k];
-                }
-                cA = sa; cB = sb; cC = sc; dA = da; dB = db; dC = dc;
-            } else {
-                const REAL t = sqrt(t2), sn = sin(t), co = cos(t);
-                cA = sn / t; cB = (1 - co) / t2; cC = (t - sn) / (t2 * t);
-                dA = (cC - cB) / 2; dB = (cA - 2 * cB) / (2 * t2); dC = (cB - 3 * cC) / (2 * t2);
-            }
+            const REAL ca = cA[l], cb = cB[l], cc = cC[l], da = dA[l], db = dB[l], dc = dC[l];
             /* rotation part: A phi.s + B (phi^T Ab phi - th^2 tr Ab), s = vee(Ab - Ab^T) */
             const REAL sx[3] = {Ab[7] - Ab[5], Ab[2] - Ab[6], Ab[3] - Ab[1]};
             const REAL tr = Ab[0] + Ab[4] + Ab[8];
@@ -252,12 +282,12 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
             REAL rxg[3], gxp[3];
             cross3(rho, bb, rxg); cross3(bb, phi, gxp);
             const REAL gph = dot3(bb, phi), pr = dot3(phi, rho), gr = dot3(bb, rho);
-            const REAL kphi = 2 * (dA * ps_ + dB * (pGp - t2 * tr)) + 2 * (dB * dot3(phi, rxg) + dC * (gph * pr - t2 * gr));
+            const REAL kphi = 2 * (da * ps_ + db * (pGp - t2 * tr)) + 2 * (db * dot3(phi, rxg) + dc * (gph * pr - t2 * gr));
             REAL phib[3], rhob[3];
             for (int i = 0; i < 3; ++i) {
-                phib[i] = cA * sx[i] + cB * (Gp[i] + GTp[i] - 2 * tr * phi[i]) + cB * rxg[i] +
-                          cC * (bb[i] * pr + rho[i] * gph - 2 * phi[i] * gr) + kphi * phi[i];
-                rhob[i] = bb[i] + cB * gxp[i] + cC * (gph * phi[i] - t2 * bb[i]);
+                phib[i] = ca * sx[i] + cb * (Gp[i] + GTp[i] - 2 * tr * phi[i]) + cb * rxg[i] +
+                          cc * (bb[i] * pr + rho[i] * gph - 2 * phi[i] * gr) + kphi * phi[i];
+                rhob[i] = bb[i] + cb * gxp[i] + cc * (gph * phi[i] - t2 * bb[i]);
             }
             /* Magnus step */
             REAL x1[3], x2[3], x3[3], x4[3];
@@ -270,23 +300,22 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
                 gu1[i] = w * phib[i] + c * (x3[i] + x4[i]);
             }
             for (int i = 0; i < 3; ++i) { /* node j+1: this segment's end, plus the next segment's start (carry) */
-                g_nodes[i * S * gB + (j + 1) * gB + b] = carry[i] + gv1[i];
-                g_nodes[(3 + i) * S * gB + (j + 1) * gB + b] = carry[3 + i] + gu1[i];
-                carry[i] = gv0[i]; carry[3 + i] = gu0[i];
+                g_nodes[i * S * gB + (j + 1) * gB + b] = carry[i][l] + gv1[i];
+                g_nodes[(3 + i) * S * gB + (j + 1) * gB + b] = carry[3 + i][l] + gu1[i];
                 g_mids[i * K * gB + j * gB + b] = 4 * w * rhob[i];
                 g_mids[(3 + i) * K * gB + j * gB + b] = 4 * w * phib[i];
             }
+            for (int i = 0; i < 3; ++i) { carry[i][l] = gv0[i]; carry[3 + i][l] = gu0[i]; }
             ghs[l] += dot3(rhob, sv) / 6 + hb / 6 * dot3(rhob, bv) + dot3(phib, su) / 6 + hb / 6 * dot3(phib, bu);
         }
     }
     for (int64_t l = 0; l < nl; ++l) {
         const int64_t b = b0 + l;
-        for (int i = 0; i < 6; ++i) g_nodes[i * S * gB + b] = carrys[l][i];
+        for (int i = 0; i < 6; ++i) g_nodes[i * S * gB + b] = carry[i][l];
         gh[b] = ghs[l];
-        for (int q = 0; q < 9; ++q) gR0[b * 9 + q] = Gs[l][q];
+        for (int q = 0; q < 9; ++q) gR0[b * 9 + q] = Gs[q][l];
         if (gp0)
-            for (int q = 0; q < 3; ++q) gp0[b * 3 + q] = gs[l][q];
-    }
+            for (int q = 0; q < 3; ++q) gp0[b * 3 + q] = gs[q][l];
     }
 }
 

@@ -222,6 +222,36 @@ void tdcr_tendon_speeds(int64_t B, int64_t P, const REAL *restrict x, const REAL
  *     g_a = (w_n - (w_n . t_n) t_n) / |a_n|,
  *     grx, gry = -tau_n (t_n x lambda_u + g_a x u)_{x,y},   grdx, grdy = -tau_n (g_a)_{x,y}.
  * Sums over points (and over the batch for a shared routing) are left to the caller. */
+/* One point of the adjoint: lambda = J^-1 gx and the tension cotangents; with WANT_ROUTING also
+ * the routing components'. (A macro with a compile-time flag: a run-time branch in the point loop
+ * kept gcc from vectorizing it.) */
+#define ADJOINT_POINT(WANT_ROUTING)                                                                \
+    LOCAL_EQUILIBRIUM                                                                              \
+    (void)F;                                                                                       \
+    REAL gv[6], lam[6];                                                                            \
+    _Pragma("GCC unroll 16")                                                                       \
+    for (int i = 0; i < 6; ++i) gv[i] = gxb[i * BP + p];                                           \
+    LDL_SOLVE(gv, lam)                                                                             \
+    const REAL ux = xv[3], uy = xv[4], uz = xv[5];                                                 \
+    _Pragma("GCC unroll 16")                                                                       \
+    for (int n = 0; n < NT; ++n) {                                                                 \
+        const int64_t o = n * ns + ob + p, on = n * BP + b * P + p;                                \
+        const REAL Rx = rx[o], Ry = ry[o];                                                         \
+        const REAL tx = Y[n][0], ty = Y[n][1], tz = Y[n][2];                                       \
+        const REAL wx = lam[0] - lam[5] * Ry, wy = lam[1] + lam[5] * Rx, wz = lam[2] + lam[3] * Ry - lam[4] * Rx; \
+        const REAL wt = wx * tx + wy * ty + wz * tz;                                               \
+        gtau[on] = -wt;                                                                            \
+        if (WANT_ROUTING) {                                                                        \
+            const REAL ax = xv[0] - uz * Ry + rdx[o], ay = xv[1] + uz * Rx + rdy[o], az = xv[2] + ux * Ry - uy * Rx; \
+            const REAL inv = 1 / sqrt(ax * ax + ay * ay + az * az), t = tb[n];                     \
+            const REAL gax = (wx - wt * tx) * inv, gay = (wy - wt * ty) * inv, gaz = (wz - wt * tz) * inv; \
+            grx[on] = -t * (ty * lam[5] - tz * lam[4] + gay * uz - gaz * uy);                      \
+            gry[on] = -t * (tz * lam[3] - tx * lam[5] + gaz * ux - gax * uz);                      \
+            grdx[on] = -t * gax;                                                                   \
+            grdy[on] = -t * gay;                                                                   \
+        }                                                                                          \
+    }
+
 void tdcr_strain_adjoint(int64_t B, int64_t P, const REAL *restrict x, const REAL *restrict tau,
                          const REAL *restrict rx, const REAL *restrict ry, const REAL *restrict rdx,
                          const REAL *restrict rdy, int64_t rb, const REAL *restrict kse,
@@ -234,32 +264,15 @@ void tdcr_strain_adjoint(int64_t B, int64_t P, const REAL *restrict x, const REA
     for (int64_t b = 0; b < B; ++b) {
         BATCH_SETUP
         const REAL *gxb = gx + b * P;
+        if (want_routing) {
 #pragma omp simd
-        for (int64_t p = 0; p < P; ++p) {
-            LOCAL_EQUILIBRIUM
-            (void)F;
-            REAL gv[6], lam[6];
-#pragma GCC unroll 16
-            for (int i = 0; i < 6; ++i) gv[i] = gxb[i * BP + p];
-            LDL_SOLVE(gv, lam)
-            const REAL ux = xv[3], uy = xv[4], uz = xv[5];
-#pragma GCC unroll 16
-            for (int n = 0; n < NT; ++n) {
-                const int64_t o = n * ns + ob + p, on = n * BP + b * P + p;
-                const REAL Rx = rx[o], Ry = ry[o];
-                const REAL tx = Y[n][0], ty = Y[n][1], tz = Y[n][2];
-                const REAL wx = lam[0] - lam[5] * Ry, wy = lam[1] + lam[5] * Rx, wz = lam[2] + lam[3] * Ry - lam[4] * Rx;
-                const REAL wt = wx * tx + wy * ty + wz * tz;
-                gtau[on] = -wt;
-                if (want_routing) {
-                    const REAL ax = xv[0] - uz * Ry + rdx[o], ay = xv[1] + uz * Rx + rdy[o], az = xv[2] + ux * Ry - uy * Rx;
-                    const REAL inv = 1 / sqrt(ax * ax + ay * ay + az * az), t = tb[n];
-                    const REAL gax = (wx - wt * tx) * inv, gay = (wy - wt * ty) * inv, gaz = (wz - wt * tz) * inv;
-                    grx[on] = -t * (ty * lam[5] - tz * lam[4] + gay * uz - gaz * uy);
-                    gry[on] = -t * (tz * lam[3] - tx * lam[5] + gaz * ux - gax * uz);
-                    grdx[on] = -t * gax;
-                    grdy[on] = -t * gay;
-                }
+            for (int64_t p = 0; p < P; ++p) {
+                ADJOINT_POINT(1)
+            }
+        } else {
+#pragma omp simd
+            for (int64_t p = 0; p < P; ++p) {
+                ADJOINT_POINT(0)
             }
         }
     }
