@@ -6,6 +6,8 @@
     python scripts/demos_measures.py           # docs/bench/demos.json
     python scripts/readme_tables.py            # FK table, the IK rows, then the demonstrator measures
     python scripts/readme_tables.py demos      # only the demonstrator measures
+    python scripts/bench_latency.py --out docs/bench/latency.json
+    python scripts/readme_tables.py latency    # only the latency table (one configuration, ratios in one run)
 """
 
 from __future__ import annotations
@@ -51,9 +53,37 @@ def demos_table() -> None:
           f"{t['eight']:.1f} s, double sphere {t['double_sphere']:.1f} s, pleural {t['pleural']:.1f} s |")
 
 
+def latency_table() -> None:
+    d = json.loads((ROOT / "docs" / "bench" / "latency.json").read_text())
+    print("| robot | FK path | FK at B = 1 | per configuration at B = 4096 | B = 1 / per configuration "
+          "(target ≤ 15×) | one warm IK solve (iterations) | IK / FK at B = 1 (target ≤ 20×) | "
+          "FK 4096, other core busy / alone (target ≤ 1.6×) | forward + backward / forward, B = 288 · 4096 "
+          "(target ≤ 2×) |\n|---|---|---|---|---|---|---|---|---|")
+    for robot in ("paper_plane", "paper_pleural", "rao2021_two_segment"):
+        if robot not in d:
+            continue
+        for path in ("fused", "stages"):
+            r = d[robot][path]
+            lo, hi = r["b1_over_per_config_range"]
+            g = r["fk_grad"]
+            print(f"| {robot} | {'one call' if path == 'fused' else 'per-stage operators'} | {r['fk_b1_us']:.0f} µs | "
+                  f"{r['per_config_4096_us']:.2f} µs | {r['b1_over_per_config']:.1f}× ({lo:.1f}–{hi:.1f}) | "
+                  f"{r['ik_warm_us'] / 1e3:.2f} ms ({r['ik_warm_mean_iterations']:.1f}) | "
+                  f"{r['ik_warm_over_fk_b1']:.1f}× | {r['busy']['busy_over_alone']:.2f}× | "
+                  f"{g['288']['ratio']:.2f}× · {g['4096']['ratio']:.2f}× |")
+    print()
+    print("Throughput at B = 4096, one call over the per-stage operators: " + ", ".join(
+        f"{robot} {d[robot]['fused_over_stages_4096_speedup']:.2f}× "
+        f"({d[robot]['fused_over_stages_4096_range'][0]:.2f}–{d[robot]['fused_over_stages_4096_range'][1]:.2f})"
+        for robot in ("paper_plane", "paper_pleural", "rao2021_two_segment") if robot in d) + ".")
+
+
 def main() -> None:
     if sys.argv[1:] == ["demos"]:
         demos_table()
+        return
+    if sys.argv[1:] == ["latency"]:
+        latency_table()
         return
     print("| robot | dtype | path | B = 1 | B = 64 | B = 4096 |\n|---|---|---|---|---|---|")
     ik = []

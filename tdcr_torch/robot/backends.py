@@ -16,6 +16,13 @@ torchdiffeq maps solver names to classes) and resolved in the constructor and on
   (:mod:`tdcr_torch.robot._fused.ops`: forward and first-derivative backward), CPU.
 * ``"auto"`` — the first available of :data:`AUTO` (``"c"``, then ``"eager"``).
 
+A backend with ``fused = True`` (``"c"``) also runs the whole forward in one call
+(:meth:`Backend.fk_forward`: the stages, the interpolation and the quadrature in ``csrc/fk.c``,
+optionally the tip Jacobian by forward sensitivities), which :class:`TendonRobot` uses for an FK
+without a graph and for an implicit-gradient graph of a robot without insertion (the backward
+one native call, ``tdcr::fk_backward``); the stages stay the path for the rest and the
+reference the tests compare it with.
+
 A backend without exact higher derivatives (``higher_order = False``) hands an FK that records
 ``grad_mode="unroll"`` gradients to the eager backend (:meth:`Backend.for_graph`). Results agree
 between backends to rounding (tests compare every output field and the gradients).

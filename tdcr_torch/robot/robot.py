@@ -14,7 +14,11 @@ node on every termination (:meth:`TendonRobot.node_counts`). The full Rucker ODE
 Backends (``TendonRobot(backend=...)``): every stage of that path (routing, strain solve, pose
 chain, length integrands) is a method of a :class:`~tdcr_torch.robot.backends.Backend`, chosen by
 name from :data:`~tdcr_torch.robot.backends.BACKENDS` (``"c"``, the CPU default: the C kernels as
-differentiable torch operators; ``"inductor"``; ``"eager"``, the reference).
+differentiable torch operators; ``"inductor"``; ``"eager"``, the reference). A backend with a
+one-call forward (``Backend.fused``: ``"c"``) runs the whole FK as one native call
+(:meth:`~tdcr_torch.robot.backends.Backend.fk_forward`, from :meth:`TendonRobot._fused_plan`)
+when it records no graph, and when it records an implicit-gradient graph of a robot without
+insertion (its backward one native call too); otherwise, and as the reference, the stages.
 
 Frames and units: base frame at the origin with the backbone along +z (rotated about z by ``β``
 when rotation is enabled); metres, newtons, radians.
