@@ -465,7 +465,8 @@ class TendonRobot(nn.Module):
             grad_mode: ``"implicit"`` (IFT gradients, default) or ``"unroll"`` (exact higher
                 derivatives, on the eager backend), see :class:`~tdcr_torch.robot.modes.GradMode`.
             tol, max_iter: Newton tolerance on the strain correction and iteration limit.
-            chunk_size: batch elements per chunk (bounds memory; default from the backend and ``S``).
+            chunk_size: batch elements per chunk (bounds memory; default from the backend and ``S``;
+                the one-call forward needs none: its work arrays are per block of 16).
             n_colloc: Chebyshev–Lobatto points at which the strains are solved (interpolated to
                 the integration grid); ``0`` solves at every grid point (the reference). Default:
                 the robot's ``n_colloc``.
