@@ -534,20 +534,21 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
                     v->gg[(c * G + 2 * j) * Bc + b] = a;
                     if (j < Sk - 1) v->gg[(c * G + 2 * j + 1) * Bc + b] = v->gm[(c * (Sk - 1) + j) * Bc + b];
                 }
-        /* back to the solve points: the interpolation's transpose */
+        /* back to the solve points: the interpolation's transpose, gxs[c, b, p] = sum_j M[j, p]
+         * gg[c, j, b], the block's configurations in the vector lanes */
         for (int64_t c = 0; c < 6; ++c)
-            for (int64_t b = 0; b < Bc; ++b) {
-                REAL *o = v->gxs + c * BcP + b * P;
+            for (int64_t p = 0; p < P; ++p) {
+                REAL acc[BC] = {0};
                 if (M) {
-                    for (int64_t p = 0; p < P; ++p) o[p] = 0;
                     for (int64_t j = 0; j < G; ++j) {
-                        const REAL gj = v->gg[(c * G + j) * Bc + b], *m = M + j * P;
+                        const REAL mj = M[j * P + p], *gj = v->gg + (c * G + j) * Bc;
 #pragma omp simd
-                        for (int64_t p = 0; p < P; ++p) o[p] += m[p] * gj;
+                        for (int64_t b = 0; b < Bc; ++b) acc[b] += mj * gj[b];
                     }
                 } else {
-                    for (int64_t p = 0; p < P; ++p) o[p] = v->gg[(c * G + p) * Bc + b];
+                    for (int64_t b = 0; b < Bc; ++b) acc[b] = v->gg[(c * G + p) * Bc + b];
                 }
+                for (int64_t b = 0; b < Bc; ++b) v->gxs[c * BcP + b * P + p] = acc[b];
             }
         /* the lengths: Clenshaw-Curtis or Simpson weights times the cotangents, through the integrands */
         if (glen || gbb) {

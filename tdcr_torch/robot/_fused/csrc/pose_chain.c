@@ -25,6 +25,7 @@
 #include <math.h>
 #include <stdint.h>
 #include <stddef.h>
+#include <stdlib.h>
 
 #ifndef REAL
 #define REAL double
@@ -175,16 +176,26 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
      * exponential's coefficients (their series; the rare large angles then by sin/cos per lane),
      * then the composition's and the segment's vector-Jacobian products */
     const int64_t S = K + 1;
-    static const REAL zero[9] = {0};
-    /* absent cotangents read as zeros through a stride-0 pointer (no branch in the lane loops) */
-    const REAL *gRz = gR ? gR : zero, *gpz = gp ? gp : zero;
-    const int64_t gRs = gR ? gS * 9 : 0, gRj = gR ? 9 : 0, gps = gp ? gS * 3 : 0, gpj = gp ? 3 : 0;
+    /* the block's node poses and their cotangents copied lane-contiguous, PL[j][c][l] (c < 9: R,
+     * then p; then the cotangents of both, zero where absent): the lane loops read no strided data */
+    REAL *PL = malloc((size_t)S * 24 * BLK * sizeof(REAL));
+    if (!PL) return; /* the caller's outputs stay unwritten; fk.c checks its own allocations first */
+    for (int64_t jj = 0; jj < S; ++jj)
+        for (int64_t l = 0; l < BLK; ++l) {
+            const int64_t b = b0 + (l < nl ? l : 0);
+            REAL *o = PL + jj * 24 * BLK + l;
+            for (int c = 0; c < 9; ++c) o[c * BLK] = Rs[(b * So + jj) * 9 + c];
+            for (int c = 0; c < 3; ++c) o[(9 + c) * BLK] = ps[(b * So + jj) * 3 + c];
+            for (int c = 0; c < 9; ++c) o[(12 + c) * BLK] = gR ? gR[(b * gS + jj) * 9 + c] : 0;
+            for (int c = 0; c < 3; ++c) o[(21 + c) * BLK] = gp ? gp[(b * gS + jj) * 3 + c] : 0;
+        }
     REAL Gs[9][BLK], gs[3][BLK], carry[6][BLK], ghs[BLK];
     REAL PH[3][BLK], RH[3][BLK], HB[BLK], cA[BLK], cB[BLK], cC[BLK], dA[BLK], dB[BLK], dC[BLK];
     for (int64_t l = 0; l < nl; ++l) {
         const int64_t b = b0 + l;
-        for (int q = 0; q < 9; ++q) Gs[q][l] = gRz[b * gRs + K * gRj + q];
-        for (int q = 0; q < 3; ++q) gs[q][l] = gpz[b * gps + K * gpj + q];
+        (void)b;
+        for (int q = 0; q < 9; ++q) Gs[q][l] = PL[(K * 24 + 12 + q) * BLK + l];
+        for (int q = 0; q < 3; ++q) gs[q][l] = PL[(K * 24 + 21 + q) * BLK + l];
         for (int q = 0; q < 6; ++q) carry[q][l] = 0;
         ghs[l] = 0;
     }
@@ -229,17 +240,18 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
                     dC[l] = (cB[l] - 3 * cC[l]) / (2 * t2);
                 }
             }
-#pragma omp simd
+#pragma GCC ivdep /* the auto-vectorizer: omp simd made the lane-private arrays scatter stores */
         for (int64_t l = 0; l < nl; ++l) {
             const int64_t b = b0 + l;
-            const REAL *gRb = gRz + b * gRs + j * gRj, *gpb = gpz + b * gps + j * gpj;
-            const REAL *Rb = Rs + b * So * 9, *pb = ps + b * So * 3;
+            const REAL *Pj = PL + j * 24 * BLK + l, *Pn = Pj + 24 * BLK; /* component c at [c * BLK] */
             const REAL hb = HB[l], w = hb / 6, c = hb * hb / 12;
-            const REAL *R = Rb + j * 9, *Rn = Rb + (j + 1) * 9;
-            REAL A[9], bt[3], Ab[9], bb[3], dp[3], G[9], g[3];
-            for (int q = 0; q < 9; ++q) G[q] = Gs[q][l];
-            for (int q = 0; q < 3; ++q) g[q] = gs[q][l];
-            for (int q = 0; q < 3; ++q) dp[q] = pb[(j + 1) * 3 + q] - pb[j * 3 + q];
+            REAL A[9], bt[3], Ab[9], bb[3], dp[3], G[9], g[3], R[9], Rn[9], gRb[9], gpb[3];
+            for (int q = 0; q < 9; ++q) {
+                G[q] = Gs[q][l]; R[q] = Pj[q * BLK]; Rn[q] = Pn[q * BLK]; gRb[q] = Pj[(12 + q) * BLK];
+            }
+            for (int q = 0; q < 3; ++q) {
+                g[q] = gs[q][l]; dp[q] = Pn[(9 + q) * BLK] - Pj[(9 + q) * BLK]; gpb[q] = Pj[(21 + q) * BLK];
+            }
             for (int i = 0; i < 3; ++i) {
                 bt[i] = R[i] * dp[0] + R[3 + i] * dp[1] + R[6 + i] * dp[2];
                 bb[i] = R[i] * g[0] + R[3 + i] * g[1] + R[6 + i] * g[2]; /* gb = R^T Gp */
@@ -317,6 +329,7 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
         if (gp0)
             for (int q = 0; q < 3; ++q) gp0[b * 3 + q] = gs[q][l];
     }
+    free(PL);
 }
 
 void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64_t njs, const REAL *mids,
