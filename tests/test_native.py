@@ -307,6 +307,10 @@ def test_one_call_forward_operator():
     qg = random_q(plane, 2, seed=3, frac=0.5).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda x: (plane.fk(x).tip, plane.fk(x).tendon_lengths), (qg,), eps=1e-6,
                                     atol=1e-8, rtol=1e-5)
+    pleural = TendonRobot("paper_pleural")  # insertion and rotation: the ell paths of the backward
+    qp = random_q(pleural, 2, seed=4, frac=0.5).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: (pleural.fk(x).tip, pleural.fk(x).tendon_lengths, pleural.fk(x).sigma),
+                                    (qp,), eps=1e-6, atol=1e-7, rtol=1e-5)
 
     def tip(qq):
         with torch.no_grad():
@@ -316,24 +320,29 @@ def test_one_call_forward_operator():
     assert torch.equal(compiled(q), tip(q))
 
 
-@pytest.mark.parametrize("name", ["paper_plane", "rao2021_two_segment", "multi_rotation", "paper_plane_f32"])
+@pytest.mark.parametrize("name", ["paper_plane", "paper_pleural", "rao2021_two_segment", "multi_rotation",
+                                  "multi_insertion", "paper_plane_f32"])
 def test_one_call_backward_equals_the_stages(name):
-    """With a graph, a robot without insertion records one operator (tdcr::fk_forward) whose
+    """With an implicit-gradient graph an FK records one operator (tdcr::fk_forward) whose
     backward is one C call (tdcr::fk_backward): the gradient of a random functional of every
-    differentiable output equals the per-stage operators' to 1e-12 relative (float32: 1e-4), with
-    collocation and on the grid, one and two segments, base rotation; a robot with insertion
-    records the stages."""
+    differentiable output (the nodes' arc lengths included, which depend on the insertion)
+    equals the per-stage operators' to 1e-12 relative (float32: 1e-4), with collocation and on
+    the grid, one and two segments, base rotation, insertion hiding terminations."""
     from tdcr_torch.robot.spec import robot_from_dict
 
     dtype = torch.float32 if name.endswith("f32") else torch.float64
     if name == "multi_rotation":
         spec = _multisegment_with_insertion().spec
         robot = TendonRobot(robot_from_dict({**spec.to_dict(), "insertion": {"enabled": False}}))
+    elif name == "multi_insertion":
+        robot = _multisegment_with_insertion()
     else:
         robot = TendonRobot(name.removesuffix("_f32"), dtype=dtype)
-    fields = ("tip", "positions", "rotations", "v", "u", "tendon_lengths", "backbone_length")
+    fields = ("tip", "positions", "rotations", "v", "u", "tendon_lengths", "backbone_length", "s", "sigma")
     for kw in ({}, {"n_colloc": 0}):
         q = random_q(robot, 19, seed=6, frac=0.5)
+        if name == "multi_insertion":  # some terminations inside the base
+            q[:8, 5] = 0.06 + 0.1 * torch.rand(8, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
         qa = q.clone().requires_grad_(True)
         a = robot.fk(qa, **kw)
         g = torch.Generator().manual_seed(1)
@@ -357,6 +366,3 @@ def test_one_call_backward_equals_the_stages(name):
         names.add(fn.name())
         stack += [f for f, _ in fn.next_functions]
     assert any("fk_forward" in n for n in names), names
-    pleural = TendonRobot("paper_pleural")
-    res = pleural.fk(random_q(pleural, 3, seed=2).requires_grad_(True))
-    assert res.tip.grad_fn is not None  # the stages, with insertion

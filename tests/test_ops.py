@@ -130,17 +130,8 @@ def test_torch_compile_through_the_operators():
         assert torch.allclose(u, v, rtol=1e-12, atol=1e-14)
 
 
-def test_fk_backward_is_the_operators_and_float32_works():
-    """With the "c" backend an FK gradient goes through the operators (no eager strain solve in
-    the graph), and float32 gradients agree with float64 ones."""
-    r64 = TendonRobot("paper_pleural")
-    r32 = TendonRobot("paper_pleural", dtype=torch.float32)
-    g = torch.Generator().manual_seed(2)
-    q = r64.q_lower + (r64.q_upper - r64.q_lower) * (0.1 + 0.8 * torch.rand(8, 5, generator=g, dtype=torch.float64))
-    q64 = q.clone().requires_grad_(True)
-    tip = r64.fk(q64).tip
-    names, seen = set(), set()
-    stack = [tip.grad_fn]
+def _graph_names(t):
+    names, seen, stack = set(), set(), [t.grad_fn]
     while stack:
         fn = stack.pop()
         if fn is None or id(fn) in seen:
@@ -148,8 +139,32 @@ def test_fk_backward_is_the_operators_and_float32_works():
         seen.add(id(fn))
         names.add(fn.name())
         stack += [f for f, _ in fn.next_functions]
-    assert any("tdcr_strain_solve" in n for n in names) and any("tdcr_pose_chain" in n for n in names), names
+    return names
+
+
+def test_fk_backward_is_the_operators_and_float32_works():
+    """With the "c" backend an FK gradient goes through the operators (no eager strain solve in
+    the graph): the one-call operator (tdcr::fk_forward), or with it switched off the per-stage
+    ones, which agree; float32 gradients agree with float64 ones."""
+    r64 = TendonRobot("paper_pleural")
+    r32 = TendonRobot("paper_pleural", dtype=torch.float32)
+    g = torch.Generator().manual_seed(2)
+    q = r64.q_lower + (r64.q_upper - r64.q_lower) * (0.1 + 0.8 * torch.rand(8, 5, generator=g, dtype=torch.float64))
+    q64 = q.clone().requires_grad_(True)
+    tip = r64.fk(q64).tip
+    names = _graph_names(tip)
+    assert any("tdcr_fk_forward" in n for n in names) and not any("strain_solve" in n for n in names), names
+    r64.backend.fused = False
+    try:
+        qs = q.clone().requires_grad_(True)
+        tip_s = r64.fk(qs).tip
+        names = _graph_names(tip_s)
+        assert any("tdcr_strain_solve" in n for n in names) and any("tdcr_pose_chain" in n for n in names), names
+        (gs,) = torch.autograd.grad(tip_s.sum(), qs)
+    finally:
+        del r64.backend.fused
     (g64,) = torch.autograd.grad(tip.sum(), q64)
+    assert float((gs - g64).abs().max()) < 1e-12 * float(g64.abs().max())
     q32 = q.float().requires_grad_(True)
     (g32,) = torch.autograd.grad(r32.fk(q32).tip.sum(), q32)
     assert float((g32.double() - g64).abs().max()) < 1e-3 * float(g64.abs().max())

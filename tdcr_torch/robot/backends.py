@@ -19,8 +19,8 @@ torchdiffeq maps solver names to classes) and resolved in the constructor and on
 A backend with ``fused = True`` (``"c"``) also runs the whole forward in one call
 (:meth:`Backend.fk_forward`: the stages, the interpolation and the quadrature in ``csrc/fk.c``,
 optionally the tip Jacobian by forward sensitivities), which :class:`TendonRobot` uses for an FK
-without a graph and for an implicit-gradient graph of a robot without insertion (the backward
-one native call, ``tdcr::fk_backward``); the stages stay the path for the rest and the
+without a graph and for an implicit-gradient graph (the backward one native call,
+``tdcr::fk_backward``); the stages stay the path for the rest and the
 reference the tests compare it with.
 
 A backend without exact higher derivatives (``higher_order = False``) hands an FK that records

@@ -17,8 +17,9 @@ name from :data:`~tdcr_torch.robot.backends.BACKENDS` (``"c"``, the CPU default:
 differentiable torch operators; ``"inductor"``; ``"eager"``, the reference). A backend with a
 one-call forward (``Backend.fused``: ``"c"``) runs the whole FK as one native call
 (:meth:`~tdcr_torch.robot.backends.Backend.fk_forward`, from :meth:`TendonRobot._fused_plan`)
-when it records no graph, and when it records an implicit-gradient graph of a robot without
-insertion (its backward one native call too); otherwise, and as the reference, the stages.
+when it records no graph, and when it records an implicit-gradient graph (its backward one
+native call too); otherwise (``grad_mode="unroll"``, the other backends), and as the
+reference, the stages.
 
 Frames and units: base frame at the origin with the backbone along +z (rotated about z by ``β``
 when rotation is enabled); metres, newtons, radians.
@@ -490,8 +491,7 @@ class TendonRobot(nn.Module):
             tol = 1e-12 if self.dtype == torch.float64 else 1e-5
         batch = q.shape[:-1]
         qf = q if q.ndim == 2 else q.reshape(-1, self.n_q)
-        if self._backend.fused and (not (q.requires_grad and torch.is_grad_enabled())
-                                    or (grad_mode is GradMode.IMPLICIT and not self.spec.insertion)):
+        if self._backend.fused and (not (q.requires_grad and torch.is_grad_enabled()) or grad_mode is GradMode.IMPLICIT):
             return self._fk_fused(qf, batch, S, nc, tol, max_iter)
         if chunk_size is None:
             chunk_size = max(1, self._backend.chunk_points // (2 * S - 1))

@@ -61,7 +61,7 @@ _SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
     "pose_chain_backward": [_I64, _I64, _P, _I64, _I64, _P, _I64, _I64, _P, _I64, _P, _P, _P, _P, _P, _P, _P, _P,
                             ctypes.c_int],
     "fk_forward": [_I64, _P, _P, _P, ctypes.c_double, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
-    "fk_backward": [_I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
+    "fk_backward": [_I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
 }
 _RESTYPES = {"fk_forward": ctypes.c_int64, "fk_backward": ctypes.c_int64}  # the others return nothing
 _SOURCES = {"pose_chain": "pose_chain.c", "newton_solve": "strain_local.c", "strain_tangents": "strain_local.c",
@@ -375,21 +375,19 @@ _L_SP = 13  # the layout header's entry with the total of solve points (csrc/fk.
 
 def fk_backward(q: Tensor, layout: Tensor, consts: Tensor, xs: Tensor, Rs: Tensor, ps: Tensor, gR: Tensor | None,
                 gp: Tensor | None, gx: Tensor | None, glen: Tensor | None, gbb: Tensor | None,
-                nthreads: int) -> Tensor:
-    """Backward of :func:`fk_forward` (no insertion) in one C call (``csrc/fk.c``): from the
-    forward's ``q (B, n_q)``, saved solve-point strains ``xs``, rotations ``Rs``, positions ``ps``
-    and the cotangents of rotations ``(B, S, 3, 3)``, positions ``(B, S, 3)``, node strains
-    ``(B, S, 6)``, tendon lengths ``(B, N)`` and backbone length ``(B,)`` (``None``: zero), the
-    cotangent of ``q`` ``(B, n_q)``."""
+                gs: Tensor | None, gsig: Tensor | None, nthreads: int) -> Tensor:
+    """Backward of :func:`fk_forward` in one C call (``csrc/fk.c``): from the forward's
+    ``q (B, n_q)``, saved solve-point strains ``xs``, rotations ``Rs``, positions ``ps`` and the
+    cotangents of rotations ``(B, S, 3, 3)``, positions ``(B, S, 3)``, node strains ``(B, S, 6)``,
+    tendon lengths ``(B, N)``, backbone length ``(B,)`` and (with insertion) the nodes' ``s``,
+    ``σ`` ``(B, S)`` (``None``: zero), the cotangent of ``q`` ``(B, n_q)``."""
     dt = q.dtype
     q = q.contiguous()
-    args = [t if t is None else t.contiguous() for t in (gR, gp, gx, glen, gbb)]
+    args = [t if t is None or t.numel() == 0 else t.contiguous() for t in (gR, gp, gx, glen, gbb, gs, gsig)]
     gq = torch.empty_like(q)
     rc = _lib("fk_backward", _TYPES[dt], int(layout[0]))(
         q.shape[0], q.data_ptr(), layout.data_ptr(), consts.data_ptr(), xs.data_ptr(), Rs.data_ptr(), ps.data_ptr(),
-        *(None if t is None else t.data_ptr() for t in args), gq.data_ptr(), nthreads)
-    if rc == -2:
-        raise ValueError("native fk_backward: a robot with insertion is recorded with the per-stage operators")
+        *(None if t is None or t.numel() == 0 else t.data_ptr() for t in args), gq.data_ptr(), nthreads)
     if rc < 0:
         raise MemoryError("native fk_backward: could not allocate its work arrays")
     return gq

@@ -15,10 +15,10 @@ formulas), so the fast path and the reference path are one computation to torch:
 * ``tdcr::tendon_speeds(x, rx, ry, rdx, rdy) -> (|ṗ_n| (N, B, P), |v| (B, P))`` — the length
   integrands (C), backward in C.
 * ``tdcr::fk_forward(q, layout, consts, ...) -> (Rs, ps, x, lengths, bb, step, converged, s, sigma,
-  iterations, J)`` — the whole FK forward (and, asked for, the tip Jacobian by forward
-  sensitivities) in one C call
-  (:func:`tdcr_torch.robot._fused.native.fk_forward`), for an FK that records no graph; no
-  autograd formula (a graph runs the per-stage operators).
+  iterations, J, xs)`` — the whole FK forward (and, asked for, the tip Jacobian by forward
+  sensitivities) in one C call (:func:`tdcr_torch.robot._fused.native.fk_forward`); its
+  backward ``tdcr::fk_backward`` is one C call too (the implicit function theorem at the saved
+  solve-point strains ``xs``, first derivatives).
 * ``tdcr::pose_chain(nodes, mids, h, R0) -> (Rs, ps)`` — Magnus steps, SE(3) exponentials and
   their composition (:func:`tdcr_torch.robot._fused.native.pose_chain`). Backward: the adjoint sweep of
   the composition from the tip (``tdcr::pose_chain_adjoint``, C), then the exponential's and the
@@ -198,7 +198,7 @@ _LIB.define("fk_forward(Tensor q, Tensor layout, Tensor consts, int n_tendons, i
             "float tol, int max_iter, int nthreads, bool jacobian, bool save) -> (Tensor, Tensor, Tensor, Tensor, "
             "Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)")
 _LIB.define("fk_backward(Tensor q, Tensor layout, Tensor consts, Tensor xs, Tensor Rs, Tensor ps, Tensor? gR, "
-            "Tensor? gp, Tensor? gx, Tensor? glen, Tensor? gbb, int nthreads) -> Tensor")
+            "Tensor? gp, Tensor? gx, Tensor? glen, Tensor? gbb, Tensor? gs, Tensor? gsig, int nthreads) -> Tensor")
 
 
 def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool, tol: float,
@@ -209,9 +209,8 @@ def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_node
     ``(B,)``, residual ``(B,)``, converged ``(B,)`` (bool), with ``insertion`` the nodes' ``s``,
     ``σ`` ``(B, S)`` (else empty), the most Newton iterations ``()`` (int64), with ``jacobian``
     the tip Jacobian by forward sensitivities ``(B, 3, n_q)``, with ``save`` the solve-point
-    strains ``(B, ΣP_k, 6)`` (else empty). Differentiable in ``q`` for a robot without
-    insertion (``save`` is then what the backward reads): the backward is ``tdcr::fk_backward``,
-    one C call."""
+    strains ``(B, ΣP_k, 6)`` (else empty). Differentiable in ``q`` (``save`` is then what the
+    backward reads): the backward is ``tdcr::fk_backward``, one C call."""
     out = native.fk_forward(q.contiguous(), layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads,
                             jacobian, save)
     e = q.new_empty(0)
@@ -235,33 +234,33 @@ def _(q, layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads,
 
 def fk_backward(q: Tensor, layout: Tensor, consts: Tensor, xs: Tensor, Rs: Tensor, ps: Tensor, gR: Optional[Tensor],
                 gp: Optional[Tensor], gx: Optional[Tensor], glen: Optional[Tensor], gbb: Optional[Tensor],
-                nthreads: int) -> Tensor:
+                gs: Optional[Tensor], gsig: Optional[Tensor], nthreads: int) -> Tensor:
     """``tdcr::fk_backward``: the cotangent of ``q`` from those of ``fk_forward``'s rotations,
-    positions, node strains, tendon and backbone lengths (``None``: zero), in one C call
-    (:func:`tdcr_torch.robot._fused.native.fk_backward`)."""
-    return native.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, nthreads)
+    positions, node strains, tendon and backbone lengths and the nodes' arc lengths (``None``:
+    zero), in one C call (:func:`tdcr_torch.robot._fused.native.fk_backward`)."""
+    return native.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, nthreads)
 
 
 _LIB.impl("fk_backward", fk_backward, "CPU")
 
 
 @torch.library.register_fake("tdcr::fk_backward", lib=_LIB)
-def _(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, nthreads):
+def _(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, nthreads):
     return torch.empty_like(q)
 
 
 def _fk_setup(ctx, inputs, output):
     q, layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads, jacobian, save = inputs
-    if insertion or not save:
-        raise RuntimeError("tdcr::fk_forward: differentiable only without insertion and with save=True")
+    if not save:
+        raise RuntimeError("tdcr::fk_forward: differentiable only with save=True (the strains the backward reads)")
     ctx.save_for_backward(q, layout, consts, output[11], output[0], output[1])
     ctx.nthreads = nthreads
     ctx.set_materialize_grads(False)  # an output the loss does not use passes None, not zeros to read
 
 
-def _fk_backward(ctx, gR, gp, gx, glen, gbb, *_):
+def _fk_backward(ctx, gR, gp, gx, glen, gbb, _gstep, _gconv, gs, gsig, *_):
     q, layout, consts, xs, Rs, ps = ctx.saved_tensors
-    gq = torch.ops.tdcr.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, ctx.nthreads)
+    gq = torch.ops.tdcr.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, ctx.nthreads)
     return (gq,) + (None,) * 10
 
 

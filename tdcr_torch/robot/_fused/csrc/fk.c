@@ -228,6 +228,58 @@ static void tip_jacobian(int64_t b0, int64_t Bc, const REAL *restrict q, const i
     }
 }
 
+/* Segment k of the block's configurations b0..b0+Bc-1 (TendonRobot.exposed_segments): per
+ * configuration the node spacing h, the loaded tendons mask (N), the tensions tau (N, Bc) and,
+ * with insertion, base = L - ell, the exposed start and length and their derivatives in ell
+ * (dstart, dlen, for the backward); then the routing at the solve points, shared (the plan's) or
+ * per configuration (computed into w->parts at sigma w->sp). Returns the routing's batch stride. */
+static int64_t segment_setup(int64_t b0, int64_t Bc, int64_t k, const REAL *restrict q, const int64_t *restrict lay,
+                             const REAL *restrict cst, Work *w, REAL *dstart, REAL *dlen, const REAL **parts)
+{
+    const int64_t N = lay[L_N], KC = lay[L_KC], nseg = lay[L_NSEG], NQ = lay[L_NQ];
+    const int ins = (int)lay[L_INS];
+    const int64_t *rec = lay + L_HEAD + k * G_REC;
+    const int64_t P = rec[G_P], Sk = rec[G_SK];
+    const REAL L = cst[6], *ends = cst + lay[L_ENDS], *frac = cst + rec[G_FRAC];
+    const REAL a = cst[rec[G_A]], bk = cst[rec[G_B]], hfix = cst[rec[G_H]];
+    for (int64_t b = 0; b < Bc; ++b) {
+        const int64_t g = b0 + b;
+        REAL *mk = w->mask + b * N;
+        if (ins) {
+            const REAL ell = q[g * NQ + N], base = L - ell;
+            w->base[b] = base;
+            if (nseg == 1) {
+                w->start[b] = 0; w->len[b] = ell; w->h[b] = ell / (REAL)(Sk - 1);
+                if (dstart) { dstart[b] = 0; dlen[b] = 1; }
+            } else {
+                const REAL lo = a > base ? a : base, hi = bk > base ? bk : base;
+                w->start[b] = lo - base; w->len[b] = hi - lo; w->h[b] = (hi - lo) / (REAL)(Sk - 1);
+                if (dstart) { /* d/d ell, base = L - ell: clamp_min passes where base >= its bound */
+                    const REAL dlo = base >= a ? -1 : 0, dhi = base >= bk ? -1 : 0;
+                    dstart[b] = dlo + 1; dlen[b] = dhi - dlo;
+                }
+            }
+            const REAL lo = a > base ? a : base;
+            for (int64_t n = 0; n < N; ++n) mk[n] = (nseg == 1 || ends[n] > lo) ? 1 : 0;
+        } else {
+            w->h[b] = hfix;
+            for (int64_t n = 0; n < N; ++n) mk[n] = rec[G_MASK] >= 0 ? cst[rec[G_MASK] + n] : 1;
+        }
+        for (int64_t n = 0; n < N; ++n) w->tau[n * Bc + b] = q[g * NQ + n] * mk[n];
+    }
+    if (ins) {
+        for (int64_t b = 0; b < Bc; ++b)
+            for (int64_t p = 0; p < P; ++p) w->sp[b * P + p] = w->base[b] + (w->start[b] + w->len[b] * frac[p]);
+        const int64_t NBP = N * Bc * P;
+        tdcr_routing(Bc, P, N, KC, w->sp, cst + lay[L_THETA], cst + lay[L_DIST], w->parts, w->parts + NBP,
+                     w->parts + 2 * NBP, w->parts + 3 * NBP, 1);
+        *parts = w->parts;
+        return P;
+    }
+    *parts = cst + rec[G_PARTS];
+    return 0;
+}
+
 static void fk_block(int64_t b0, int64_t Bc, const REAL *restrict q, const int64_t *restrict lay,
                      const REAL *restrict cst, double tol, int64_t max_iter, REAL *Rs, REAL *ps, REAL *restrict xo,
                      REAL *restrict len_out, REAL *restrict bb_out, REAL *restrict step_out,
@@ -235,9 +287,9 @@ static void fk_block(int64_t b0, int64_t Bc, const REAL *restrict q, const int64
                      REAL *restrict sig_out, REAL *restrict J_out, REAL *restrict xs_out, Work *w)
 /* iters_out: the block's most Newton iterations (one number, raised) */
 {
-    const int64_t N = lay[L_N], KC = lay[L_KC], nseg = lay[L_NSEG], S = lay[L_S], NQ = lay[L_NQ];
+    const int64_t N = lay[L_N], nseg = lay[L_NSEG], S = lay[L_S], NQ = lay[L_NQ];
     const int ins = (int)lay[L_INS], rot = (int)lay[L_ROT];
-    const REAL *kse = cst, *kbt = cst + 3, L = cst[6], *ends = cst + lay[L_ENDS];
+    const REAL *kse = cst, *kbt = cst + 3, L = cst[6];
     for (int64_t b = 0; b < Bc; ++b) {
         const int64_t g = b0 + b;
         step_out[g] = -INFINITY;
@@ -256,45 +308,13 @@ static void fk_block(int64_t b0, int64_t Bc, const REAL *restrict q, const int64
         const int64_t P = rec[G_P], G = rec[G_G], Sk = rec[G_SK], o0 = rec[G_O0], first = k ? 1 : 0;
         const REAL *M = rec[G_M] >= 0 ? cst + rec[G_M] : NULL, *wq = rec[G_W] >= 0 ? cst + rec[G_W] : NULL;
         const REAL *frac = cst + rec[G_FRAC], *lin = cst + rec[G_LIN];
-        const REAL a = cst[rec[G_A]], bk = cst[rec[G_B]], hfix = cst[rec[G_H]];
-        /* the segment's extent and loaded tendons per configuration (TendonRobot.exposed_segments) */
+        const REAL *rx;
+        const int64_t rb = segment_setup(b0, Bc, k, q, lay, cst, w, NULL, NULL, &rx);
+        const int64_t RS = rb ? N * Bc * P : N * P; /* one routing component's size */
+        const REAL *ry = rx + RS, *rdx = ry + RS, *rdy = rdx + RS;
         for (int64_t b = 0; b < Bc; ++b) {
-            const int64_t g = b0 + b;
-            REAL *mk = w->mask + b * N;
-            if (ins) {
-                const REAL ell = q[g * NQ + N], base = L - ell;
-                w->base[b] = base;
-                if (nseg == 1) {
-                    w->start[b] = 0; w->len[b] = ell; w->h[b] = ell / (REAL)(Sk - 1);
-                } else {
-                    const REAL lo = a > base ? a : base, hi = bk > base ? bk : base;
-                    w->start[b] = lo - base; w->len[b] = hi - lo; w->h[b] = (hi - lo) / (REAL)(Sk - 1);
-                }
-                const REAL lo = a > base ? a : base;
-                for (int64_t n = 0; n < N; ++n) mk[n] = (nseg == 1 || ends[n] > lo) ? 1 : 0;
-            } else {
-                w->h[b] = hfix;
-                for (int64_t n = 0; n < N; ++n) mk[n] = rec[G_MASK] >= 0 ? cst[rec[G_MASK] + n] : 1;
-            }
-            for (int64_t n = 0; n < N; ++n) w->tau[n * Bc + b] = q[g * NQ + n] * mk[n];
             w->hs[k * Bc + b] = w->h[b];
-            for (int64_t n = 0; n < N; ++n) w->masks[(k * Bc + b) * N + n] = mk[n];
-        }
-        /* routing at the solve points: shared (the plan's) or per configuration */
-        const REAL *rx, *ry, *rdx, *rdy;
-        int64_t rb;
-        if (ins) {
-            for (int64_t b = 0; b < Bc; ++b)
-                for (int64_t p = 0; p < P; ++p) w->sp[b * P + p] = w->base[b] + (w->start[b] + w->len[b] * frac[p]);
-            const int64_t NBP = N * Bc * P;
-            tdcr_routing(Bc, P, N, KC, w->sp, cst + lay[L_THETA], cst + lay[L_DIST], w->parts, w->parts + NBP,
-                         w->parts + 2 * NBP, w->parts + 3 * NBP, 1);
-            rx = w->parts; ry = rx + NBP; rdx = ry + NBP; rdy = rdx + NBP;
-            rb = P;
-        } else {
-            const int64_t NP = N * P;
-            rx = cst + rec[G_PARTS]; ry = rx + NP; rdx = ry + NP; rdy = rdx + NP;
-            rb = 0;
+            for (int64_t n = 0; n < N; ++n) w->masks[(k * Bc + b) * N + n] = w->mask[b * N + n];
         }
         const int64_t ns = rb ? Bc * P : P, BcP = Bc * P;
         /* linear guess (tdcr_torch.robot.statics.linear_strain_guess_soa), then Newton */
@@ -435,7 +455,7 @@ int64_t tdcr_fk_forward(int64_t B, const REAL *q, const int64_t *lay, const REAL
 }
 
 /* ---------------------------------------------------------------------------------------------
- * Backward of tdcr_fk_forward for a robot without insertion: from the cotangents of the node
+ * Backward of tdcr_fk_forward: from the cotangents of the node
  * rotations gR (B, S, 3, 3), positions gp (B, S, 3), node strains gx (B, S, 6), tendon lengths
  * glen (B, N) and backbone length gbb (B) (each may be NULL: zero), the cotangent of q, gq
  * (B, NQ). Per block, segment by segment from the tip: the pose chain's reverse sweep
@@ -443,10 +463,12 @@ int64_t tdcr_fk_forward(int64_t B, const REAL *q, const int64_t *lay, const REAL
  * node), the node and midpoint cotangents back to the solve points (the interpolation's
  * transpose), the length integrands' backward, and the strain solve's adjoint (the implicit
  * function theorem, strain_local.c), whose tension cotangents are summed over the points; the
- * base rotation's from the first frame. Reads the forward's outputs and its solve-point
+ * base rotation's from the first frame; with insertion, ell's through the routing at the solve
+ * points, the node spacing, the lengths' quadrature and the nodes' arc lengths. Reads the forward's outputs and its solve-point
  * strains xs (B, sum P_k, 6); recomputes the rest. */
 typedef struct {
     REAL *gR, *gp, *gn, *gm, *gh, *cR, *cp, *nR, *np, *gg, *gxs, *gx2, *gna, *gnv, *gtau;
+    REAL *grt, *grt2, *gsp, *dstart, *dlen; /* insertion: routing cotangents (4, N, Bc, P), sigma's, d/d ell */
     void *mem;
 } BWork;
 
@@ -454,7 +476,7 @@ static int bwork_alloc(BWork *v, const int64_t *lay)
 {
     const int64_t N = lay[L_N], P = lay[L_PMAX], G = lay[L_GMAX];
     const int64_t n = BC * P * 12 + BC * P * 3 + 6 * P * BC * 2 + BC + 9 * BC * 2 + 3 * BC * 2 + 6 * G * BC +
-                      6 * BC * P * 2 + N * BC * P * 2 + BC * P;
+                      6 * BC * P * 2 + N * BC * P * 2 + BC * P + 8 * N * BC * P + BC * P + 2 * BC;
     v->mem = malloc(n * sizeof(REAL));
     if (!v->mem) return 0;
     REAL *o = (REAL *)v->mem;
@@ -473,6 +495,11 @@ static int bwork_alloc(BWork *v, const int64_t *lay)
     v->gna = o; o += N * BC * P;
     v->gtau = o; o += N * BC * P;
     v->gnv = o; o += BC * P;
+    v->grt = o; o += 4 * N * BC * P;
+    v->grt2 = o; o += 4 * N * BC * P;
+    v->gsp = o; o += BC * P;
+    v->dstart = o; o += BC;
+    v->dlen = o; o += BC;
     (void)o;
     return 1;
 }
@@ -480,10 +507,10 @@ static int bwork_alloc(BWork *v, const int64_t *lay)
 static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, const int64_t *restrict lay,
                               const REAL *restrict cst, const REAL *restrict xs, const REAL *Rs, const REAL *ps,
                               const REAL *gR, const REAL *gp, const REAL *gx, const REAL *glen, const REAL *gbb,
-                              REAL *restrict gq, Work *w, BWork *v)
+                              const REAL *gs, const REAL *gsig, REAL *restrict gq, Work *w, BWork *v)
 {
-    const int64_t N = lay[L_N], nseg = lay[L_NSEG], S = lay[L_S], NQ = lay[L_NQ], SP = lay[L_SP];
-    const int rot = (int)lay[L_ROT];
+    const int64_t N = lay[L_N], nseg = lay[L_NSEG], S = lay[L_S], NQ = lay[L_NQ], SP = lay[L_SP], KC = lay[L_KC];
+    const int rot = (int)lay[L_ROT], ins = (int)lay[L_INS];
     const REAL *kse = cst, *kbt = cst + 3;
     for (int64_t b = 0; b < Bc; ++b)
         for (int64_t i = 0; i < NQ; ++i) gq[(b0 + b) * NQ + i] = 0;
@@ -493,16 +520,15 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
         const int64_t *rec = lay + L_HEAD + k * G_REC;
         const int64_t P = rec[G_P], G = rec[G_G], Sk = rec[G_SK], o0 = rec[G_O0], po = rec[G_POFF], first = k ? 1 : 0;
         const REAL *M = rec[G_M] >= 0 ? cst + rec[G_M] : NULL, *wq = rec[G_W] >= 0 ? cst + rec[G_W] : NULL;
-        const REAL hfix = cst[rec[G_H]];
-        const int64_t NP = N * P, BcP = Bc * P;
-        const REAL *rx = cst + rec[G_PARTS], *ry = rx + NP, *rdx = ry + NP, *rdy = rdx + NP;
-        const REAL *mk = rec[G_MASK] >= 0 ? cst + rec[G_MASK] : NULL;
-        for (int64_t b = 0; b < Bc; ++b) {
-            w->h[b] = hfix;
-            for (int64_t n = 0; n < N; ++n) w->tau[n * Bc + b] = q[(b0 + b) * NQ + n] * (mk ? mk[n] : 1);
+        const REAL *frac = cst + rec[G_FRAC], *lin = cst + rec[G_LIN];
+        const int64_t BcP = Bc * P;
+        const REAL *rx;
+        const int64_t rb = segment_setup(b0, Bc, k, q, lay, cst, w, v->dstart, v->dlen, &rx);
+        const int64_t RS = rb ? N * Bc * P : N * P;
+        const REAL *ry = rx + RS, *rdx = ry + RS, *rdy = rdx + RS;
+        for (int64_t b = 0; b < Bc; ++b)
             for (int64_t p = 0; p < P; ++p)
                 for (int64_t c = 0; c < 6; ++c) w->x[c * BcP + b * P + p] = xs[((b0 + b) * SP + po + p) * 6 + c];
-        }
         to_grid(w->x, w->xt, w->nd, M, P, G, Bc);
         /* the node poses' cotangents of this segment: its first node's belongs to the previous segment
          * (k > 0), its last node gets the next segment's starting frame's (the carry) */
@@ -525,6 +551,22 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
                                  v->gn, Bc, v->gm, v->gh, v->nR, v->np);
         for (int64_t i = 0; i < 9 * Bc; ++i) v->cR[i] = v->nR[i];
         for (int64_t i = 0; i < 3 * Bc; ++i) v->cp[i] = v->np[i];
+        if (ins) { /* ell through the node spacing h = len / (S_k - 1) and the nodes' s, sigma outputs */
+            for (int64_t b = 0; b < Bc; ++b) {
+                const int64_t g = b0 + b;
+                const REAL ds0 = v->dstart[b], dl = v->dlen[b];
+                REAL acc = v->gh[b] * dl / (REAL)(Sk - 1);
+                for (int64_t j = first; j < Sk; ++j) {
+                    REAL dsj, dsg;
+                    if (!M) { dsj = ds0 + frac[2 * j] * dl; dsg = -1 + dsj; }
+                    else if (nseg == 1) { dsj = lin[j] * dl; dsg = -dl + dsj; }
+                    else { dsj = ds0 + lin[j] * dl; dsg = -1 + dsj; }
+                    if (gs) acc += gs[g * S + o0 + j] * dsj;
+                    if (gsig) acc += gsig[g * S + o0 + j] * dsg;
+                }
+                gq[g * NQ + N] += acc;
+            }
+        }
         /* the grid's cotangent (6, G, Bc): nodes (with the strain outputs') and midpoints */
         for (int64_t c = 0; c < 6; ++c)
             for (int64_t j = 0; j < Sk; ++j)
@@ -551,32 +593,50 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
                 for (int64_t b = 0; b < Bc; ++b) v->gxs[c * BcP + b * P + p] = acc[b];
             }
         /* the lengths: Clenshaw-Curtis or Simpson weights times the cotangents, through the integrands */
+        const int64_t NBP = N * BcP;
+        for (int64_t i = 0; ins && i < 4 * NBP; ++i) v->grt[i] = 0;
         if (glen || gbb) {
+            if (ins) tdcr_tendon_speeds(Bc, P, w->x, rx, ry, rdx, rdy, rb, w->na, w->nv, 1);
             for (int64_t b = 0; b < Bc; ++b) {
                 const int64_t g = b0 + b;
-                const REAL lb = hfix * (REAL)(Sk - 1);
+                const REAL hb = w->h[b], *mk = w->mask + b * N;
+                REAL dh = 0; /* with insertion: the lengths' derivative in h (they are linear in it) */
                 for (int64_t p = 0; p < P; ++p) {
-                    const REAL W = wq ? wq[p] * lb
-                                      : (hfix / 6) * (p == 0 || p == P - 1 ? 1 : (p % 2 ? 4 : 2));
+                    const REAL Wc = wq ? wq[p] * (REAL)(Sk - 1) : (REAL)(p == 0 || p == P - 1 ? 1 : (p % 2 ? 4 : 2)) / 6;
+                    const REAL W = Wc * hb;
                     v->gnv[b * P + p] = gbb ? gbb[g] * W : 0;
-                    for (int64_t n = 0; n < N; ++n)
-                        v->gna[n * BcP + b * P + p] = glen ? glen[g * N + n] * (mk ? mk[n] : 1) * W : 0;
+                    if (ins && gbb) dh += gbb[g] * Wc * w->nv[b * P + p];
+                    for (int64_t n = 0; n < N; ++n) {
+                        const REAL gl = glen ? glen[g * N + n] * mk[n] : 0;
+                        v->gna[n * BcP + b * P + p] = gl * W;
+                        if (ins) dh += gl * Wc * w->na[n * BcP + b * P + p];
+                    }
                 }
+                if (ins) gq[g * NQ + N] += dh * v->dlen[b] / (REAL)(Sk - 1);
             }
-            tdcr_tendon_speeds_backward(Bc, P, w->x, rx, ry, rdx, rdy, 0, v->gna, v->gnv, v->gx2, NULL, NULL, NULL,
-                                        NULL, 0, 1);
+            tdcr_tendon_speeds_backward(Bc, P, w->x, rx, ry, rdx, rdy, rb, v->gna, v->gnv, v->gx2, v->grt,
+                                        v->grt + NBP, v->grt + 2 * NBP, v->grt + 3 * NBP, ins, 1);
             for (int64_t i = 0; i < 6 * BcP; ++i) v->gxs[i] += v->gx2[i];
         }
         /* the strain solve's adjoint: tension cotangents per point, summed */
-        tdcr_strain_adjoint(Bc, P, w->x, w->tau, rx, ry, rdx, rdy, 0, kse, kbt, v->gxs, v->gtau, NULL, NULL, NULL,
-                            NULL, 0, 1);
+        tdcr_strain_adjoint(Bc, P, w->x, w->tau, rx, ry, rdx, rdy, rb, kse, kbt, v->gxs, v->gtau, v->grt2,
+                            v->grt2 + NBP, v->grt2 + 2 * NBP, v->grt2 + 3 * NBP, ins, 1);
         for (int64_t b = 0; b < Bc; ++b)
             for (int64_t n = 0; n < N; ++n) {
-                if (mk && mk[n] == 0) continue;
+                if (w->mask[b * N + n] == 0) continue;
                 REAL sum = 0;
                 for (int64_t p = 0; p < P; ++p) sum += v->gtau[n * BcP + b * P + p];
                 gq[(b0 + b) * NQ + n] += sum;
             }
+        if (ins) { /* ell through the routing at the solve points, sigma = base + start + len frac */
+            for (int64_t i = 0; i < 4 * NBP; ++i) v->grt[i] += v->grt2[i];
+            tdcr_routing_backward(Bc, P, N, KC, w->sp, cst + lay[L_THETA], cst + lay[L_DIST], v->grt, v->gsp, 1);
+            for (int64_t b = 0; b < Bc; ++b) {
+                REAL acc = 0;
+                for (int64_t p = 0; p < P; ++p) acc += v->gsp[b * P + p] * (-1 + v->dstart[b] + frac[p] * v->dlen[b]);
+                gq[(b0 + b) * NQ + N] += acc;
+            }
+        }
     }
     if (rot) /* R0 = rot_z(beta): dR0/dbeta = [[-s, -c, 0], [c, -s, 0], [0, 0, 0]] */
         for (int64_t b = 0; b < Bc; ++b) {
@@ -585,15 +645,14 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
         }
 }
 
-/* Returns 0, or -1 when a work array could not be allocated. Insertion is not handled here (the
- * caller records such an FK with the per-stage operators). */
+/* Returns 0, or -1 when a work array could not be allocated. gs, gsig (B, S): the cotangents of
+ * the nodes' exposed and material arc lengths (with insertion; NULL: zero). */
 int64_t tdcr_fk_backward(int64_t B, const REAL *q, const int64_t *lay, const REAL *cst, const REAL *xs, const REAL *Rs,
                          const REAL *ps, const REAL *gR, const REAL *gp, const REAL *gx, const REAL *glen,
-                         const REAL *gbb, REAL *gq, int nthreads)
+                         const REAL *gbb, const REAL *gs, const REAL *gsig, REAL *gq, int nthreads)
 {
     const int64_t blocks = (B + BC - 1) / BC;
     int failed = 0;
-    if (lay[L_INS]) return -2;
 #pragma omp parallel num_threads(nthreads > 1 && blocks > 1 ? nthreads : 1) reduction(| : failed)
     {
         Work w;
@@ -603,7 +662,7 @@ int64_t tdcr_fk_backward(int64_t B, const REAL *q, const int64_t *lay, const REA
         for (int64_t i = 0; i < blocks; ++i) {
             const int64_t b0 = i * BC, n = B - b0 < BC ? B - b0 : BC;
             if (okb)
-                fk_backward_block(b0, n, q, lay, cst, xs, Rs, ps, gR, gp, gx, glen, gbb, gq, &w, &v);
+                fk_backward_block(b0, n, q, lay, cst, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, gq, &w, &v);
             else
                 failed = 1;
         }
