@@ -656,12 +656,14 @@ class TendonRobot(nn.Module):
             frac, lin, _ = self._grid_cache[(k, Sk, nc, self.dtype, self.device)]
             P = frac.numel()
             parts = self._routing(self._backend, None, g, k, n_colloc)
+            save_grid = g.M is not None and P >= 8  # the backward reads the grid strains instead of interpolating
             node_parts = routing_soa(*routing(self.theta_c, self.dist_c, g.sigma_nodes))  # for the tip Jacobian
             recs.append([P, G, Sk, o0, -1 if g.M is None else put(g.M), -1 if g.w is None else put(g.w), put(frac),
                          put(lin), put(torch.stack([c.reshape(-1, P) for c in parts])),
                          -1 if g.loaded is None else put(g.loaded), put([a]), put([b]), put(g.h),
-                         put(torch.stack([c.reshape(-1, Sk) for c in node_parts])), head[13]])
-            head[10], head[11], head[12], head[13] = max(head[10], P, Sk), max(head[11], G), head[12] + Sk, head[13] + P
+                         put(torch.stack([c.reshape(-1, Sk) for c in node_parts])), head[13], int(save_grid)])
+            head[10], head[11], head[12] = max(head[10], P, Sk), max(head[11], G), head[12] + Sk
+            head[13] += P + (G if save_grid else 0)
             first = 1 if k else 0
             s_nodes.append(g.s_nodes[:, first:])
             sig_nodes.append(g.sigma_nodes[:, first:])

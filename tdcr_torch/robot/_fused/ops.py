@@ -18,7 +18,7 @@ formulas), so the fast path and the reference path are one computation to torch:
   iterations, J, xs)`` — the whole FK forward (and, asked for, the tip Jacobian by forward
   sensitivities) in one C call (:func:`tdcr_torch.robot._fused.native.fk_forward`); its
   backward ``tdcr::fk_backward`` is one C call too (the implicit function theorem at the saved
-  solve-point strains ``xs``, first derivatives).
+  strains ``xs``, first derivatives).
 * ``tdcr::pose_chain(nodes, mids, h, R0) -> (Rs, ps)`` — Magnus steps, SE(3) exponentials and
   their composition (:func:`tdcr_torch.robot._fused.native.pose_chain`). Backward: the adjoint sweep of
   the composition from the tip (``tdcr::pose_chain_adjoint``, C), then the exponential's and the
@@ -208,8 +208,8 @@ def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_node
     ``(B, S, 3)``, node strains ``(B, S, 6)``, tendon lengths ``(B, N)``, backbone length
     ``(B,)``, residual ``(B,)``, converged ``(B,)`` (bool), with ``insertion`` the nodes' ``s``,
     ``σ`` ``(B, S)`` (else empty), the most Newton iterations ``()`` (int64), with ``jacobian``
-    the tip Jacobian by forward sensitivities ``(B, 3, n_q)``, with ``save`` the solve-point
-    strains ``(B, ΣP_k, 6)`` (else empty). Differentiable in ``q`` (``save`` is then what the
+    the tip Jacobian by forward sensitivities ``(B, 3, n_q)``, with ``save`` the strains at the
+    solve points and on the grid ``(B, Σ(P_k + G_k), 6)`` (else empty). Differentiable in ``q`` (``save`` is then what the
     backward reads): the backward is ``tdcr::fk_backward``, one C call."""
     out = native.fk_forward(q.contiguous(), layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads,
                             jacobian, save)

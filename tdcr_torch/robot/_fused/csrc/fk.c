@@ -35,15 +35,17 @@
 #define BC 16 /* configurations per block */
 
 /* layout header; L_PMAX: the most solve points or nodes of a segment, L_GMAX: the most grid
- * points, L_SJ: the segments' nodes counted with their shared ends (sum S_k), L_SP: the solve
- * points of all segments (sum P_k) */
+ * points, L_SJ: the segments' nodes counted with their shared ends (sum S_k), L_SP: the rows
+ * the forward saves for the backward per configuration (each segment's strains at its solve
+ * points, then, where G_SAVEG, on its grid) */
 enum { L_N, L_KC, L_NSEG, L_S, L_INS, L_ROT, L_NQ, L_ENDS, L_THETA, L_DIST, L_PMAX, L_GMAX, L_SJ, L_SP, L_HEAD };
 /* per segment: solve points, grid points, nodes, first output node, offsets of the interpolation
  * matrix (G, P), quadrature weights (P), solve-point fractions (P), node fractions (S_k), shared
  * routing at the solve points (4, N, P), loaded tendons (N), a, b, h (fixed), the shared
- * routing at the nodes (4, N, S_k) and the segment's first solve point among all (sum of the
- * previous P_k) */
-enum { G_P, G_G, G_SK, G_O0, G_M, G_W, G_FRAC, G_LIN, G_PARTS, G_MASK, G_A, G_B, G_H, G_NPARTS, G_POFF, G_REC };
+ * routing at the nodes (4, N, S_k), the segment's first row among the saved ones, and whether
+ * its grid strains are saved too (where interpolating them again costs more than reading them:
+ * collocation with 8 or more points) */
+enum { G_P, G_G, G_SK, G_O0, G_M, G_W, G_FRAC, G_LIN, G_PARTS, G_MASK, G_A, G_B, G_H, G_NPARTS, G_POFF, G_SAVEG, G_REC };
 
 typedef struct {
     REAL *x, *xt, *tau, *parts, *sp, *nd, *na, *nv, *h, *R0, *start, *len, *base, *mask, *st;
@@ -334,13 +336,19 @@ static void fk_block(int64_t b0, int64_t Bc, const REAL *restrict q, const int64
             }
         }
         tdcr_newton_solve(Bc, P, w->x, w->tau, rx, ry, rdx, rdy, rb, kse, kbt, tol, max_iter, w->st, w->it, 1);
-        if (xs_out) { /* the solve-point strains for the backward pass: (B, sum P_k, 6) */
+        if (xs_out) { /* the solve-point strains for the backward pass: (B, L_SP, 6) */
             const int64_t SP = lay[L_SP], po = rec[G_POFF];
             for (int64_t b = 0; b < Bc; ++b)
                 for (int64_t p = 0; p < P; ++p)
                     for (int64_t c = 0; c < 6; ++c) xs_out[((b0 + b) * SP + po + p) * 6 + c] = w->x[c * BcP + b * P + p];
         }
         to_grid(w->x, w->xt, w->nd, M, P, G, Bc);
+        if (xs_out && rec[G_SAVEG]) { /* and the grid strains after them */
+            const int64_t SP = lay[L_SP], po = rec[G_POFF] + P;
+            for (int64_t b = 0; b < Bc; ++b)
+                for (int64_t j = 0; j < G; ++j)
+                    for (int64_t c = 0; c < 6; ++c) xs_out[((b0 + b) * SP + po + j) * 6 + c] = w->nd[(c * G + j) * Bc + b];
+        }
         /* the pose chain from the previous segment's last frame */
         REAL *Rk = Rs + (b0 * S + o0) * 9, *pk = ps + (b0 * S + o0) * 3;
         const REAL *R0 = k ? Rk : w->R0, *p0 = k ? pk : NULL;
@@ -526,10 +534,13 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
         const int64_t rb = segment_setup(b0, Bc, k, q, lay, cst, w, v->dstart, v->dlen, &rx);
         const int64_t RS = rb ? N * Bc * P : N * P;
         const REAL *ry = rx + RS, *rdx = ry + RS, *rdy = rdx + RS;
-        for (int64_t b = 0; b < Bc; ++b)
+        for (int64_t b = 0; b < Bc; ++b) { /* the forward's solve-point and (where saved) grid strains */
             for (int64_t p = 0; p < P; ++p)
                 for (int64_t c = 0; c < 6; ++c) w->x[c * BcP + b * P + p] = xs[((b0 + b) * SP + po + p) * 6 + c];
-        to_grid(w->x, w->xt, w->nd, M, P, G, Bc);
+            for (int64_t j = 0; rec[G_SAVEG] && j < G; ++j)
+                for (int64_t c = 0; c < 6; ++c) w->nd[(c * G + j) * Bc + b] = xs[((b0 + b) * SP + po + P + j) * 6 + c];
+        }
+        if (!rec[G_SAVEG]) to_grid(w->x, w->xt, w->nd, M, P, G, Bc);
         /* the node poses' cotangents of this segment: its first node's belongs to the previous segment
          * (k > 0), its last node gets the next segment's starting frame's (the carry) */
         for (int64_t b = 0; b < Bc; ++b) {
