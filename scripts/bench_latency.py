@@ -44,20 +44,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import tdcr_torch  # noqa: E402,F401  (before torch: the package's OpenMP wait policy, as in the `tdcr` command)
 import torch  # noqa: E402
 from bench_busy import one_core_busy  # noqa: E402
+from bench_kinematics import _time as _median_call  # noqa: E402  (a warm-up call, then the median of n)
 from tdcr_torch.robot import TendonRobot  # noqa: E402
 from tdcr_torch.robot.ik import solve_ik  # noqa: E402
 from tdcr_torch.utils.io import write_json_atomic  # noqa: E402
 
 ROBOTS = ("paper_plane", "paper_pleural", "rao2021_two_segment")
-
-
-def _median_call(fn, n: int) -> float:
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def _once(fn) -> float:
@@ -182,6 +174,9 @@ def main() -> None:
         args.rounds, args.busy_rounds, args.ik_targets = 3, 2, 10
     if min(args.rounds, args.busy_rounds, args.ik_targets) < 1:
         ap.error("--rounds, --busy-rounds, --ik-targets: must be >= 1")
+    unknown = [n for n in args.robots.split(",") if n not in ROBOTS]
+    if unknown:
+        ap.error(f"--robots: unknown {', '.join(unknown)}; choose from {', '.join(ROBOTS)}")
     result = {"machine": {"torch": torch.__version__, "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
                           "processor": platform.processor() or platform.machine()},
               "rounds": args.rounds}

@@ -63,49 +63,6 @@ def _build_times() -> dict:
     return out
 
 
-def _fk_stages(name: str, B: int, reps: int) -> dict:
-    robot = TendonRobot(name)
-    robot.backend.fused = False  # the per-stage operators
-    g = torch.Generator().manual_seed(0)
-    q = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(B, robot.n_q, generator=g, dtype=torch.float64)
-    times: dict = {}
-    undo = []
-
-    def wrap(owner, attr, label):
-        fn = getattr(owner, attr)
-
-        def timed(*a, **k):
-            t = time.perf_counter()
-            r = fn(*a, **k)
-            times[label] = times.get(label, 0.0) + time.perf_counter() - t
-            return r
-
-        setattr(owner, attr, timed)
-        undo.append((owner, attr, fn))
-
-    for owner, attr, label in ((native, "routing_soa", "routing"), (statics, "linear_strain_guess_soa", "linear_guess"),
-                               (native, "newton_solve", "newton"), (native, "pose_chain", "pose_chain"),
-                               (native, "tendon_speeds", "length_integrands"), (robot, "_lengths", "length_sums")):
-        wrap(owner, attr, label)
-    try:
-        with torch.no_grad():
-            for _ in range(2):
-                res = robot.fk(q)
-            times.clear()
-            t = time.perf_counter()
-            for _ in range(reps):
-                robot.fk(q)
-            total = (time.perf_counter() - t) / reps
-    finally:
-        for owner, attr, fn in undo:
-            setattr(owner, attr, fn)
-    out = {k: 1e3 * v / reps for k, v in times.items()}
-    out["rest"] = 1e3 * total - sum(out.values())
-    out["total"] = 1e3 * total
-    out["newton_iterations"] = int(res.iterations)
-    return out
-
-
 class _Timer:
     """Wall time of wrapped functions, by label (nested calls are counted in both)."""
 
@@ -128,6 +85,34 @@ class _Timer:
     def restore(self):
         for owner, attr, fn in reversed(self.undo):
             setattr(owner, attr, fn)
+
+
+def _fk_stages(name: str, B: int, reps: int) -> dict:
+    robot = TendonRobot(name)
+    robot.backend.fused = False  # the per-stage operators
+    g = torch.Generator().manual_seed(0)
+    q = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(B, robot.n_q, generator=g, dtype=torch.float64)
+    tm = _Timer()
+    for owner, attr, label in ((native, "routing_soa", "routing"), (statics, "linear_strain_guess_soa", "linear_guess"),
+                               (native, "newton_solve", "newton"), (native, "pose_chain", "pose_chain"),
+                               (native, "tendon_speeds", "length_integrands"), (robot, "_lengths", "length_sums")):
+        tm.wrap(owner, attr, label)
+    try:
+        with torch.no_grad():
+            for _ in range(2):
+                res = robot.fk(q)
+            tm.times.clear()
+            t = time.perf_counter()
+            for _ in range(reps):
+                robot.fk(q)
+            total = (time.perf_counter() - t) / reps
+    finally:
+        tm.restore()
+    out = {k: 1e3 * v / reps for k, v in tm.times.items()}
+    out["rest"] = 1e3 * total - sum(out.values())
+    out["total"] = 1e3 * total
+    out["newton_iterations"] = int(res.iterations)
+    return out
 
 
 def _fk_one_call(name: str, B: int, reps: int) -> dict:

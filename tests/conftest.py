@@ -46,6 +46,19 @@ def single_tendon_spec(d=0.01, n_nodes=21, theta=0.0):
         tendons=[dict(theta=[theta], distance=[d], max_tension=20.0)]))
 
 
+def graph_names(t) -> set:
+    """The names of every autograd node in the graph behind ``t``."""
+    names, seen, stack = set(), set(), [t.grad_fn]
+    while stack:
+        fn = stack.pop()
+        if fn is None or id(fn) in seen:
+            continue
+        seen.add(id(fn))
+        names.add(fn.name())
+        stack += [f for f, _ in fn.next_functions]
+    return names
+
+
 def random_q(robot, n, seed=0, frac=1.0):
     g = torch.Generator().manual_seed(seed)
     u = torch.rand(n, robot.n_q, generator=g, dtype=torch.float64).to(robot.dtype)

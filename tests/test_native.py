@@ -13,7 +13,7 @@ from tdcr_torch.robot.lie import compose_chain, magnus4_simpson, se3_exp, so3_ex
 from tdcr_torch.robot.routing import poly_coeffs, routing
 from tdcr_torch.utils import cbuild
 
-from conftest import ROOT, assert_fused_fk_matches_eager, random_q
+from conftest import ROOT, assert_fused_fk_matches_eager, graph_names, random_q
 
 pytestmark = pytest.mark.skipif(not native.available(torch.float64), reason="no C compiler for the native kernels")
 
@@ -357,12 +357,5 @@ def test_one_call_backward_equals_the_stages(name):
             del robot.backend.fused
         tol = 1e-12 if dtype == torch.float64 else 1e-4
         assert (ga - gb).abs().max() <= tol * float(gb.abs().max()), kw
-    names, stack, seen = set(), [a.tip.grad_fn], set()
-    while stack:
-        fn = stack.pop()
-        if fn is None or id(fn) in seen:
-            continue
-        seen.add(id(fn))
-        names.add(fn.name())
-        stack += [f for f, _ in fn.next_functions]
+    names = graph_names(a.tip)
     assert any("fk_forward" in n for n in names), names

@@ -8,6 +8,7 @@ import torch
 
 from tdcr_torch.robot import TendonRobot
 from tdcr_torch.robot._fused import native
+from conftest import graph_names
 
 pytestmark = pytest.mark.skipif(not native.available(torch.float64), reason="no C compiler for the native kernels")
 
@@ -130,18 +131,6 @@ def test_torch_compile_through_the_operators():
         assert torch.allclose(u, v, rtol=1e-12, atol=1e-14)
 
 
-def _graph_names(t):
-    names, seen, stack = set(), set(), [t.grad_fn]
-    while stack:
-        fn = stack.pop()
-        if fn is None or id(fn) in seen:
-            continue
-        seen.add(id(fn))
-        names.add(fn.name())
-        stack += [f for f, _ in fn.next_functions]
-    return names
-
-
 def test_fk_backward_is_the_operators_and_float32_works():
     """With the "c" backend an FK gradient goes through the operators (no eager strain solve in
     the graph): the one-call operator (tdcr::fk_forward), or with it switched off the per-stage
@@ -152,13 +141,13 @@ def test_fk_backward_is_the_operators_and_float32_works():
     q = r64.q_lower + (r64.q_upper - r64.q_lower) * (0.1 + 0.8 * torch.rand(8, 5, generator=g, dtype=torch.float64))
     q64 = q.clone().requires_grad_(True)
     tip = r64.fk(q64).tip
-    names = _graph_names(tip)
+    names = graph_names(tip)
     assert any("tdcr_fk_forward" in n for n in names) and not any("strain_solve" in n for n in names), names
     r64.backend.fused = False
     try:
         qs = q.clone().requires_grad_(True)
         tip_s = r64.fk(qs).tip
-        names = _graph_names(tip_s)
+        names = graph_names(tip_s)
         assert any("tdcr_strain_solve" in n for n in names) and any("tdcr_pose_chain" in n for n in names), names
         (gs,) = torch.autograd.grad(tip_s.sum(), qs)
     finally:

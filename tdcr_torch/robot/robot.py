@@ -479,16 +479,7 @@ class TendonRobot(nn.Module):
         """
         grad_mode = GradMode.resolve(grad_mode, "grad_mode")
         q = self.check_q(q, check_bounds=check_bounds)
-        S = int(self.spec.backbone.n_nodes if n_nodes is None else n_nodes)
-        if S < 2:
-            raise ValueError(f"n_nodes: must be >= 2, got {S}")
-        nc = self.n_colloc if n_colloc is None else int(n_colloc)
-        if nc == 1 or nc < 0:
-            raise ValueError(f"n_colloc: must be 0 (no collocation) or >= 2, got {nc}")
-        if nc >= 2 * S - 1:
-            nc = 0
-        if tol is None:
-            tol = 1e-12 if self.dtype == torch.float64 else 1e-5
+        S, nc, tol = self._discretization(n_nodes, n_colloc, tol)
         batch = q.shape[:-1]
         qf = q if q.ndim == 2 else q.reshape(-1, self.n_q)
         if self._backend.fused and (not (q.requires_grad and torch.is_grad_enabled()) or grad_mode is GradMode.IMPLICIT):
@@ -506,6 +497,21 @@ class TendonRobot(nn.Module):
                 out[k] = v.reshape(tuple(batch) + tuple(v.shape[1:]))
         out["converged"] = out["residual"] <= tol * 10
         return FKResult(**out)
+
+    def _discretization(self, n_nodes: int | None, n_colloc: int | None, tol: float | None) -> tuple[int, int, float]:
+        """The nodes ``S``, the solve points (0: the grid) and the Newton tolerance of an FK, from
+        its arguments and the robot's defaults; one-line ``ValueError`` naming a bad one."""
+        S = int(self.spec.backbone.n_nodes if n_nodes is None else n_nodes)
+        if S < 2:
+            raise ValueError(f"n_nodes: must be >= 2, got {S}")
+        nc = self.n_colloc if n_colloc is None else int(n_colloc)
+        if nc == 1 or nc < 0:
+            raise ValueError(f"n_colloc: must be 0 (no collocation) or >= 2, got {nc}")
+        if nc >= 2 * S - 1:
+            nc = 0
+        if tol is None:
+            tol = 1e-12 if self.dtype == torch.float64 else 1e-5
+        return S, nc, tol
 
     @property
     def backend(self) -> Backend:
@@ -614,9 +620,7 @@ class TendonRobot(nn.Module):
         if not self._backend.fused:
             return None
         q = self.check_q(q)
-        S = int(self.spec.backbone.n_nodes if n_nodes is None else n_nodes)
-        nc = self.n_colloc if self.n_colloc < 2 * S - 1 else 0
-        tol = 1e-12 if self.dtype == torch.float64 else 1e-5
+        S, nc, tol = self._discretization(n_nodes, None, None)
         qf = q if q.ndim == 2 else q.reshape(-1, self.n_q)
         return self._fk_fused(qf.detach(), q.shape[:-1], S, nc, tol, 30, jacobian=True)
 
