@@ -130,16 +130,17 @@ static void to_grid(const REAL *restrict x, REAL *restrict xt, REAL *restrict nd
             for (int64_t b = 0; b < Bc; ++b)
                 for (int64_t p = 0; p < P; ++p) xt[(c * P + p) * BC + b] = x[c * BcP + b * P + p];
         for (int64_t c = 0; c < 6; ++c)
-            for (int64_t j = 0; j < G; ++j) {
+            for (int64_t j = 0; j < G; ++j) { /* accumulated in place: the row is BC contiguous values */
                 const REAL *m = M + j * P, *xc = xt + c * P * BC;
-                REAL acc[BC] = {0};
-                for (int64_t p = 0; p < P; ++p) {
+                REAL *restrict o = nd + (c * G + j) * BC;
+                const REAL m0 = m[0];
+#pragma omp simd
+                for (int64_t b = 0; b < BC; ++b) o[b] = m0 * xc[b];
+                for (int64_t p = 1; p < P; ++p) {
                     const REAL mp = m[p];
 #pragma omp simd
-                    for (int64_t b = 0; b < BC; ++b) acc[b] += mp * xc[p * BC + b];
+                    for (int64_t b = 0; b < BC; ++b) o[b] += mp * xc[p * BC + b];
                 }
-                REAL *o = nd + (c * G + j) * Bc;
-                for (int64_t b = 0; b < Bc; ++b) o[b] = acc[b];
             }
     } else {
         for (int64_t c = 0; c < 6; ++c)
@@ -475,21 +476,41 @@ int64_t tdcr_fk_forward(int64_t B, const REAL *q, const int64_t *lay, const REAL
  * points, the node spacing, the lengths' quadrature and the nodes' arc lengths. Reads the forward's outputs and its solve-point
  * strains xs (B, sum P_k, 6); recomputes the rest. */
 typedef struct {
-    REAL *gR, *gp, *gn, *gm, *gh, *cR, *cp, *nR, *np, *gg, *gxs, *gx2, *gna, *gnv, *gtau;
+    REAL *pl, *tp, *gn, *gm, *gh, *cR, *cp, *nR, *np, *gg, *gxs, *gx2, *gna, *gnv, *gtau;
     REAL *grt, *grt2, *gsp, *dstart, *dlen; /* insertion: routing cotangents (4, N, Bc, P), sigma's, d/d ell */
     void *mem;
 } BWork;
 
+/* T (P, n) = M^T gg: M (G, P) the interpolation matrix, gg (G, n) one strain component's grid
+ * cotangents (rows n apart); gg is read once, row by row. */
+static inline void interp_transpose(const REAL *restrict M, const REAL *restrict gg, REAL *restrict T, int64_t P,
+                                    int64_t G, int64_t n)
+{
+    for (int64_t p = 0; p < P; ++p) {
+        const REAL m = M[p];
+#pragma omp simd
+        for (int64_t b = 0; b < n; ++b) T[p * n + b] = m * gg[b];
+    }
+    for (int64_t j = 1; j < G; ++j) {
+        const REAL *gj = gg + j * n, *mj = M + j * P;
+        for (int64_t p = 0; p < P; ++p) {
+            const REAL m = mj[p];
+#pragma omp simd
+            for (int64_t b = 0; b < n; ++b) T[p * n + b] += m * gj[b];
+        }
+    }
+}
+
 static int bwork_alloc(BWork *v, const int64_t *lay)
 {
     const int64_t N = lay[L_N], P = lay[L_PMAX], G = lay[L_GMAX];
-    const int64_t n = BC * P * 12 + BC * P * 3 + 6 * P * BC * 2 + BC + 9 * BC * 2 + 3 * BC * 2 + 6 * G * BC +
+    const int64_t n = P * NPL * BLK + P * BC + 6 * P * BC * 2 + BC + 9 * BC * 2 + 3 * BC * 2 + 6 * G * BC +
                       6 * BC * P * 2 + N * BC * P * 2 + BC * P + 8 * N * BC * P + BC * P + 2 * BC;
     v->mem = malloc(n * sizeof(REAL));
     if (!v->mem) return 0;
     REAL *o = (REAL *)v->mem;
-    v->gR = o; o += BC * P * 9; /* (Bc, S_k, 9): S_k <= PMAX */
-    v->gp = o; o += BC * P * 3;
+    v->pl = o; o += P * NPL * BLK; /* chain_backward_block's lane copies, S_k <= PMAX */
+    v->tp = o; o += P * BC; /* the interpolation's transpose, (P, Bc) */
     v->gn = o; o += 6 * P * BC;
     v->gm = o; o += 6 * P * BC;
     v->gh = o; o += BC;
@@ -513,7 +534,7 @@ static int bwork_alloc(BWork *v, const int64_t *lay)
 }
 
 static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, const int64_t *restrict lay,
-                              const REAL *restrict cst, const REAL *restrict xs, const REAL *Rs, const REAL *ps,
+                              const REAL *restrict cst, const REAL *restrict xs, const REAL *Rs,
                               const REAL *gR, const REAL *gp, const REAL *gx, const REAL *glen, const REAL *gbb,
                               const REAL *gs, const REAL *gsig, REAL *restrict gq, Work *w, BWork *v)
 {
@@ -542,24 +563,12 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
         }
         if (!rec[G_SAVEG]) to_grid(w->x, w->xt, w->nd, M, P, G, Bc);
         /* the node poses' cotangents of this segment: its first node's belongs to the previous segment
-         * (k > 0), its last node gets the next segment's starting frame's (the carry) */
-        for (int64_t b = 0; b < Bc; ++b) {
-            const int64_t g = b0 + b;
-            for (int64_t j = 0; j < Sk; ++j) {
-                REAL *r = v->gR + (b * Sk + j) * 9, *t = v->gp + (b * Sk + j) * 3;
-                const int own = !(j == 0 && k > 0);
-                for (int c = 0; c < 9; ++c) r[c] = own && gR ? gR[(g * S + o0 + j) * 9 + c] : 0;
-                for (int c = 0; c < 3; ++c) t[c] = own && gp ? gp[(g * S + o0 + j) * 3 + c] : 0;
-                if (j == Sk - 1) {
-                    for (int c = 0; c < 9; ++c) r[c] += v->cR[b * 9 + c];
-                    for (int c = 0; c < 3; ++c) t[c] += v->cp[b * 3 + c];
-                }
-            }
-        }
+         * (k > 0), its last node gets the next segment's starting frame's (the carry, cR and cp) */
         for (int64_t l0 = 0; l0 < Bc; l0 += BLK)
             chain_backward_block(l0, Bc - l0 < BLK ? Bc - l0 : BLK, Sk - 1, w->nd, G * Bc, 2 * Bc, w->nd + Bc, G * Bc,
-                                 2 * Bc, w->h, 1, Rs + (b0 * S + o0) * 9, ps + (b0 * S + o0) * 3, S, v->gR, v->gp, Sk,
-                                 v->gn, Bc, v->gm, v->gh, v->nR, v->np);
+                                 2 * Bc, w->h, 1, Rs + (b0 * S + o0) * 9, S,
+                                 gR ? gR + (b0 * S + o0) * 9 : NULL, gp ? gp + (b0 * S + o0) * 3 : NULL, S, v->cR,
+                                 v->cp, k > 0, v->gn, Bc, v->gm, v->gh, v->nR, v->np, v->pl);
         for (int64_t i = 0; i < 9 * Bc; ++i) v->cR[i] = v->nR[i];
         for (int64_t i = 0; i < 3 * Bc; ++i) v->cp[i] = v->np[i];
         if (ins) { /* ell through the node spacing h = len / (S_k - 1) and the nodes' s, sigma outputs */
@@ -589,20 +598,20 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
                 }
         /* back to the solve points: the interpolation's transpose, gxs[c, b, p] = sum_j M[j, p]
          * gg[c, j, b], the block's configurations in the vector lanes */
-        for (int64_t c = 0; c < 6; ++c)
-            for (int64_t p = 0; p < P; ++p) {
-                REAL acc[BC] = {0};
-                if (M) {
-                    for (int64_t j = 0; j < G; ++j) {
-                        const REAL mj = M[j * P + p], *gj = v->gg + (c * G + j) * Bc;
-#pragma omp simd
-                        for (int64_t b = 0; b < Bc; ++b) acc[b] += mj * gj[b];
-                    }
-                } else {
-                    for (int64_t b = 0; b < Bc; ++b) acc[b] = v->gg[(c * G + p) * Bc + b];
-                }
-                for (int64_t b = 0; b < Bc; ++b) v->gxs[c * BcP + b * P + p] = acc[b];
+        for (int64_t c = 0; c < 6; ++c) {
+            const REAL *gc = v->gg + c * G * Bc;
+            if (M) {
+                if (Bc == BC) /* the trip count a constant: the lanes stay in registers */
+                    interp_transpose(M, gc, v->tp, P, G, BC);
+                else
+                    interp_transpose(M, gc, v->tp, P, G, Bc);
+                for (int64_t b = 0; b < Bc; ++b)
+                    for (int64_t p = 0; p < P; ++p) v->gxs[c * BcP + b * P + p] = v->tp[p * Bc + b];
+            } else {
+                for (int64_t b = 0; b < Bc; ++b)
+                    for (int64_t p = 0; p < P; ++p) v->gxs[c * BcP + b * P + p] = gc[p * Bc + b];
             }
+        }
         /* the lengths: Clenshaw-Curtis or Simpson weights times the cotangents, through the integrands */
         const int64_t NBP = N * BcP;
         for (int64_t i = 0; ins && i < 4 * NBP; ++i) v->grt[i] = 0;
@@ -664,6 +673,7 @@ int64_t tdcr_fk_backward(int64_t B, const REAL *q, const int64_t *lay, const REA
 {
     const int64_t blocks = (B + BC - 1) / BC;
     int failed = 0;
+    (void)ps; /* the pose chain's backward recomputes its segment transforms; it reads no positions */
 #pragma omp parallel num_threads(nthreads > 1 && blocks > 1 ? nthreads : 1) reduction(| : failed)
     {
         Work w;
@@ -673,7 +683,7 @@ int64_t tdcr_fk_backward(int64_t B, const REAL *q, const int64_t *lay, const REA
         for (int64_t i = 0; i < blocks; ++i) {
             const int64_t b0 = i * BC, n = B - b0 < BC ? B - b0 : BC;
             if (okb)
-                fk_backward_block(b0, n, q, lay, cst, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, gq, &w, &v);
+                fk_backward_block(b0, n, q, lay, cst, xs, Rs, gR, gp, gx, glen, gbb, gs, gsig, gq, &w, &v);
             else
                 failed = 1;
         }

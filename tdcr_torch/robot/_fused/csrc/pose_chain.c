@@ -31,6 +31,7 @@
 #define REAL double
 #endif
 #define BLK 8
+#define NPL 21 /* chain_backward_block: lane-copied fields per node */
 
 /* Taylor coefficients (-1)^k / (2k+1)!, (2k+2)!, (2k+3)!, k = 0..7 */
 static const double CA[8] = {1.0, -1.0 / 6, 1.0 / 120, -1.0 / 5040, 1.0 / 362880, -1.0 / 39916800,
@@ -145,7 +146,8 @@ void tdcr_pose_chain(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64
  *
  * Reverse sweep of the composition R_{j+1} = R_j A_j, p_{j+1} = p_j + R_j b_j from the tip:
  *     gA_j = R_j^T GR,  gb_j = R_j^T Gp;   GR <- gR_j + GR A_j^T + Gp b_j^T,  Gp <- gp_j + Gp
- * (A_j = R_j^T R_{j+1}, b_j = R_j^T (p_{j+1} - p_j): the forward's own segment transforms), and
+ * (A_j = R_j^T R_{j+1}, b_j = R_j^T (p_{j+1} - p_j): the segment transforms exp(Omega_j), recomputed
+ * from the strains as the forward computed them; ps, the positions, are not needed), and
  * per segment the vector-Jacobian products of the SE(3) exponential and of the Magnus step in
  * closed form (tdcr_torch.robot._fused.ops.segment_vjp is the same in torch; tests check both against
  * finite differences):
@@ -162,51 +164,68 @@ static inline void cross3(const REAL *a, const REAL *b, REAL *o)
 
 static inline REAL dot3(const REAL *a, const REAL *b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
 
-/* Configurations b0 .. b0+nl-1 (nl <= BLK) of the backward sweep. Rs, ps (node stride So) are the
+/* Configurations b0 .. b0+nl-1 (nl <= BLK) of the backward sweep. Rs (node stride So) are the
  * forward's; gR, gp (node stride gS; NULL: zero) the cotangents of the node poses; g_nodes
  * (6, K+1, gB) and g_mids (6, K, gB) are written at batch index b, gh (b), gR0 (b, 9) and, when
- * not NULL, gp0 (b, 3): the cotangent of a chain's starting position (the sum of the positions'). */
+ * not NULL, gp0 (b, 3): the cotangent of a chain's starting position (the sum of the positions').
+ * cR (b, 9), cp (b, 3) (NULL: zero) are added to the last node's cotangents (a later segment's
+ * starting frame's, tdcr_fk_backward); skip0: node 0's own cotangents are not this chain's (they
+ * belong to the previous segment's last node). work: S NPL BLK elements (NULL: allocated here). */
 static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *nodes, int64_t ncs, int64_t njs,
                                  const REAL *mids, int64_t mcs, int64_t mjs, const REAL *h, int64_t hs,
-                                 const REAL *Rs, const REAL *ps, int64_t So, const REAL *gR, const REAL *gp,
-                                 int64_t gS, REAL *g_nodes, int64_t gB, REAL *g_mids, REAL *gh, REAL *gR0, REAL *gp0)
+                                 const REAL *Rs, int64_t So, const REAL *gR, const REAL *gp,
+                                 int64_t gS, const REAL *cR, const REAL *cp, int skip0, REAL *g_nodes, int64_t gB,
+                                 REAL *g_mids, REAL *gh, REAL *gR0, REAL *gp0, REAL *work)
 {
     /* up to BLK configurations side by side in the vector lanes (structure of arrays: the lane
      * index last); per segment, from the tip, two vectorized passes: the twist and the
      * exponential's coefficients (their series; the rare large angles then by sin/cos per lane),
      * then the composition's and the segment's vector-Jacobian products */
     const int64_t S = K + 1;
-    /* the block's node poses and their cotangents copied lane-contiguous, PL[j][c][l] (c < 9: R,
-     * then p; then the cotangents of both, zero where absent): the lane loops read no strided data */
-    REAL *PL = malloc((size_t)S * 24 * BLK * sizeof(REAL));
+    /* the block's node rotations and the node poses' cotangents copied lane-contiguous,
+     * PL[j][c][l] (c < 9: R, then gR (9), gp (3), zero where absent): the lane loops read no
+     * strided data. The segment transforms A_j, b_j are the exponential's (T, t), recomputed from
+     * the twist as the forward computed them (R_j^T R_{j+1} equals T to rounding), so the positions
+     * are not read at all. */
+    REAL *PL = work ? work : malloc((size_t)S * NPL * BLK * sizeof(REAL));
     if (!PL) return; /* the caller's outputs stay unwritten; fk.c checks its own allocations first */
-    for (int64_t jj = 0; jj < S; ++jj)
-        for (int64_t l = 0; l < BLK; ++l) {
-            const int64_t b = b0 + (l < nl ? l : 0);
-            REAL *o = PL + jj * 24 * BLK + l;
-            for (int c = 0; c < 9; ++c) o[c * BLK] = Rs[(b * So + jj) * 9 + c];
-            for (int c = 0; c < 3; ++c) o[(9 + c) * BLK] = ps[(b * So + jj) * 3 + c];
-            for (int c = 0; c < 9; ++c) o[(12 + c) * BLK] = gR ? gR[(b * gS + jj) * 9 + c] : 0;
-            for (int c = 0; c < 3; ++c) o[(21 + c) * BLK] = gp ? gp[(b * gS + jj) * 3 + c] : 0;
-        }
+    int64_t rb[BLK]; /* the lanes' configurations (a partial block repeats its first) */
+    for (int64_t l = 0; l < BLK; ++l) rb[l] = b0 + (l < nl ? l : 0);
+    for (int64_t jj = 0; jj < S; ++jj) { /* node by node: each field's BLK lanes are one cache line */
+        REAL *o = PL + jj * NPL * BLK;
+        const int own = !(skip0 && jj == 0);
+        for (int c = 0; c < 9; ++c)
+            for (int64_t l = 0; l < BLK; ++l) o[c * BLK + l] = Rs[(rb[l] * So + jj) * 9 + c];
+        for (int c = 0; c < 9; ++c)
+            for (int64_t l = 0; l < BLK; ++l) o[(9 + c) * BLK + l] = gR && own ? gR[(rb[l] * gS + jj) * 9 + c] : 0;
+        for (int c = 0; c < 3; ++c)
+            for (int64_t l = 0; l < BLK; ++l) o[(18 + c) * BLK + l] = gp && own ? gp[(rb[l] * gS + jj) * 3 + c] : 0;
+    }
+    for (int64_t l = 0; l < BLK; ++l) {
+        if (cR)
+            for (int c = 0; c < 9; ++c) PL[(K * NPL + 9 + c) * BLK + l] += cR[rb[l] * 9 + c];
+        if (cp)
+            for (int c = 0; c < 3; ++c) PL[(K * NPL + 18 + c) * BLK + l] += cp[rb[l] * 3 + c];
+    }
     REAL Gs[9][BLK], gs[3][BLK], carry[6][BLK], ghs[BLK];
     REAL PH[3][BLK], RH[3][BLK], HB[BLK], cA[BLK], cB[BLK], cC[BLK], dA[BLK], dB[BLK], dC[BLK];
     for (int64_t l = 0; l < nl; ++l) {
         const int64_t b = b0 + l;
         (void)b;
-        for (int q = 0; q < 9; ++q) Gs[q][l] = PL[(K * 24 + 12 + q) * BLK + l];
-        for (int q = 0; q < 3; ++q) gs[q][l] = PL[(K * 24 + 21 + q) * BLK + l];
+        for (int q = 0; q < 9; ++q) Gs[q][l] = PL[(K * NPL + 9 + q) * BLK + l];
+        for (int q = 0; q < 3; ++q) gs[q][l] = PL[(K * NPL + 18 + q) * BLK + l];
         for (int q = 0; q < 6; ++q) carry[q][l] = 0;
         ghs[l] = 0;
     }
     for (int64_t j = K - 1; j >= 0; --j) {
         int big = 0;
-#pragma omp simd reduction(+ : big)
+        for (int64_t l = 0; l < nl; ++l) HB[l] = h[(b0 + l) * hs]; /* a strided load would keep the pass scalar */
+#pragma GCC ivdep
         for (int64_t l = 0; l < nl; ++l) {
             const int64_t b = b0 + l;
-            const REAL hb = h[b * hs], w = hb / 6, c = hb * hb / 12;
-            HB[l] = hb;
+            const REAL hb = HB[l], w = hb / 6, c = hb * hb / 12;
             REAL v0[3], u0[3], v1[3], u1[3], vm[3], um[3];
+#pragma GCC unroll 3
             for (int i = 0; i < 3; ++i) {
                 v0[i] = nodes[i * ncs + j * njs + b]; u0[i] = nodes[(3 + i) * ncs + j * njs + b];
                 v1[i] = nodes[i * ncs + (j + 1) * njs + b]; u1[i] = nodes[(3 + i) * ncs + (j + 1) * njs + b];
@@ -214,16 +233,19 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
             }
             REAL c1[3], c2[3], bu[3];
             cross3(u0, v1, c1); cross3(u1, v0, c2); cross3(u0, u1, bu);
+#pragma GCC unroll 3
             for (int i = 0; i < 3; ++i) {
                 RH[i][l] = (v0[i] + 4 * vm[i] + v1[i]) * w + c * (c1[i] - c2[i]);
                 PH[i][l] = (u0[i] + 4 * um[i] + u1[i]) * w + c * bu[i];
             }
             const REAL t2 = PH[0][l] * PH[0][l] + PH[1][l] * PH[1][l] + PH[2][l] * PH[2][l];
             REAL sa = (REAL)CA[7], sb = (REAL)CB[7], sc = (REAL)CC[7];
+#pragma GCC unroll 7
             for (int k = 6; k >= 0; --k) {
                 sa = sa * t2 + (REAL)CA[k]; sb = sb * t2 + (REAL)CB[k]; sc = sc * t2 + (REAL)CC[k];
             }
             REAL da = 7 * (REAL)CA[7], db = 7 * (REAL)CB[7], dc = 7 * (REAL)CC[7];
+#pragma GCC unroll 6
             for (int k = 6; k >= 1; --k) {
                 da = da * t2 + k * (REAL)CA[k]; db = db * t2 + k * (REAL)CB[k]; dc = dc * t2 + k * (REAL)CC[k];
             }
@@ -243,22 +265,28 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
 #pragma GCC ivdep /* the auto-vectorizer: omp simd made the lane-private arrays scatter stores */
         for (int64_t l = 0; l < nl; ++l) {
             const int64_t b = b0 + l;
-            const REAL *Pj = PL + j * 24 * BLK + l, *Pn = Pj + 24 * BLK; /* component c at [c * BLK] */
+            const REAL *Pj = PL + j * NPL * BLK + l; /* component c at [c * BLK] */
             const REAL hb = HB[l], w = hb / 6, c = hb * hb / 12;
-            REAL A[9], bt[3], Ab[9], bb[3], dp[3], G[9], g[3], R[9], Rn[9], gRb[9], gpb[3];
+            REAL Ab[9], bb[3], G[9], g[3], R[9], gRb[9], gpb[3];
             for (int q = 0; q < 9; ++q) {
-                G[q] = Gs[q][l]; R[q] = Pj[q * BLK]; Rn[q] = Pn[q * BLK]; gRb[q] = Pj[(12 + q) * BLK];
+                G[q] = Gs[q][l]; R[q] = Pj[q * BLK]; gRb[q] = Pj[(9 + q) * BLK];
             }
             for (int q = 0; q < 3; ++q) {
-                g[q] = gs[q][l]; dp[q] = Pn[(9 + q) * BLK] - Pj[(9 + q) * BLK]; gpb[q] = Pj[(21 + q) * BLK];
+                g[q] = gs[q][l]; gpb[q] = Pj[(18 + q) * BLK];
             }
+            /* the segment transform exp(Omega) = (A, bt), as chain_range computes it */
+            const REAL px = PH[0][l], py = PH[1][l], pz = PH[2][l], cAl = cA[l], cBl = cB[l], cCl = cC[l];
+            const REAL A[9] = {1 - cBl * (py * py + pz * pz), cBl * px * py - cAl * pz, cBl * px * pz + cAl * py,
+                               cBl * px * py + cAl * pz, 1 - cBl * (px * px + pz * pz), cBl * py * pz - cAl * px,
+                               cBl * px * pz - cAl * py, cBl * py * pz + cAl * px, 1 - cBl * (px * px + py * py)};
+            const REAL r0 = RH[0][l], r1 = RH[1][l], r2 = RH[2][l];
+            const REAL e0 = py * r2 - pz * r1, e1 = pz * r0 - px * r2, e2 = px * r1 - py * r0;
+            const REAL f0 = py * e2 - pz * e1, f1 = pz * e0 - px * e2, f2 = px * e1 - py * e0;
+            const REAL bt[3] = {r0 + cBl * e0 + cCl * f0, r1 + cBl * e1 + cCl * f1, r2 + cBl * e2 + cCl * f2};
             for (int i = 0; i < 3; ++i) {
-                bt[i] = R[i] * dp[0] + R[3 + i] * dp[1] + R[6 + i] * dp[2];
                 bb[i] = R[i] * g[0] + R[3 + i] * g[1] + R[6 + i] * g[2]; /* gb = R^T Gp */
-                for (int k = 0; k < 3; ++k) {
-                    A[3 * i + k] = R[i] * Rn[k] + R[3 + i] * Rn[3 + k] + R[6 + i] * Rn[6 + k];
+                for (int k = 0; k < 3; ++k)
                     Ab[3 * i + k] = R[i] * G[k] + R[3 + i] * G[3 + k] + R[6 + i] * G[6 + k]; /* gA = R^T GR */
-                }
             }
             for (int i = 0; i < 3; ++i)
                 for (int k = 0; k < 3; ++k)
@@ -329,7 +357,7 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
         if (gp0)
             for (int q = 0; q < 3; ++q) gp0[b * 3 + q] = gs[q][l];
     }
-    free(PL);
+    if (!work) free(PL);
 }
 
 void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t ncs, int64_t njs, const REAL *mids,
@@ -339,10 +367,11 @@ void tdcr_pose_chain_backward(int64_t B, int64_t K, const REAL *nodes, int64_t n
                               REAL *restrict gR0, int nthreads)
 {
     const int64_t nblk = (B + BLK - 1) / BLK;
+    (void)ps;
 #pragma omp parallel for num_threads(nthreads) schedule(dynamic, 4)
     for (int64_t blk = 0; blk < nblk; ++blk) {
         const int64_t b0 = blk * BLK, nl = B - b0 < BLK ? B - b0 : BLK;
-        chain_backward_block(b0, nl, K, nodes, ncs, njs, mids, mcs, mjs, h, hs, Rs, ps, K + 1, gR, gp, K + 1, g_nodes,
-                             B, g_mids, gh, gR0, NULL);
+        chain_backward_block(b0, nl, K, nodes, ncs, njs, mids, mcs, mjs, h, hs, Rs, K + 1, gR, gp, K + 1, NULL,
+                             NULL, 0, g_nodes, B, g_mids, gh, gR0, NULL, NULL);
     }
 }
