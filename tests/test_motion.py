@@ -93,3 +93,52 @@ def test_plan_has_the_motion_and_exit_3(tmp_path, capsys):
     code = main(["plan", "--ckpt", str(ck), "--context", "0.3,0.0,0.125,0.02,0.02,1"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 3 and len([e for e in err if e.startswith("tdcr:") and "warning" not in e]) == 1
+
+
+def test_motion_readings_equal_the_full_query():
+    """The motion's penetration readings query the environment only where the 1-Lipschitz bound
+    leaves a node possibly in the tissue (planning/motion._readings); they equal the full
+    step-by-step query (tasks/clearance.body_depths) exactly, centerline and tube, on a motion
+    that enters and leaves a sphere and beside a wall, two rows with their own environments."""
+    from tdcr_torch.planning.motion import _readings
+    from tdcr_torch.tasks.clearance import body_depths
+    from tdcr_torch.tasks.geometry import Sphere
+
+    robot = TendonRobot("paper_plane")
+    t = torch.linspace(0, 1, 53, **D)[:, None]
+    qa = torch.tensor([6.0, 0.0, 0.0, 3.0, 0.0], **D)
+    qb = torch.tensor([0.0, 4.0, 2.0, 0.0, 0.0], **D)
+    Qs = torch.stack((qa + t * (qb - qa), qb + t * (qa - qb) * 0.5))  # (2, 53, 5)
+    mid = robot.fk(Qs[0, 26]).positions[6]
+    envs = [Sphere(mid + torch.tensor([0.0, 0.001, 0.0], **D), 0.002), _wall()]
+    for radius in (None, 1e-3):
+        settings = ClearanceSettings(radius=radius)
+        cen, tube = _readings(robot, Qs, envs, settings)
+        ref_c, ref_t, _ = body_depths(robot, Qs.reshape(-1, 5), [e for e in envs for _ in range(53)], settings)
+        # to the FK's rounding: one batch of 106 here, 53 per environment there (1e-17 m)
+        assert torch.allclose(cen, ref_c.reshape(2, 53), rtol=0, atol=1e-15), radius
+        assert torch.allclose(tube, ref_t.reshape(2, 53), rtol=0, atol=1e-15), radius
+        assert float(cen[0].max()) > 5e-4 and float((cen[0] == 0).double().mean()) > 0.05  # enters and leaves
+        assert float(cen[1].max()) > 1e-3
+
+
+def test_a_jumping_segment_is_bridged_over_the_surface():
+    """Across the crease of two overlapping spheres the foot points jump from one to the other;
+    the segment is bridged there and projected again (8 rounds), so it runs down into the crease
+    (within 0.25 mm of the union; 0.17 mm measured) instead of keeping the straight line between
+    its ends' feet (2.2 mm off); the waypoints' feet stay, the steps stay even."""
+    from tdcr_torch.planning.motion import motion_path, surface_path
+    from tdcr_torch.tasks.geometry import Sphere, SphereUnion
+
+    a, b = torch.tensor([0.1, 0.0, 0.1], **D), torch.tensor([0.1, 0.03, 0.1], **D)
+    env = SphereUnion([Sphere(a, 0.02), Sphere(b, 0.02)])
+    W = torch.stack((a + torch.tensor([-0.021, -0.005, 0.0], **D), b + torch.tensor([-0.021, 0.005, 0.0], **D)))
+    path, idx = motion_path(W[None], 1e-3)
+    on = surface_path(path, idx, [env], 1e-3)[0]
+    feet = env.closest_point(W)[0]
+    assert torch.allclose(on[idx], feet, atol=1e-12)
+    chord = feet[0] + torch.linspace(0, 1, len(on), **D)[:, None] * (feet[1] - feet[0])
+    assert float(env.distance(chord).max()) > 2e-3  # what the straight line would leave
+    assert float(env.distance(on).max()) < 2.5e-4, float(env.distance(on).max())
+    steps = torch.linalg.vector_norm(on[1:] - on[:-1], dim=-1)
+    assert float(steps.max() - steps.min()) < 0.15 * float(steps.mean())

@@ -41,7 +41,7 @@ from torch import Tensor
 
 from ..robot import TendonRobot
 from ..robot.ik import solve_ik
-from ..tasks.clearance import ClearanceSettings, DepthBound, body_depths, clearest_start, keep_clear
+from ..tasks.clearance import ClearanceSettings, DepthBound, clearest_start, keep_clear
 
 __all__ = ["ClearanceSettings", "Motion", "motion_path", "surface_path", "execute_motion"]  # ClearanceSettings: tasks.clearance
 
@@ -113,14 +113,23 @@ def motion_path(waypoints: Tensor, step: float = 1e-3) -> tuple[Tensor, Tensor]:
     return path, torch.tensor(idx)
 
 
+BRIDGE_ROUNDS = 8  # surface_path: how often a bridged segment is projected onto the surface again
+
+
 def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) -> Tensor:
     """The motion's targets ``path (B, T, 3)`` (:func:`motion_path`) on the surfaces ``envs``
     (one per row): every point, the waypoints included, replaced by its continuous foot point on
     the surface (:meth:`~tdcr_torch.tasks.geometry.Surface.follow`), so the tip traces over the
-    tissue through the waypoints' foot points instead of cutting chords through it. A segment
-    whose foot points jump (a step longer than ``2 step`` m: the straight segment runs through a
-    gap of the surface, as between two spheres) keeps the straight line between its end points'
-    feet. A path on a plane through points on it is unchanged. One query per environment."""
+    tissue through the waypoints' foot points instead of cutting chords through it. Where the
+    foot points of a segment jump (a step longer than ``2 step`` m: the closest point crosses
+    from one part of the surface to another, as across the gap between two spheres or over a
+    ridge of a mesh), the jump is bridged by the straight line between the feet on either side
+    and the segment's polyline of feet is resampled evenly by arc length (its steps stay equal;
+    the waypoints' feet stay where they are); a segment whose feet wander off (their polyline
+    more than 1.5 times the straight line between its ends) keeps that straight line. A path on
+    a plane through points on it is unchanged. One query per environment."""
+    from ..tasks.base import polyline_length, resample_polyline
+
     idx = waypoint_steps.tolist()
     out = path.clone()
     for b, env in enumerate(envs):
@@ -129,8 +138,19 @@ def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) 
             lo, hi = idx[j], idx[j + 1]
             seg = feet[lo:hi + 1]
             if hi > lo and float(torch.linalg.vector_norm(seg[1:] - seg[:-1], dim=-1).max()) > 2 * step:
-                f = torch.arange(hi - lo + 1, dtype=path.dtype, device=path.device)[:, None] / (hi - lo)
-                feet[lo:hi + 1] = feet[lo] + f * (feet[hi] - feet[lo])
+                chord = float(torch.linalg.vector_norm(seg[-1] - seg[0]))
+                if float(polyline_length(seg)) <= 1.5 * chord + 2 * step:
+                    for _ in range(BRIDGE_ROUNDS):  # the bridged polyline's points projected again, bridged again
+                        seg = resample_polyline(seg.clone(), hi - lo + 1)
+                        again = env.follow(seg)[0].to(path)
+                        again[0], again[-1] = seg[0], seg[-1]
+                        if float(polyline_length(again)) > 1.5 * chord + 2 * step:
+                            break
+                        seg = again
+                    feet[lo:hi + 1] = resample_polyline(seg.clone(), hi - lo + 1)
+                else:
+                    f = torch.arange(hi - lo + 1, dtype=path.dtype, device=path.device)[:, None] / (hi - lo)
+                    feet[lo:hi + 1] = feet[lo] + f * (feet[hi] - feet[lo])
         out[b] = feet
     return out
 
@@ -163,11 +183,46 @@ def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, to
     return torch.stack(Q, 1), torch.stack(clipped, 1)
 
 
-def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings) -> tuple[Tensor, Tensor]:
-    """Centerline and tube penetration ``(B, T)`` of motions ``Qs (B, T, n_q)``."""
+def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every: int = 8) -> tuple[Tensor, Tensor]:
+    """Centerline and tube penetration ``(B, T)`` of motions ``Qs (B, T, n_q)`` (row ``b`` in
+    ``envs[b]``), what :func:`~tdcr_torch.tasks.clearance.body_depths` gives step by step, with
+    the environment queried only where a node may be in the tissue: every node at every
+    ``every``-th step (and the last), then a node at another step only where its depth bound,
+    the nearest queried step's depth plus the node's distance from where it was then (a signed
+    distance is 1-Lipschitz, as :class:`~tdcr_torch.tasks.clearance.DepthBound`), exceeds ``−r``
+    (r the tube radius). A node left out is at least ``r`` clear, so it adds nothing to either
+    reading: the readings are exact."""
     B, T = Qs.shape[:2]
-    cen, tb, _ = body_depths(robot, Qs.reshape(-1, robot.n_q), [e for e in envs for _ in range(T)], settings)
-    return cen.reshape(B, T), tb.reshape(B, T)
+    res = robot.fk(Qs.reshape(-1, robot.n_q), check_bounds=False)
+    S = res.positions.shape[-2]
+    pos = res.positions.double().reshape(B, T, S, 3)
+    s = res.s.double().expand(B * T, S).reshape(B, T, S)
+    checked = (s >= settings.margins.base) & (s <= s[..., -1:] - settings.margins.tip)
+    radius = float(robot.spec.collision_radius or 0.0) if settings.radius is None else float(settings.radius)
+    anchors = torch.unique(torch.cat((torch.arange(0, T, every), torch.tensor([T - 1]))))
+    near = anchors[torch.searchsorted(anchors, torch.arange(T)).clamp(max=len(anchors) - 1)]  # a queried step >= t
+    before = anchors[(torch.searchsorted(anchors, torch.arange(T), right=True) - 1).clamp(min=0)]  # one <= t
+    near = torch.where((near - torch.arange(T)).abs() <= (torch.arange(T) - before).abs(), near, before)
+    val = torch.full((B, T, S), -torch.inf, dtype=torch.float64, device=pos.device)
+    groups: dict[int, list[int]] = {}
+    for b, e in enumerate(envs):
+        groups.setdefault(id(e), []).append(b)
+    for rows in groups.values():
+        r = torch.tensor(rows)
+        val[r[:, None], anchors] = envs[rows[0]].signed_depth(pos[r][:, anchors]).to(val)
+    bound = val[:, near] + torch.linalg.vector_norm(pos - pos[:, near], dim=-1)
+    is_anchor = torch.zeros(T, dtype=torch.bool)
+    is_anchor[anchors] = True
+    ask = checked & (bound > -radius) & ~is_anchor[None, :, None]
+    val = torch.where(is_anchor[None, :, None], val, bound)
+    for rows in groups.values():
+        r = torch.tensor(rows)
+        m = torch.zeros_like(ask)
+        m[r] = ask[r]
+        if bool(m.any()):
+            val[m] = envs[rows[0]].signed_depth(pos[m]).to(val)
+    top = torch.where(checked, val, torch.full_like(val, -torch.inf)).amax(-1)
+    return top.clamp_min(0.0).to(Qs), (top + radius).clamp_min(0.0).to(Qs)
 
 
 @torch.no_grad()
