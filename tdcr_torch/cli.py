@@ -12,7 +12,7 @@
     tdcr context --task pleural --scan FILE [--scan-scale 0.001] [--start x,y,z] [--out k.json]  # κ from a scan
     tdcr evaluate --ckpt PATH --data DIR [--split test] --out eval.json   # the paper's metric, the authors' way
     tdcr teleop --task eight --out data/mine --n 20 [--headless] [--udp-port 9870]  # record in the browser / UDP
-    tdcr experiments table1|fig3|fig5|all|robot|nonlinear [--quick] [--out reports]  # the paper's experiments
+    tdcr experiments table1|fig3|fig5|all|robot|nonlinear|motion [--quick] [--out reports]  # the paper's experiments
                              # (all), with controls; robot: training through the robot; nonlinear: the ablation line
     tdcr pipeline [--task eight] [--out runs/pipeline]   # the main job: demos -> 3 models -> test -> plan
     tdcr sweep --data data/eight --model all [--out sweep.csv]   # hyperparameter grids, validation selection
@@ -395,7 +395,8 @@ def _parser() -> argparse.ArgumentParser:
                          "local solve, which from rest stalls at the zero-tension bound for about half the eights)")
     ex = sub.add_parser("experiments", help="the paper's experiments with controls and repeated runs; reports/")
     ex.add_argument("name", help="table1 | fig3 | fig5 | all (the three) | robot (tip MSE vs training through the "
-                                 "robot) | nonlinear (the ablation line, a task whose context acts nonlinearly)")
+                                 "robot) | nonlinear (the ablation line, a task whose context acts nonlinearly) | motion "
+                                 "(tip MSE vs training for the whole motion and the body)")
     ex.add_argument("--quick", action="store_true", help="a small version (CI): 2 seeds, fewer epochs and contexts")
     ex.add_argument("--out", default="reports", help="report folder (default reports)")
     ex.add_argument("--quiet", action="store_true")

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 
 import pytest
 import torch
@@ -181,3 +182,27 @@ def test_recorded_context_start_beside_the_nominal(tmp_path, monkeypatch):
             for (m, a, s, i) in by if m == "linear_ols"]
     assert max(diff) > 1e-4  # the start the model sees changes what it plans
     assert "(recorded start)" in (tmp_path / "rep" / "table1.md").read_text()
+
+
+def test_motion_experiment_scores_the_whole_motion(tmp_path, monkeypatch):
+    """`tdcr experiments motion` (issue 19 §5), shrunk to one task and seed: both variants train,
+    every test context is also executed as the planner's continuous motion, and the rows carry
+    the motion's readings (Fréchet to the recorded path, off-surface distance, body penetration,
+    tip steps) beside the waypoint score; the report has the paired table."""
+    import dataclasses
+
+    from tdcr_torch.apps.experiments import specs
+    from tdcr_torch.apps.experiments.specs import MOTION_COLUMNS, Budget
+
+    tiny = Budget(1, 1, 0, 20, (8,), {"double_sphere": 10}, {"double_sphere": 2}, ((2, 128),))
+    spec = dataclasses.replace(specs.SPECS["motion"], tasks=("double_sphere",), budgets=(tiny, tiny))
+    monkeypatch.setitem(specs.SPECS, "motion", spec)
+    run_experiment("motion", tmp_path / "rep", quick=True, progress=False, cache=tmp_path / "cache")
+    rows = list(csv.DictReader((tmp_path / "rep" / "motion.csv").open()))
+    assert {r["model"] for r in rows} == {"mlp_tip", "mlp_motion"} and len(rows) == 4
+    for r in rows:
+        vals = {c: float(r[c]) for c in MOTION_COLUMNS}
+        assert all(math.isfinite(v) and v >= 0 for v in vals.values()), vals
+        assert 0 < vals["motion_max_tip_step_m"] < 2.5e-3 and vals["motion_frechet_to_demo_m"] > 0
+    md = (tmp_path / "rep" / "motion.md").read_text()
+    assert "Δ mlp_motion − mlp_tip" in md and "motion Fréchet to the demonstration" in md

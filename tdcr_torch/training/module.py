@@ -62,6 +62,9 @@ class TrajectoryLearner(pl.LightningModule):
         validate_executed: ``False`` skips executed curves during fitting altogether (sweeps).
         lambda_config, lambda_exec: weights of the configuration-space and execution losses
             (:mod:`tdcr_torch.training.robot_loss`; 0 = the tip MSE alone). Networks only.
+        lambda_motion, lambda_body: weights of the whole motion's and the body's losses (the same
+            module; they read the training demonstrations' recorded paths and their task's
+            environments), ``motion_points``: the points L_motion puts between waypoints.
         ik: the differentiable IK's settings for those losses (``mode``, ``warm_start``, ``tol``,
             ``max_iter``, ``steps``, ``every_n_steps``, ``unreachable_tol``; see
             :class:`~tdcr_torch.training.robot_loss.IKSettings`).
@@ -71,6 +74,7 @@ class TrajectoryLearner(pl.LightningModule):
     def __init__(self, model: TrajectoryModel | Callable[[int, int], TrajectoryModel], lr: float = 1e-3,
                  weight_decay: float = 0.0, executed_every_n_epochs: int = 0, validate_executed: bool = True,
                  lambda_config: float = 0.0, lambda_exec: float = 0.0, ik: dict | None = None,
+                 lambda_motion: float = 0.0, lambda_body: float = 0.0, motion_points: int = 2,
                  context_dim: int | None = None, n_waypoints: int | None = None,
                  task_info: TaskInfo | dict | None = None, optimizer: OptimizerCallable | None = None):
         super().__init__()
@@ -85,10 +89,12 @@ class TrajectoryLearner(pl.LightningModule):
                              f"{weight_decay}, {executed_every_n_epochs}")
         from .robot_loss import IKSettings, check_weights
 
-        check_weights(lambda_config, lambda_exec)
-        if (lambda_config or lambda_exec) and model.closed_form:
-            raise ValueError(f"lambda_config, lambda_exec: the robot losses train networks; {type(model).__name__} "
-                             "is solved in closed form")
+        check_weights(lambda_config, lambda_exec, lambda_motion, lambda_body)
+        if (lambda_config or lambda_exec or lambda_motion or lambda_body) and model.closed_form:
+            raise ValueError(f"lambda_config, lambda_exec, lambda_motion, lambda_body: the robot losses train networks; "
+                             f"{type(model).__name__} is solved in closed form")
+        if isinstance(motion_points, bool) or not isinstance(motion_points, int) or motion_points < 0:
+            raise ValueError(f"motion_points: must be an integer >= 0, got {motion_points!r}")
         self._ik = IKSettings.from_dict(ik, "ik")
         self.model = model
         self._objective = None
@@ -142,17 +148,34 @@ class TrajectoryLearner(pl.LightningModule):
             self.model.fit(X.to(self.device), T.to(self.device))
         else:
             self.model.set_scaling(X.to(self.device), T.to(self.device))
-            self._objective = self.objective(getattr(dm, "train_q", None))
+            self._objective = self.objective(getattr(dm, "train_q", None), getattr(dm, "train_demos", None), X)
 
-    def objective(self, train_q=None):
+    def objective(self, train_q=None, train_demos=None, train_contexts=None):
         """The training objective (:class:`~tdcr_torch.training.robot_loss.RobotObjective`; the
-        robot is built only when a robot term is on)."""
+        robot is built only when a robot term is on). L_motion reads ``train_demos``' recorded
+        paths, L_body the environments of the checkpoint's task at ``train_contexts``."""
         from .robot_loss import RobotObjective
 
         h = self.hparams
-        on = h.lambda_config > 0 or h.lambda_exec > 0
+        lm, lb = h.get("lambda_motion", 0.0), h.get("lambda_body", 0.0)
+        on = h.lambda_config > 0 or h.lambda_exec > 0 or lm > 0 or lb > 0
+        k = int(h.get("motion_points", 2))
+        paths = envs = None
+        if lm > 0:
+            if not train_demos:
+                raise ValueError("lambda_motion: needs the training demonstrations (a DemoDataModule)")
+            M = self.model.n_waypoints
+            paths = torch.stack([d.keyframes((M - 1) * (k + 1) + 1) for d in train_demos])
+        if lb > 0 or (lm > 0 and self.task_info is not None and self.task_info.task_config):
+            from ..tasks import task_from_dict  # the body's tissue; the surface the motion lies on
+
+            if self.task_info is None or not self.task_info.task_config or train_contexts is None:
+                raise ValueError("lambda_body: needs the task's config and the training contexts (from the data)")
+            task = task_from_dict(self.task_info.task_config, "task_info.task_config")
+            envs = [task.environment(c) for c in task.check_context(train_contexts.double().cpu())]
         return RobotObjective(self.robot() if on else None, h.lambda_config, h.lambda_exec, self._ik,
-                              train_q if on else None)
+                              train_q if on else None, lambda_motion=lm, lambda_body=lb, motion_points=k,
+                              train_paths=paths, train_envs=envs)
 
     def configure_optimizers(self):
         """``optimizer(params)`` when one is given, else Adam with ``lr`` and ``weight_decay``;

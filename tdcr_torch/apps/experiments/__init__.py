@@ -1,4 +1,4 @@
-"""``tdcr experiments table1|fig3|fig5|all|robot|nonlinear [--quick]``: the paper's experiments on the persona
+"""``tdcr experiments table1|fig3|fig5|all|robot|nonlinear|motion [--quick]``: the paper's experiments on the persona
 demonstrations, scored by the authors' metrics (:mod:`tdcr_torch.evaluation.metrics`), with
 controls, several runs, and reports (CSV, PNG, markdown, per-context JSON) in ``reports/``.
 
@@ -16,6 +16,15 @@ controls, several runs, and reports (CSV, PNG, markdown, per-context JSON) in ``
   run holds out the last fifth of its D demonstrations and keeps the epoch with the lowest
   validation tip MSE (checked every 20 epochs), the same rule for every variant; scored by the
   authors' metrics and the share of unreachable waypoints (executed IK error above 1 mm).
+* **motion** (not one of the paper's; not in ``all``): the trajectory network trained on the tip
+  MSE alone (``mlp_tip``) against the same network trained for the whole motion and the body
+  (``mlp_motion``: + L_motion + L_body, ``configs/<task>/mlp_motion.yaml``), on the three tasks at
+  D = 20 over 5 dataset seeds (the protocols of Fig. 3 and Fig. 5), selected as in **robot**;
+  every test context is executed as the planner does, the waypoints (the paper's score) and the
+  whole path as a continuous motion, scored by
+  :func:`~tdcr_torch.evaluation.metrics.motion_metrics` (the motion's Fréchet to the held-out
+  demonstration's recorded path, off-surface distance, body penetration, tip steps) with paired
+  per-seed differences.
 * **nonlinear** (not one of the paper's; not in ``all``): the models on the ablation line
   (:mod:`tdcr_torch.tasks.ablation`), a task whose context acts nonlinearly, at D ∈ {10, 20, 40},
   with its gate (the ideal keyframes' affine residual against the demonstrations' spread).

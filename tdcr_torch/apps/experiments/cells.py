@@ -59,6 +59,19 @@ def cells(spec, budget, cache: Path, pool=None, figures: list | None = None):
         yield from _score(spec, budget, task, robot, metric, test, runs, base, figure)
 
 
+def _motion_scores(task, robot, W, q0, contexts, demo_tips) -> dict:
+    """Per row the readings of :func:`~tdcr_torch.evaluation.metrics.motion_metrics` for the
+    waypoints ``W (n, M, 3)`` executed as one batched continuous motion
+    (:func:`~tdcr_torch.planning.motion.execute_motion`, the planner's: steps of 1 mm, the
+    clearance term on) from ``q0 (n, n_q)``, against the demonstrations' recorded paths."""
+    from ...evaluation.metrics import motion_metrics
+    from ...planning.motion import execute_motion
+
+    envs = [task.environment(k) for k in contexts]
+    mo = execute_motion(robot, W, q0, environment=envs)
+    return motion_metrics(task, contexts, mo, demo_tips)
+
+
 def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict, figure):
     """Execute every run's waypoints for the test contexts in one batched IK call, score them and
     yield a row per run and context."""
@@ -68,6 +81,8 @@ def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict,
     K_all, T_all = test.contexts.repeat(len(runs), 1), test.keyframes.repeat(len(runs), 1, 1)
     s_all = metric(K_all, E_all, T_all)
     extra_all = metric.secondary(K_all, E_all, T_all)
+    if spec.motion:  # the whole motion from the first waypoint's configuration, as the planner runs it
+        extra_all.update(_motion_scores(task, robot, W, q_all[:, 0], K_all, test.tips * len(runs)))
     for r_i, r in enumerate(runs):
         sl = slice(r_i * n, (r_i + 1) * n)
         s, E, err, q = s_all[sl], E_all[sl], err_all[sl], q_all[sl]

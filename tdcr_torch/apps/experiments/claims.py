@@ -192,7 +192,10 @@ def write_claims(out: str | Path = "reports") -> Path:
              ["- [Training through the robot](robot.md) (`tdcr experiments robot`, not one of the paper's): tip MSE "
               "alone vs + L_config / L_exec"] if (out / "robot.md").exists() else []) + (
              ["- [The ablation line](nonlinear.md) (`tdcr experiments nonlinear`, not one of the paper's): a task whose "
-              "context acts nonlinearly, and which model learns it"] if (out / "nonlinear.md").exists() else []) + [
+              "context acts nonlinearly, and which model learns it"] if (out / "nonlinear.md").exists() else []) + (
+             ["- [Training for the whole motion and the body](motion.md) (`tdcr experiments motion`, not one of the "
+              "paper's): tip MSE alone vs + L_motion + L_body, the planner's continuous motion scored"]
+             if (out / "motion.md").exists() else []) + [
              "", "## Claims", "",
              "Each claim is a paired comparison over dataset seeds (the same demonstrations and test contexts): "
              "per seed, each model's mean over test contexts and network initialisations (initialisations "

@@ -43,6 +43,9 @@ UNREACHABLE_M = 1e-3  # an executed waypoint missed by more than this (m) is unr
 #: the robot experiment's variants: (L_config on, L_exec on), weights from configs/<task>/mlp_robot.yaml
 ROBOT_VARIANTS = {"mlp_tip": (False, False), "mlp_config": (True, False), "mlp_exec": (False, True),
                   "mlp_robot": (True, True)}
+#: the ``motion`` experiment's variants: the tip MSE alone, and with L_motion and L_body
+#: (``configs/<task>/mlp_motion.yaml``)
+MOTION_VARIANTS = {"mlp_tip": False, "mlp_motion": True}
 
 
 @dataclass
@@ -190,16 +193,34 @@ def _predictor(K, T, hp_state) -> Callable:
     return lambda k: net(k.float()).detach().double()
 
 
-def robot_settings(task_name: str) -> dict:
-    """``lambda_config``, ``lambda_exec``, ``ik`` and ``lr`` of the shipped
-    ``configs/<task>/mlp_robot.yaml`` (the one place those values live)."""
+def robot_settings(task_name: str, config: str = "mlp_robot") -> dict:
+    """The robot terms' weights (``lambda_config``, ``lambda_exec``, ``lambda_motion``,
+    ``lambda_body``), ``motion_points``, ``ik`` and ``lr`` of the shipped
+    ``configs/<task>/<config>.yaml`` (``mlp_robot`` or ``mlp_motion``: the one place those values live)."""
     import yaml
 
     from ...utils.resources import shipped_config
 
-    m = yaml.safe_load(shipped_config(f"{task_name}/mlp_robot").read_text())["model"]
-    return {"lambda_config": float(m.get("lambda_config", 0.0)), "lambda_exec": float(m.get("lambda_exec", 0.0)),
-            "ik": dict(m.get("ik") or {}), "lr": float(m.get("lr", 0.003))}
+    m = yaml.safe_load(shipped_config(f"{task_name}/{config}").read_text())["model"]
+    return {**{k: float(m.get(k, 0.0)) for k in ("lambda_config", "lambda_exec", "lambda_motion", "lambda_body")},
+            "motion_points": int(m.get("motion_points", 2)), "ik": dict(m.get("ik") or {}),
+            "lr": float(m.get("lr", 0.003))}
+
+
+def variant_settings(task_name: str, variant: str) -> dict:
+    """The settings of a ``robot`` or ``motion`` experiment variant: the shipped config's, with
+    the weights of the terms the variant leaves out set to 0 (:data:`ROBOT_VARIANTS`,
+    :data:`MOTION_VARIANTS`)."""
+    if variant in ROBOT_VARIANTS:
+        cfg = robot_settings(task_name, "mlp_robot")
+        on_c, on_e = ROBOT_VARIANTS[variant]
+        cfg.update(lambda_config=cfg["lambda_config"] if on_c else 0.0, lambda_exec=cfg["lambda_exec"] if on_e else 0.0,
+                   lambda_motion=0.0, lambda_body=0.0)
+    else:
+        cfg = robot_settings(task_name, "mlp_motion")
+        if not MOTION_VARIANTS[variant]:
+            cfg.update(lambda_config=0.0, lambda_exec=0.0, lambda_motion=0.0, lambda_body=0.0)
+    return cfg
 
 
 @functools.lru_cache(maxsize=None)
@@ -207,25 +228,42 @@ def _worker_robot(name: str):
     return TendonRobot(name)
 
 
+@functools.lru_cache(maxsize=None)
+def _worker_task(name: str):
+    from ...tasks import load_task
+
+    return load_task(name)
+
+
 def _train_robot_network(task_name: str, robot_name: str, train: Split, val: Split, variant: str, seed: int,
                          epochs: int) -> tuple:
-    """One network of the ``robot`` experiment (a worker-process job, one thread): the project
-    recipe (standardized, Adam, full batch) on the objective of
-    :class:`~tdcr_torch.training.robot_loss.RobotObjective` with the variant's terms on, keeping
-    the state with the lowest validation tip MSE (every 20 epochs and at the end). Returns
-    ``(hparams, state_dict, stats)``."""
+    """One network of the ``robot`` or ``motion`` experiment (a worker-process job, one thread):
+    the project recipe (standardized, Adam, full batch) on the objective of
+    :class:`~tdcr_torch.training.robot_loss.RobotObjective` with the variant's terms on
+    (:func:`variant_settings`), keeping the state with the lowest validation tip MSE (every 20
+    epochs and at the end). Returns ``(hparams, state_dict, stats)``."""
+    from ...tasks.base import resample_polyline
     from ...training.robot_loss import RobotObjective
 
     torch.set_num_threads(1)
     torch.manual_seed(seed)
-    cfg = robot_settings(task_name)
-    on_c, on_e = ROBOT_VARIANTS[variant]
-    lam_c, lam_e = (cfg["lambda_config"] if on_c else 0.0), (cfg["lambda_exec"] if on_e else 0.0)
+    cfg = variant_settings(task_name, variant)
+    lam = {k: cfg[k] for k in ("lambda_config", "lambda_exec", "lambda_motion", "lambda_body")}
     K, T = train.contexts, train.keyframes
     net = TrajectoryNetwork(K.shape[1], T.shape[1], depth=2, width=128, standardize=True)
     net.set_scaling(K, T)
-    robot = _worker_robot(robot_name) if (lam_c or lam_e) else None
-    obj = RobotObjective(robot, lam_c, lam_e, cfg["ik"], train.q if robot is not None else None)
+    on = any(v > 0 for v in lam.values())
+    robot = _worker_robot(robot_name) if on else None
+    paths = envs = None
+    k = cfg["motion_points"]
+    if lam["lambda_motion"] > 0:
+        paths = torch.stack([resample_polyline(t, (T.shape[1] - 1) * (k + 1) + 1) for t in train.tips])
+    if lam["lambda_body"] > 0 or lam["lambda_motion"] > 0:  # the body's tissue, the surface the motion lies on
+        task = _worker_task(task_name)
+        envs = [task.environment(c) for c in K]
+    obj = RobotObjective(robot, lam["lambda_config"], lam["lambda_exec"], cfg["ik"], train.q if on else None,
+                         lambda_motion=lam["lambda_motion"], lambda_body=lam["lambda_body"], motion_points=k,
+                         train_paths=paths, train_envs=envs)
     res = train_network(net, K, T, lr=cfg["lr"], epochs=epochs, seed=seed, objective=obj, q=train.q,
                         validation=(val.contexts, val.keyframes), validate_every=20)
     stats = {"train_s": res.train_s, "best_epoch": res.epoch, "val_tip_mse": res.val_tip_mse,

@@ -27,18 +27,20 @@ class Split:
     """Demonstrations of one split: ``contexts (n, k)``, ``keyframes (n, M, 3)`` (m), the
     recorded configurations at the keyframes ``q (n, M, n_q)`` (or ``None``), and the contexts
     with the recorded start (:meth:`~tdcr_torch.tasks.base.Task.recorded_context`)
-    ``recorded (n, k)`` (or ``None``)."""
+    ``recorded (n, k)`` (or ``None``), and the recorded tip paths ``tips`` (``n`` of ``(T_i, 3)``,
+    m; or ``None``): the whole motions the motion experiment trains on and scores against."""
 
     contexts: torch.Tensor
     keyframes: torch.Tensor
     q: torch.Tensor | None = None
     recorded: torch.Tensor | None = None
+    tips: list | None = None
 
     def rows(self, start: int, stop: int) -> "Split":
         """Demonstrations ``start:stop`` (nested subsets of one pool: the first D)."""
         sl = slice(start, stop)
         return Split(self.contexts[sl], self.keyframes[sl], None if self.q is None else self.q[sl],
-                     None if self.recorded is None else self.recorded[sl])
+                     None if self.recorded is None else self.recorded[sl], None if self.tips is None else self.tips[sl])
 
     def inputs(self, context_start: str = "nominal") -> torch.Tensor:
         """The contexts a model sees under ``context_start`` (:data:`CONTEXT_STARTS`)."""
@@ -52,7 +54,7 @@ class Split:
 
     def seen_as(self, context_start: str) -> "Split":
         """This split with :meth:`inputs` as its contexts (what a model trains on)."""
-        return Split(self.inputs(context_start), self.keyframes, self.q, self.recorded)
+        return Split(self.inputs(context_start), self.keyframes, self.q, self.recorded, self.tips)
 
 
 def _canonical(config) -> str:
@@ -86,7 +88,8 @@ def dataset(task_name: str, seed: int, budget, cache: Path, progress: bool = Fal
 
     def split(demos):
         K, T = torch.stack([d.context for d in demos]), torch.stack([d.keyframes(M) for d in demos])
-        return Split(K, T, torch.stack([d.keyframe_q(M, rot) for d in demos]), task.recorded_context(K, T[:, 0]))
+        return Split(K, T, torch.stack([d.keyframe_q(M, rot) for d in demos]), task.recorded_context(K, T[:, 0]),
+                     [d.tip.double() for d in demos])
     return task, split(tr), split(te)
 
 

@@ -9,8 +9,13 @@ from typing import Callable
 from ...evaluation.plots import plot_score_bars, plot_scores_against_d
 from . import controls, tables
 
-__all__ = ["Budget", "ExperimentSpec", "FULL", "QUICK", "ROBOT_FULL", "ROBOT_QUICK", "NONLINEAR_FULL",
+__all__ = ["Budget", "ExperimentSpec", "FULL", "QUICK", "ROBOT_FULL", "ROBOT_QUICK", "MOTION_FULL", "MOTION_QUICK",
+           "MOTION_COLUMNS", "NONLINEAR_FULL",
            "NONLINEAR_QUICK", "ARCHS", "SPECS", "EXPERIMENTS", "PAPER"]
+
+#: the motion readings (:func:`~tdcr_torch.evaluation.metrics.motion_metrics`) a motion experiment's rows carry
+MOTION_COLUMNS = ("motion_frechet_to_demo_m", "motion_off_surface_m", "motion_max_tip_step_m", "motion_max_error_m",
+                  "body_penetration_m", "body_penetration_tube_m", "motion_share_penetrating")
 
 ARCHS = ((2, 16), (2, 32), (2, 64), (2, 128), (3, 32), (3, 64), (3, 128))
 
@@ -39,6 +44,11 @@ NONLINEAR_FULL = Budget(10, 1, 3000, 400, (10, 20, 40), {"ablation": 40}, {"abla
 NONLINEAR_QUICK = Budget(2, 1, 150, 60, (10,), {"ablation": 12}, {"ablation": 4}, ((2, 128),))
 ROBOT_FULL = Budget(5, 1, 0, 400, (10, 20, 50), {"eight": 50, "double_sphere": 50, "pleural": 50},
                     {"eight": 50, "double_sphere": 10, "pleural": 10}, ((2, 128),))
+#: the motion experiment: the paper's D = 20 on the protocols of Fig. 3 and Fig. 5 (their caches)
+MOTION_FULL = Budget(5, 1, 0, 400, (20,), {"eight": 50, "double_sphere": 20, "pleural": 20},
+                     {"eight": 50, "double_sphere": 10, "pleural": 10}, ((2, 128),))
+MOTION_QUICK = Budget(2, 1, 0, 40, (10,), {"eight": 12, "double_sphere": 12, "pleural": 12},
+                      {"eight": 3, "double_sphere": 3, "pleural": 3}, ((2, 128),))
 ROBOT_QUICK = Budget(2, 1, 0, 60, (10,), {"eight": 12, "double_sphere": 12, "pleural": 12},
                      {"eight": 4, "double_sphere": 4, "pleural": 4}, ((2, 128),))
 
@@ -81,6 +91,8 @@ class ExperimentSpec:
         context_starts: the contexts the models see (:data:`~.data.CONTEXT_STARTS`): the nominal
             start, and where listed the authors' recorded one, whose runs are reported beside
             as ``<model> (recorded start)``.
+        motion: every run's waypoints are also executed as the planner's continuous motion and
+            scored by :func:`~tdcr_torch.evaluation.metrics.motion_metrics` (the columns it names).
     """
 
     name: str
@@ -98,6 +110,7 @@ class ExperimentSpec:
     report: Callable
     paper: bool = True
     context_starts: tuple[str, ...] = ("nominal",)
+    motion: bool = False
 
     def budget(self, quick: bool) -> Budget:
         return self.budgets[1 if quick else 0]
@@ -133,6 +146,12 @@ SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
                    lambda summ, path, title: plot_scores_against_d(summ, path, title,
                                                                    models=tuple(controls.ROBOT_VARIANTS)),
                    tables.robot_table, paper=False),
+    ExperimentSpec("motion", "training for the whole motion and the body: tip MSE alone vs + L_motion + L_body",
+                   ("eight", "double_sphere", "pleural"), tuple(controls.MOTION_VARIANTS), (MOTION_FULL, MOTION_QUICK),
+                   _d_grid, _archs_default, controls.robot_runs, False, None,
+                   ("unreachable_share", "train_s", "best_epoch", "val_tip_mse", *MOTION_COLUMNS),
+                   lambda summ, path, title: plot_score_bars(summ, path, title),
+                   tables.motion_table, paper=False, motion=True),
 )}
 EXPERIMENTS = tuple(SPECS)
 PAPER = tuple(n for n, s in SPECS.items() if s.paper)  # what ``all`` runs

@@ -146,3 +146,92 @@ def robot_table(spec, rows, summ, budget, png, shots, cache=None) -> list[str]:
                      f"{1e3 * s['median']:.2f} | {d} | {100 * unr:.1f} % | {s['ik_misses']} / {s['contexts']} | "
                      f"{ts:.1f} | {ep:.0f} |")
     return lines + ["", f"![{spec.name}]({png.name})", ""]
+
+
+#: the motion report's readings: (row key, heading, per-context reduction over a seed's contexts)
+_MOTION_READINGS = (
+    ("score_m", "waypoint score (mm)", "mean"),
+    ("motion_frechet_to_demo_m", "motion Fréchet to the demonstration (mm)", "mean"),
+    ("motion_off_surface_m", "largest distance off the surface (mm)", "max"),
+    ("body_penetration_m", "body penetration, centerline (mm)", "max"),
+    ("body_penetration_tube_m", "body penetration, tube (mm)", "max"),
+    ("motion_share_penetrating", "motion with the body > 0.5 mm in the tissue (%)", "mean"),
+    ("motion_max_tip_step_m", "largest tip step (mm)", "max"),
+)
+
+
+def motion_table(spec, rows, summ, budget, png, shots, cache=None) -> list[str]:
+    """The motion experiment: per task and reading, each variant's value (per dataset seed the
+    mean or the largest over the test contexts, then mean ± std over seeds) and the paired
+    per-seed difference of ``mlp_motion`` to ``mlp_tip`` with its 95 % interval and verdict
+    (lower is better for every reading)."""
+    from ...tasks.clearance import PENETRATION_LIMIT
+    from .controls import variant_settings
+    from .stats import paired, verdict
+
+    cfg = {t: variant_settings(t, "mlp_motion") for t in spec.tasks}
+    lines = [
+        "The trajectory network (2×128, standardized, Adam, full batch, "
+        f"{budget.project_epochs} epochs) on the tip MSE alone (`mlp_tip`) and with the whole motion's "
+        "and the body's terms of `tdcr_torch/training/robot_loss.py` (`mlp_motion`: + λ_motion L_motion + "
+        "λ_body L_body, through the differentiable IK and FK), the settings of `configs/<task>/mlp_motion.yaml` (" +
+        "; ".join(f"{t}: λ_motion = {c['lambda_motion']:g}, λ_body = {c['lambda_body']:g}, "
+                  f"{c['motion_points']} points per segment" for t, c in cfg.items()) +
+        "; the weights set a priori, not tuned). Each run trains on the first 4/5 of its D demonstrations and "
+        "keeps the epoch with the lowest tip MSE on the last 1/5 (every 20 epochs), the same rule for both "
+        "variants. Every test context's waypoints are executed as the planner does: the waypoints by IK from "
+        "rest (the paper's score), and the whole path as the continuous motion of "
+        "`planning/motion.execute_motion` (1 mm steps on the tissue's surface, the clearance term on) from "
+        "the first waypoint's configuration. Readings per context (`evaluation/metrics.motion_metrics`): "
+        "the motion's discrete Fréchet to the held-out demonstration's whole recorded path (both resampled "
+        "to 200 points by arc length), the largest distance of the executed tip from the surface, the body's "
+        f"largest penetration (centerline; tube of the spec's collision radius), the share of steps with "
+        f"the centerline deeper than {1e3 * PENETRATION_LIMIT:g} mm, the largest tip step. Per dataset seed "
+        "the mean (score, Fréchet, share) or the largest (the others) over its test contexts; Δ: `mlp_motion` "
+        "− `mlp_tip` on the same seed and contexts, 95 % Student-t interval over the seeds; `holds`: the "
+        "interval lies below 0 (mlp_motion better), `does not hold`: above 0.", ""]
+    for task in spec.tasks:
+        Ds = sorted({int(r["n_demos"]) for r in rows if r["task"] == task})
+        for D in Ds:
+            per: dict[str, dict[int, list]] = {}
+            for r in rows:
+                if r["task"] == task and int(r["n_demos"]) == D:
+                    per.setdefault(r["model"], {}).setdefault(int(r["dataset_seed"]), []).append(r)
+            if not per:
+                continue
+            n_ctx = max(len(v) for m in per.values() for v in m.values())
+            lines += [f"**{task}**, D = {D} ({len(next(iter(per.values())))} seeds × {n_ctx} test contexts)", "",
+                      "| reading | " + " | ".join(spec.models) + " | Δ mlp_motion − mlp_tip [95 %] | verdict |",
+                      "|---|" + "---|" * len(spec.models) + "---|---|"]
+            for key, head, red in _MOTION_READINGS:
+                scale = 100.0 if key == "motion_share_penetrating" else 1e3
+                vals = {}
+                for m in spec.models:
+                    vals[m] = {s: float((np.mean if red == "mean" else np.max)([x[key] for x in v]))
+                               for s, v in per.get(m, {}).items() if all(key in x for x in v)}
+                cells = [(f"{scale * np.mean(list(v.values())):.2f} ± {scale * np.std(list(v.values())):.2f}"
+                          if v else "–") for v in vals.values()]
+                a, b = vals.get("mlp_motion", {}), vals.get("mlp_tip", {})
+                if set(a) & set(b):
+                    p = paired(a, b)
+                    d, vd = p.text(scale, "").replace("  ", " ").strip(), verdict([p], below=True)
+                else:
+                    d, vd = "–", "–"
+                lines.append(f"| {head} | " + " | ".join(cells) + f" | {d} | {vd} |")
+            fit = []
+            for m in spec.models:  # per run (seed): the selected epoch's validation tip RMS and the training time
+                runs = [v[0] for v in per.get(m, {}).values()]
+                if runs and all("val_tip_mse" in x for x in runs):
+                    rms = [1e3 * float(x["val_tip_mse"]) ** 0.5 for x in runs]
+                    fit.append(f"{m} {np.mean(rms):.2f} ± {np.std(rms):.2f} mm at epoch "
+                               f"{np.mean([float(x['best_epoch']) for x in runs]):.0f}, "
+                               f"{np.mean([float(x['train_s']) for x in runs]):.0f} s")
+            if fit:
+                lines += ["", "Validation tip RMS at the selected epoch, that epoch and the training time (mean over "
+                          "seeds): " + "; ".join(fit) + "."]
+            pen = {m: sum(int(x["body_penetration_m"] > PENETRATION_LIMIT) for v in per.get(m, {}).values() for x in v)
+                   for m in spec.models}
+            tot = {m: sum(len(v) for v in per.get(m, {}).values()) for m in spec.models}
+            lines += ["", "Plans whose body enters the tissue by more than 0.5 mm: " +
+                      ", ".join(f"{m} {pen[m]} of {tot[m]}" for m in spec.models) + ".", ""]
+    return lines + [f"![{spec.name}]({png.name})", ""]
