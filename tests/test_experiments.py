@@ -185,7 +185,7 @@ def test_recorded_context_start_beside_the_nominal(tmp_path, monkeypatch):
 
 
 def test_motion_experiment_scores_the_whole_motion(tmp_path, monkeypatch):
-    """`tdcr experiments motion` (issue 19 §5), shrunk to one task and seed: both variants train,
+    """`tdcr experiments motion` (issue 19 §4, §5), shrunk to one task and seed: the variants train,
     every test context is also executed as the planner's continuous motion, and the rows carry
     the motion's readings (Fréchet to the recorded path, off-surface distance, body penetration,
     tip steps) beside the waypoint score; the report has the paired table."""
@@ -199,7 +199,10 @@ def test_motion_experiment_scores_the_whole_motion(tmp_path, monkeypatch):
     monkeypatch.setitem(specs.SPECS, "motion", spec)
     run_experiment("motion", tmp_path / "rep", quick=True, progress=False, cache=tmp_path / "cache")
     rows = list(csv.DictReader((tmp_path / "rep" / "motion.csv").open()))
-    assert {r["model"] for r in rows} == {"mlp_tip", "mlp_motion"} and len(rows) == 4
+    assert {r["model"] for r in rows} == {"mlp_tip", "mlp_motion", "mlp_tip_m33"} and len(rows) == 6
+    per = json.loads((tmp_path / "rep" / "motion_contexts.json").read_text())
+    dense = [r for r in per if r["model"] == "mlp_tip_m33"]
+    assert len(dense) == 2 and all(len(r["executed"]) == 5 for r in dense)  # scored at 5 keyframes of its 33
     for r in rows:
         vals = {c: float(r[c]) for c in MOTION_COLUMNS}
         assert all(math.isfinite(v) and v >= 0 for v in vals.values()), vals

@@ -18,7 +18,8 @@ controls, several runs, and reports (CSV, PNG, markdown, per-context JSON) in ``
   authors' metrics and the share of unreachable waypoints (executed IK error above 1 mm).
 * **motion** (not one of the paper's; not in ``all``): the trajectory network trained on the tip
   MSE alone (``mlp_tip``) against the same network trained for the whole motion and the body
-  (``mlp_motion``: + L_motion + L_body, ``configs/<task>/mlp_motion.yaml``), on the three tasks at
+  (``mlp_motion``: + L_motion + L_body, ``configs/<task>/mlp_motion.yaml``) and the tip-only
+  network predicting a denser curve (``mlp_tip_m33``: 33 waypoints, the task's M among them), on the three tasks at
   D = 20 over 5 dataset seeds (the protocols of Fig. 3 and Fig. 5), selected as in **robot**;
   every test context is executed as the planner does, the waypoints (the paper's score) and the
   whole path as a continuous motion, scored by

@@ -59,30 +59,53 @@ def cells(spec, budget, cache: Path, pool=None, figures: list | None = None):
         yield from _score(spec, budget, task, robot, metric, test, runs, base, figure)
 
 
-def _motion_scores(task, robot, W, q0, contexts, demo_tips) -> dict:
-    """Per row the readings of :func:`~tdcr_torch.evaluation.metrics.motion_metrics` for the
-    waypoints ``W (n, M, 3)`` executed as one batched continuous motion
-    (:func:`~tdcr_torch.planning.motion.execute_motion`, the planner's: steps of 1 mm, the
-    clearance term on) from ``q0 (n, n_q)``, against the demonstrations' recorded paths."""
+def _at_keyframes(w, M: int):
+    """A run's waypoints ``(n, m, 3)`` at the task's ``M`` keyframes: all of them, or every
+    ``(m − 1) / (M − 1)``-th of a denser curve (:data:`~.controls.DENSE_WAYPOINTS`)."""
+    m = w.shape[1]
+    if m == M:
+        return w
+    if (m - 1) % (M - 1):
+        raise ValueError(f"waypoints: {m} points do not contain the task's {M} keyframes")
+    return w[:, ::(m - 1) // (M - 1)]
+
+
+def _motion_scores(task, robot, preds: list, q0, contexts, demo_tips) -> dict:
+    """Per row (runs in order, ``n`` test contexts each) the readings of
+    :func:`~tdcr_torch.evaluation.metrics.motion_metrics` for every run's waypoints ``preds[r]
+    (n, m_r, 3)`` executed as continuous motions (:func:`~tdcr_torch.planning.motion.execute_motion`,
+    the planner's: steps of 1 mm on the surface, the clearance term on; one batch per number of
+    waypoints) from ``q0 (len(preds) n, n_q)``, against the demonstrations' recorded paths."""
     from ...evaluation.metrics import motion_metrics
     from ...planning.motion import execute_motion
 
-    envs = [task.environment(k) for k in contexts]
-    mo = execute_motion(robot, W, q0, environment=envs)
-    return motion_metrics(task, contexts, mo, demo_tips)
+    n = len(contexts)
+    groups: dict[int, list[int]] = {}
+    for i, w in enumerate(preds):
+        groups.setdefault(w.shape[1], []).append(i)
+    out: dict = {}
+    for idx in groups.values():
+        rows = torch.cat([torch.arange(i * n, (i + 1) * n) for i in idx])
+        K = contexts.repeat(len(idx), 1)
+        mo = execute_motion(robot, torch.cat([preds[i] for i in idx]), q0[rows],
+                            environment=[task.environment(k) for k in K])
+        for key, v in motion_metrics(task, K, mo, demo_tips * len(idx)).items():
+            out.setdefault(key, torch.full((len(preds) * n,), float("nan"), dtype=torch.float64))[rows] = v.double()
+    return out
 
 
 def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict, figure):
     """Execute every run's waypoints for the test contexts in one batched IK call, score them and
     yield a row per run and context."""
     n = len(test.contexts)
-    W = torch.cat([r.predict(test.inputs(r.start)) for r in runs])
+    preds = [r.predict(test.inputs(r.start)) for r in runs]
+    W = torch.cat([_at_keyframes(w, test.keyframes.shape[1]) for w in preds])
     q_all, E_all, err_all = execute_from_rest(robot, W)
     K_all, T_all = test.contexts.repeat(len(runs), 1), test.keyframes.repeat(len(runs), 1, 1)
     s_all = metric(K_all, E_all, T_all)
     extra_all = metric.secondary(K_all, E_all, T_all)
     if spec.motion:  # the whole motion from the first waypoint's configuration, as the planner runs it
-        extra_all.update(_motion_scores(task, robot, W, q_all[:, 0], K_all, test.tips * len(runs)))
+        extra_all.update(_motion_scores(task, robot, preds, q_all[:, 0], test.contexts, test.tips))
     for r_i, r in enumerate(runs):
         sl = slice(r_i * n, (r_i + 1) * n)
         s, E, err, q = s_all[sl], E_all[sl], err_all[sl], q_all[sl]

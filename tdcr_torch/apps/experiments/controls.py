@@ -45,7 +45,11 @@ ROBOT_VARIANTS = {"mlp_tip": (False, False), "mlp_config": (True, False), "mlp_e
                   "mlp_robot": (True, True)}
 #: the ``motion`` experiment's variants: the tip MSE alone, and with L_motion and L_body
 #: (``configs/<task>/mlp_motion.yaml``)
-MOTION_VARIANTS = {"mlp_tip": False, "mlp_motion": True}
+MOTION_VARIANTS = {"mlp_tip": False, "mlp_motion": True, "mlp_tip_m33": False}
+#: a variant that predicts a denser curve than the task's M waypoints: trained on the
+#: demonstrations' keyframes at that many points (every ``(m − 1) / (M − 1)``-th is one of the
+#: task's M keyframes, so its waypoint score reads those); its motion runs through all of them
+DENSE_WAYPOINTS = {"mlp_tip_m33": 33}
 
 
 @dataclass
@@ -300,16 +304,19 @@ def paper_runs(task, train: Split, D: int, seed: int, budget, jobs, spec) -> lis
 
 
 def robot_runs(task, train: Split, D: int, seed: int, budget, jobs, spec) -> list[Run]:
-    """The four variants of :data:`ROBOT_VARIANTS` on the first ``D`` training demonstrations:
+    """The variants of the spec (:data:`ROBOT_VARIANTS`, :data:`MOTION_VARIANTS`; a variant of
+    :data:`DENSE_WAYPOINTS` on keyframes at its number of points) on the first ``D`` training demonstrations:
     each trains on the first 4/5 and keeps the epoch with the lowest tip MSE on the last 1/5 (a
     job of ``jobs.pool`` started now; the runs predict once it is done)."""
     n_val = max(1, D // 5)
     tr, va = train.rows(0, D - n_val), train.rows(D - n_val, D)
     out = []
     for variant in spec.models:
-        args = (task.name, task.robot, tr, va, variant, 1000 * seed, budget.project_epochs)
+        trv, vav = (tr, va) if variant not in DENSE_WAYPOINTS else (tr.dense(DENSE_WAYPOINTS[variant]),
+                                                                     va.dense(DENSE_WAYPOINTS[variant]))
+        args = (task.name, task.robot, trv, vav, variant, 1000 * seed, budget.project_epochs)
         fut = jobs.pool.submit(_train_robot_network, *args) if jobs.pool is not None else None
-        p = _Pending(tr.contexts, tr.keyframes,
+        p = _Pending(trv.contexts, trv.keyframes,
                      (lambda f=fut: f.result()) if fut is not None else (lambda a=args: _train_robot_network(*a)))
         out.append(Run(variant, "2x128", 0, p, p.stats))
     return out

@@ -42,6 +42,16 @@ class Split:
         return Split(self.contexts[sl], self.keyframes[sl], None if self.q is None else self.q[sl],
                      None if self.recorded is None else self.recorded[sl], None if self.tips is None else self.tips[sl])
 
+    def dense(self, m: int) -> "Split":
+        """This split with its keyframes at ``m`` points of the recorded tip paths (equally spaced
+        in arc length, as the task's keyframes) and no keyframe configurations."""
+        from ...tasks.base import resample_polyline
+
+        if self.tips is None:
+            raise ValueError("dense: this split has no recorded tip paths")
+        return Split(self.contexts, torch.stack([resample_polyline(t, m) for t in self.tips]), None, self.recorded,
+                     self.tips)
+
     def inputs(self, context_start: str = "nominal") -> torch.Tensor:
         """The contexts a model sees under ``context_start`` (:data:`CONTEXT_STARTS`)."""
         if context_start not in CONTEXT_STARTS:

@@ -146,7 +146,7 @@ SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
                    lambda summ, path, title: plot_scores_against_d(summ, path, title,
                                                                    models=tuple(controls.ROBOT_VARIANTS)),
                    tables.robot_table, paper=False),
-    ExperimentSpec("motion", "training for the whole motion and the body: tip MSE alone vs + L_motion + L_body",
+    ExperimentSpec("motion", "the whole motion: tip MSE alone vs + L_motion + L_body, and a denser curve (M = 33)",
                    ("eight", "double_sphere", "pleural"), tuple(controls.MOTION_VARIANTS), (MOTION_FULL, MOTION_QUICK),
                    _d_grid, _archs_default, controls.robot_runs, False, None,
                    ("unreachable_share", "train_s", "best_epoch", "val_tip_mse", *MOTION_COLUMNS),

@@ -187,9 +187,12 @@ def motion_table(spec, rows, summ, budget, png, shots, cache=None) -> list[str]:
         "to 200 points by arc length), the largest distance of the executed tip from the surface, the body's "
         f"largest penetration (centerline; tube of the spec's collision radius), the share of steps with "
         f"the centerline deeper than {1e3 * PENETRATION_LIMIT:g} mm, the largest tip step. Per dataset seed "
-        "the mean (score, Fréchet, share) or the largest (the others) over its test contexts; Δ: `mlp_motion` "
+        "the mean (score, Fréchet, share) or the largest (the others) over its test contexts; Δ: a variant "
         "− `mlp_tip` on the same seed and contexts, 95 % Student-t interval over the seeds; `holds`: the "
-        "interval lies below 0 (mlp_motion better), `does not hold`: above 0.", ""]
+        "interval lies below 0 (the variant better), `does not hold`: above 0. `mlp_tip_m33`: the tip-only "
+        "network predicting 33 waypoints (the demonstrations' keyframes at 33 points, every 4th one of the "
+        "task's 9; the double sphere's 5 → 33, every 8th), its waypoint score read at those, its motion "
+        "through all 33: how much of the motion's error at the paper's M is the waypoints' spacing.", ""]
     for task in spec.tasks:
         Ds = sorted({int(r["n_demos"]) for r in rows if r["task"] == task})
         for D in Ds:
@@ -200,9 +203,11 @@ def motion_table(spec, rows, summ, budget, png, shots, cache=None) -> list[str]:
             if not per:
                 continue
             n_ctx = max(len(v) for m in per.values() for v in m.values())
+            base, others = spec.models[0], spec.models[1:]
             lines += [f"**{task}**, D = {D} ({len(next(iter(per.values())))} seeds × {n_ctx} test contexts)", "",
-                      "| reading | " + " | ".join(spec.models) + " | Δ mlp_motion − mlp_tip [95 %] | verdict |",
-                      "|---|" + "---|" * len(spec.models) + "---|---|"]
+                      "| reading | " + " | ".join(spec.models) + " | " +
+                      " | ".join(f"Δ {o} − {base} [95 %], verdict" for o in others) + " |",
+                      "|---|" + "---|" * (len(spec.models) + len(others))]
             for key, head, red in _MOTION_READINGS:
                 scale = 100.0 if key == "motion_share_penetrating" else 1e3
                 vals = {}
@@ -211,13 +216,14 @@ def motion_table(spec, rows, summ, budget, png, shots, cache=None) -> list[str]:
                                for s, v in per.get(m, {}).items() if all(key in x for x in v)}
                 cells = [(f"{scale * np.mean(list(v.values())):.2f} ± {scale * np.std(list(v.values())):.2f}"
                           if v else "–") for v in vals.values()]
-                a, b = vals.get("mlp_motion", {}), vals.get("mlp_tip", {})
-                if set(a) & set(b):
-                    p = paired(a, b)
-                    d, vd = p.text(scale, "").replace("  ", " ").strip(), verdict([p], below=True)
-                else:
-                    d, vd = "–", "–"
-                lines.append(f"| {head} | " + " | ".join(cells) + f" | {d} | {vd} |")
+                for o in others:
+                    a, b = vals.get(o, {}), vals.get(base, {})
+                    if set(a) & set(b):
+                        p = paired(a, b)
+                        cells.append(f"{p.text(scale, '').replace('  ', ' ').strip()}, {verdict([p], below=True)}")
+                    else:
+                        cells.append("–")
+                lines.append(f"| {head} | " + " | ".join(cells) + " |")
             fit = []
             for m in spec.models:  # per run (seed): the selected epoch's validation tip RMS and the training time
                 runs = [v[0] for v in per.get(m, {}).values()]
