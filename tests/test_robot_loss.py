@@ -150,19 +150,26 @@ def test_settings_errors():
         RobotObjective(None, 0.0, -1.0)
 
 
-def test_fit_through_the_robot(tmp_path, robot_eight):
-    """`tdcr fit --config eight/mlp_robot` trains through the robot: the terms are logged, the
-    configuration loss falls, and the checkpoint loads with weights_only and plans."""
-    runs = tmp_path / "runs"
-    args = ["fit", "--config", "eight/mlp_robot", "--data.data_dir", str(robot_eight),
-            "--trainer.logger.init_args.save_dir", str(runs), "--trainer.enable_progress_bar", "false",
-            "--trainer.max_epochs", "40", "--model.executed_every_n_epochs", "0", "--model.model.width", "32"]
-    assert main(args) == 0
+def _fit_logged(tmp_path, data, config: str, epochs: int):
+    """`tdcr fit --config <config>` on ``data`` (a 32-wide network, no executed curves): the last
+    checkpoint and its TensorBoard events, loaded."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    runs = tmp_path / "runs"
+    args = ["fit", "--config", config, "--data.data_dir", str(data),
+            "--trainer.logger.init_args.save_dir", str(runs), "--trainer.enable_progress_bar", "false",
+            "--trainer.max_epochs", str(epochs), "--model.executed_every_n_epochs", "0", "--model.model.width", "32"]
+    assert main(args) == 0
     ck = sorted(runs.rglob("last.ckpt"))[0]
     ev = EventAccumulator(str(ck.parent.parent))
     ev.Reload()
+    return ck, ev
+
+
+def test_fit_through_the_robot(tmp_path, robot_eight):
+    """`tdcr fit --config eight/mlp_robot` trains through the robot: the terms are logged, the
+    configuration loss falls, and the checkpoint loads with weights_only and plans."""
+    ck, ev = _fit_logged(tmp_path, robot_eight, "eight/mlp_robot", 40)
     tags = set(ev.Tags()["scalars"])
     assert {"train/tip_mse", "train/config", "train/exec", "train/unreachable", "train/ik_error"} <= tags, tags
     cfg = [e.value for e in ev.Scalars("train/config")]
@@ -209,7 +216,7 @@ def test_warm_start_with_known_tip_and_jacobian(plane):
 # ---------------------------------------------------------------- the whole motion and the body (issue 19 §5)
 
 def test_densify_closed_form():
-    from tdcr_torch.training.robot_loss import densify
+    from tdcr_torch.tasks.base import densify
 
     x = torch.tensor([[[0.0, 0, 0], [3.0, 0, 0], [3.0, 6.0, 0]]], dtype=torch.float64)
     d = densify(x, 2)
@@ -307,7 +314,7 @@ def test_motion_loss_reads_the_executed_path(plane):
     q = torch.tensor([[2.0, 0.0, 1.0, 3.0, 0.1], [2.2, 0.2, 1.0, 2.8, 0.1], [2.4, 0.4, 1.0, 2.6, 0.1]],
                      dtype=torch.float64)
     T = plane.fk(q).tip[None]  # (1, 3, 3)
-    from tdcr_torch.training.robot_loss import densify
+    from tdcr_torch.tasks.base import densify
 
     path = densify(T, 3)
     ik = {"warm_start": "demo", "tol": 1e-10, "max_iter": 40}
@@ -335,16 +342,7 @@ def test_fit_for_the_motion_and_the_body(tmp_path, robot_eight):
     """`tdcr fit --config eight/mlp_motion` trains on L_motion and L_body (the recorded paths of
     the data module's demonstrations, the environments of the checkpoint's task): both terms are
     logged and the motion term falls; the checkpoint plans."""
-    runs = tmp_path / "runs"
-    args = ["fit", "--config", "eight/mlp_motion", "--data.data_dir", str(robot_eight),
-            "--trainer.logger.init_args.save_dir", str(runs), "--trainer.enable_progress_bar", "false",
-            "--trainer.max_epochs", "30", "--model.executed_every_n_epochs", "0", "--model.model.width", "32"]
-    assert main(args) == 0
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    ck = sorted(runs.rglob("last.ckpt"))[0]
-    ev = EventAccumulator(str(ck.parent.parent))
-    ev.Reload()
+    ck, ev = _fit_logged(tmp_path, robot_eight, "eight/mlp_motion", 30)
     tags = set(ev.Tags()["scalars"])
     assert {"train/tip_mse", "train/motion", "train/body"} <= tags, tags
     mo = [e.value for e in ev.Scalars("train/motion")]

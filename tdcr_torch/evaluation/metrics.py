@@ -46,7 +46,7 @@ from ..planning.execute import execute_waypoints
 from ..robot import TendonRobot
 from dataclasses import dataclass
 
-from ..tasks.base import Task, resample_polyline
+from ..tasks.base import Task, densify, resample_polyline
 from ..tasks.clearance import PENETRATION_LIMIT
 from .frechet import frechet
 
@@ -278,10 +278,7 @@ def dense_execution(robot: TendonRobot, task: Task, contexts: Tensor, q: Tensor,
     "off_surface_m": (n,), "dense": (n, P, 3)}``
     with ``P = per_segment (M − 1) + 1`` (every ``per_segment``-th point is an executed tip)."""
     n, M, nq = q.shape
-    dq = robot.q_difference(q[:, 1:], q[:, :-1])
-    s = torch.linspace(0, 1, per_segment + 1, dtype=q.dtype)[:-1]
-    Q = (q[:, :-1, None] + s[None, None, :, None] * dq[:, :, None]).reshape(n, -1, nq)
-    Q = robot.wrap_q(torch.cat((Q, q[:, -1:]), 1))
+    Q = robot.wrap_q(densify(q, per_segment - 1, robot.q_difference))
     with torch.no_grad():
         dense = robot.fk(Q.reshape(-1, nq).to(robot.dtype), check_bounds=False).tip.double().reshape(n, -1, 3)
     P = dense.shape[1]

@@ -41,7 +41,7 @@ from torch import Tensor
 
 from ..robot import TendonRobot
 from ..robot.ik import solve_ik
-from ..tasks.clearance import ClearanceSettings, DepthBound, clearest_start, keep_clear
+from ..tasks.clearance import ClearanceSettings, DepthBound, clearest_start, env_groups, keep_clear
 
 __all__ = ["ClearanceSettings", "Motion", "motion_path", "surface_path", "execute_motion"]  # ClearanceSettings: tasks.clearance
 
@@ -197,17 +197,15 @@ def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every:
     S = res.positions.shape[-2]
     pos = res.positions.double().reshape(B, T, S, 3)
     s = res.s.double().expand(B * T, S).reshape(B, T, S)
-    checked = (s >= settings.margins.base) & (s <= s[..., -1:] - settings.margins.tip)
-    radius = float(robot.spec.collision_radius or 0.0) if settings.radius is None else float(settings.radius)
+    checked = settings.margins.checked(s)
+    radius = settings.tube_radius(robot)
     anchors = torch.unique(torch.cat((torch.arange(0, T, every), torch.tensor([T - 1]))))
     near = anchors[torch.searchsorted(anchors, torch.arange(T)).clamp(max=len(anchors) - 1)]  # a queried step >= t
     before = anchors[(torch.searchsorted(anchors, torch.arange(T), right=True) - 1).clamp(min=0)]  # one <= t
     near = torch.where((near - torch.arange(T)).abs() <= (torch.arange(T) - before).abs(), near, before)
     val = torch.full((B, T, S), -torch.inf, dtype=torch.float64, device=pos.device)
-    groups: dict[int, list[int]] = {}
-    for b, e in enumerate(envs):
-        groups.setdefault(id(e), []).append(b)
-    for rows in groups.values():
+    groups = env_groups(envs)
+    for rows in groups:
         r = torch.tensor(rows)
         val[r[:, None], anchors] = envs[rows[0]].signed_depth(pos[r][:, anchors]).to(val)
     bound = val[:, near] + torch.linalg.vector_norm(pos - pos[:, near], dim=-1)
@@ -215,7 +213,7 @@ def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every:
     is_anchor[anchors] = True
     ask = checked & (bound > -radius) & ~is_anchor[None, :, None]
     val = torch.where(is_anchor[None, :, None], val, bound)
-    for rows in groups.values():
+    for rows in groups:
         r = torch.tensor(rows)
         m = torch.zeros_like(ask)
         m[r] = ask[r]

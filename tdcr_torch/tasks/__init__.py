@@ -15,7 +15,7 @@ from typing import Any, Mapping
 import yaml
 
 from .ablation import AblationTask
-from .base import ContextField, Protocol, Task, polyline_length, resample_polyline
+from .base import ContextField, Protocol, Task, densify, polyline_length, resample_polyline
 from .double_sphere import DoubleSphereTask
 from .eight import EightTask
 from .config import fail
@@ -25,7 +25,7 @@ from .scene import SceneTask
 
 __all__ = ["Task", "ContextField", "Protocol", "EightTask", "DoubleSphereTask", "PleuralTask", "AblationTask", "SceneTask", "TASKS",
            "load_task", "task_from_dict", "task_class", "Plane", "Sphere", "SphereUnion", "Surface", "TriangleMesh",
-           "resample_polyline", "polyline_length", "parse_transform"]
+           "resample_polyline", "densify", "polyline_length", "parse_transform"]
 
 TASKS = {"eight": EightTask, "double_sphere": DoubleSphereTask, "pleural": PleuralTask, "ablation": AblationTask,
          "scene": SceneTask}

@@ -108,6 +108,19 @@ def resample_polyline(p: Tensor, m: int) -> Tensor:
     return out
 
 
+def densify(x: Tensor, points: int, difference=None) -> Tensor:
+    """``x (..., M, d)`` with ``points`` points put linearly in every segment: ``(..., (M − 1)
+    (points + 1) + 1, d)``, the original rows every ``points + 1``-th. ``difference(b, a)``: the
+    step from ``a`` to ``b`` (default ``b − a``; configurations: ``TendonRobot.q_difference``, β
+    the shorter way round, the caller wrapping the result)."""
+    if points == 0:
+        return x
+    w = torch.linspace(0, 1, points + 2, dtype=x.dtype, device=x.device)[:-1]  # (points + 1,)
+    step = x[..., 1:, :] - x[..., :-1, :] if difference is None else difference(x[..., 1:, :], x[..., :-1, :])
+    inner = (x[..., :-1, None, :] + w[:, None] * step[..., None, :]).flatten(-3, -2)
+    return torch.cat((inner, x[..., -1:, :]), -2)
+
+
 @dataclass
 class Task:
     """Base class. Subclasses set the class attributes and implement the abstract methods.

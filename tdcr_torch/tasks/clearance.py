@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["BodyMargins", "BodyPenetration", "body_penetration", "PENETRATION_LIMIT", "ClearanceSettings",
-           "body_depths", "DepthBound", "keep_clear", "clearest_start"]
+           "env_groups", "body_depths", "DepthBound", "keep_clear", "clearest_start"]
 
 PENETRATION_LIMIT = 5e-4  # m: a body deeper than this in the tissue counts as penetrating
 
@@ -39,6 +39,20 @@ class BodyMargins:
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and v >= 0 and v == v):
                 raise ValueError(f"margins.{k}: must be a length >= 0 (m), got {v!r}")
+
+    def checked(self, s: Tensor) -> Tensor:
+        """Which nodes of exposed arc lengths ``s (..., S)`` (m) are checked: from ``base`` past the
+        base to ``tip`` before the tip (bool, the shape of ``s``)."""
+        return (s >= self.base) & (s <= s[..., -1:] - self.tip)
+
+
+def env_groups(envs: list) -> list[list[int]]:
+    """The rows of ``envs`` (one environment per row) grouped by environment object, in order of
+    first appearance: one depth query per group."""
+    groups: dict[int, list[int]] = {}
+    for b, e in enumerate(envs):
+        groups.setdefault(id(e), []).append(b)
+    return list(groups.values())
 
 
 @dataclass
@@ -80,7 +94,7 @@ def body_penetration(robot, q: Tensor, env, *, radius: float | None = None, marg
     res = robot.fk(q, n_nodes=n_nodes, check_bounds=False) if fk is None else fk
     depth = env.signed_depth(res.positions.double())  # (..., S)
     s = res.s.double()
-    checked = (s >= margins.base) & (s <= s[..., -1:] - margins.tip)
+    checked = margins.checked(s)
     masked = torch.where(checked, depth, torch.full_like(depth, -torch.inf))
     top, worst = masked.max(-1)
     none = ~checked.any(-1)
@@ -109,6 +123,10 @@ class ClearanceSettings:
     margins: BodyMargins = field(default_factory=BodyMargins)
     radius: float | None = None
 
+    def tube_radius(self, robot) -> float:
+        """The tube radius (m): ``radius``, or the robot spec's ``collision_radius`` (0 when unset)."""
+        return float(robot.spec.collision_radius or 0.0) if self.radius is None else float(self.radius)
+
 
 def body_depths(robot, q: Tensor, envs: list, settings: ClearanceSettings):
     """Centerline and tube penetration ``(B,)`` (m) and the tube's signed largest depth ``(B,)``
@@ -118,11 +136,8 @@ def body_depths(robot, q: Tensor, envs: list, settings: ClearanceSettings):
     cen = q.new_zeros(B)
     tube = q.new_zeros(B)
     top = q.new_zeros(B)
-    groups: dict[int, list[int]] = {}
-    for b, e in enumerate(envs):
-        groups.setdefault(id(e), []).append(b)
     parts = []
-    for rows in groups.values():
+    for rows in env_groups(envs):
         r = torch.tensor(rows)
         pen = body_penetration(robot, q[r], envs[rows[0]], radius=settings.radius, margins=settings.margins)
         signed = pen.top + pen.radius
@@ -184,9 +199,9 @@ def _near_rows(robot, q: Tensor, envs: list, settings: ClearanceSettings, bound:
         a = (top > -settings.barrier).nonzero()[:, 0]
         return a, top[a]
     res = robot.fk(q, check_bounds=False)
-    radius = float(robot.spec.collision_radius or 0.0) if settings.radius is None else settings.radius
+    radius = settings.tube_radius(robot)
     s = res.s.double()
-    checked = (s >= settings.margins.base) & (s <= s[..., -1:] - settings.margins.tip)
+    checked = settings.margins.checked(s)
     checked = checked.expand(q.shape[0], -1)
     ids = torch.arange(q.shape[0]) if rows is None else rows.cpu()
     sure = bound.clear_rows(ids, res.positions.double(), checked, settings.barrier + radius)
@@ -195,10 +210,7 @@ def _near_rows(robot, q: Tensor, envs: list, settings: ClearanceSettings, bound:
         return ask, q.new_zeros(0)
     pos = res.positions.double()[ask]
     depth = torch.empty(pos.shape[:2], dtype=torch.float64, device=pos.device)
-    groups: dict[int, list[int]] = {}
-    for j, b in enumerate(ask.tolist()):
-        groups.setdefault(id(envs[b]), []).append(j)
-    for js in groups.values():
+    for js in env_groups([envs[b] for b in ask.tolist()]):
         jt = torch.tensor(js)
         depth[jt] = envs[int(ask[js[0]])].signed_depth(pos[jt])
     bound.update(ids[ask], pos, depth)

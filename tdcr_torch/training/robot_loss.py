@@ -62,8 +62,9 @@ import torch
 from torch import Tensor
 
 from ..robot.modes import BackwardMode, Mode
+from ..tasks.base import densify
 
-__all__ = ["IKSettings", "RobotObjective", "WarmStart", "body_top", "check_weights", "densify", "tip_mse"]
+__all__ = ["IKSettings", "RobotObjective", "WarmStart", "body_top", "check_weights", "tip_mse"]
 
 
 def tip_mse(pred: Tensor, target: Tensor) -> Tensor:
@@ -93,33 +94,19 @@ def check_weights(lambda_config, lambda_exec, lambda_motion=0.0, lambda_body=0.0
     return tuple(out)
 
 
-def densify(x: Tensor, points: int) -> Tensor:
-    """``x (..., M, d)`` with ``points`` points put linearly in every segment: ``(..., (M − 1)
-    (points + 1) + 1, d)``, the original rows every ``points + 1``-th."""
-    if points == 0:
-        return x
-    w = torch.arange(points + 1, dtype=x.dtype, device=x.device) / (points + 1)  # (k,)
-    a, d = x[..., :-1, None, :], (x[..., 1:, :] - x[..., :-1, :])[..., None, :]
-    inner = (a + w[:, None] * d).flatten(-3, -2)
-    return torch.cat((inner, x[..., -1:, :]), -2)
-
-
 def body_top(robot, q: Tensor, envs: list, margins=None) -> Tensor:
     """The body's largest signed depth in the tissue ``(B,)`` (m; negative: clear) of
     configurations ``q (B, n_q)``, row ``b`` against ``envs[b]`` over the checked part of the
     body (:class:`~tdcr_torch.tasks.clearance.BodyMargins`); one FK call for the batch, one depth
     query per distinct environment. Differentiable in ``q``."""
-    from ..tasks.clearance import BodyMargins
+    from ..tasks.clearance import BodyMargins, env_groups
 
     margins = margins or BodyMargins()
     res = robot.fk(q, check_bounds=False)
     s = res.s
-    checked = (s >= margins.base) & (s <= s[..., -1:] - margins.tip)
+    checked = margins.checked(s)
     depth = torch.full(s.shape, -torch.inf, dtype=res.positions.dtype, device=q.device)
-    groups: dict[int, list[int]] = {}
-    for b, e in enumerate(envs):
-        groups.setdefault(id(e), []).append(b)
-    for rows in groups.values():
+    for rows in env_groups(envs):
         r = torch.tensor(rows, device=q.device)
         depth = depth.index_put((r,), envs[rows[0]].signed_depth(res.positions[r]).to(depth))
     return torch.where(checked, depth, torch.full_like(depth, -torch.inf)).amax(-1)
@@ -207,13 +194,9 @@ class RobotObjective:
     def _dense_q(self, q: Tensor) -> Tensor:
         """Configurations ``(..., M, n_q)`` at the motion's points (linear between keyframes,
         ``β`` the shorter way round)."""
-        k = self.motion_points
-        if k == 0:
+        if self.motion_points == 0:
             return q
-        w = torch.arange(k + 1, dtype=q.dtype, device=q.device) / (k + 1)
-        d = self.robot.q_difference(q[..., 1:, :], q[..., :-1, :])[..., None, :]
-        inner = (q[..., :-1, None, :] + w[:, None] * d).flatten(-3, -2)
-        return self.robot.wrap_q(torch.cat((inner, q[..., -1:, :]), -2))
+        return self.robot.wrap_q(densify(q, self.motion_points, self.robot.q_difference))
 
     def _on_surface(self, path: Tensor, index: Tensor) -> Tensor:
         """``path (B, P, 3)``, row ``b`` on the surface of the environment of training row

@@ -41,6 +41,20 @@ static const double CB[8] = {1.0 / 2, -1.0 / 24, 1.0 / 720, -1.0 / 40320, 1.0 / 
 static const double CC[8] = {1.0 / 6, -1.0 / 120, 1.0 / 5040, -1.0 / 362880, 1.0 / 39916800,
                              -1.0 / 6227020800.0, 1.0 / 1307674368000.0, -1.0 / 355687428096000.0};
 
+/* The SE(3) exponential of the twist (rho, phi) from its coefficients A, B, C (of th^2 = |phi|^2):
+ * the rotation T = I + A phi^ + B phi^2 (row-major) and the translation t = rho + B phi x rho +
+ * C phi x (phi x rho). The forward's step and the backward's recomputed segment transform. */
+static inline void se3_exp(REAL px, REAL py, REAL pz, REAL r0, REAL r1, REAL r2, REAL A, REAL Bc, REAL C,
+                           REAL *restrict T, REAL *restrict t)
+{
+    T[0] = 1 - Bc * (py * py + pz * pz); T[1] = Bc * px * py - A * pz; T[2] = Bc * px * pz + A * py;
+    T[3] = Bc * px * py + A * pz; T[4] = 1 - Bc * (px * px + pz * pz); T[5] = Bc * py * pz - A * px;
+    T[6] = Bc * px * pz - A * py; T[7] = Bc * py * pz + A * px; T[8] = 1 - Bc * (px * px + py * py);
+    const REAL c0 = py * r2 - pz * r1, c1 = pz * r0 - px * r2, c2 = px * r1 - py * r0;
+    const REAL d0 = py * c2 - pz * c1, d1 = pz * c0 - px * c2, d2 = px * c1 - py * c0;
+    t[0] = r0 + Bc * c0 + C * d0; t[1] = r1 + Bc * c1 + C * d1; t[2] = r2 + Bc * c2 + C * d2;
+}
+
 /* Configurations lo..hi-1 of the chain, from g_0 = (R0, p0) (p0 NULL: the origin; batch strides
  * r0s, p0s), writing node j of configuration b at Rs + (b S + j) 9 and ps + (b S + j) 3: S >= K + 1
  * is the outputs' node stride (a segment of a longer rod, tdcr_fk_forward). */
@@ -99,14 +113,8 @@ static void chain_range(int64_t lo, int64_t hi, int64_t B, int64_t K, const REAL
             }
 #pragma omp simd
             for (int b = 0; b < n; ++b) { /* g <- g exp(Omega) */
-                const REAL px = phi[0][b], py = phi[1][b], pz = phi[2][b], A = cA[b], Bc = cB[b], C = cC[b];
-                const REAL T[9] = {1 - Bc * (py * py + pz * pz), Bc * px * py - A * pz, Bc * px * pz + A * py,
-                                   Bc * px * py + A * pz, 1 - Bc * (px * px + pz * pz), Bc * py * pz - A * px,
-                                   Bc * px * pz - A * py, Bc * py * pz + A * px, 1 - Bc * (px * px + py * py)};
-                const REAL r0 = rho[0][b], r1 = rho[1][b], r2 = rho[2][b];
-                const REAL c0 = py * r2 - pz * r1, c1 = pz * r0 - px * r2, c2 = px * r1 - py * r0;
-                const REAL d0 = py * c2 - pz * c1, d1 = pz * c0 - px * c2, d2 = px * c1 - py * c0;
-                const REAL t[3] = {r0 + Bc * c0 + C * d0, r1 + Bc * c1 + C * d1, r2 + Bc * c2 + C * d2};
+                REAL T[9], t[3];
+                se3_exp(phi[0][b], phi[1][b], phi[2][b], rho[0][b], rho[1][b], rho[2][b], cA[b], cB[b], cC[b], T, t);
                 REAL Rn[9];
 #pragma GCC unroll 3
                 for (int i = 0; i < 3; ++i) {
@@ -274,15 +282,8 @@ static void chain_backward_block(int64_t b0, int64_t nl, int64_t K, const REAL *
             for (int q = 0; q < 3; ++q) {
                 g[q] = gs[q][l]; gpb[q] = Pj[(18 + q) * BLK];
             }
-            /* the segment transform exp(Omega) = (A, bt), as chain_range computes it */
-            const REAL px = PH[0][l], py = PH[1][l], pz = PH[2][l], cAl = cA[l], cBl = cB[l], cCl = cC[l];
-            const REAL A[9] = {1 - cBl * (py * py + pz * pz), cBl * px * py - cAl * pz, cBl * px * pz + cAl * py,
-                               cBl * px * py + cAl * pz, 1 - cBl * (px * px + pz * pz), cBl * py * pz - cAl * px,
-                               cBl * px * pz - cAl * py, cBl * py * pz + cAl * px, 1 - cBl * (px * px + py * py)};
-            const REAL r0 = RH[0][l], r1 = RH[1][l], r2 = RH[2][l];
-            const REAL e0 = py * r2 - pz * r1, e1 = pz * r0 - px * r2, e2 = px * r1 - py * r0;
-            const REAL f0 = py * e2 - pz * e1, f1 = pz * e0 - px * e2, f2 = px * e1 - py * e0;
-            const REAL bt[3] = {r0 + cBl * e0 + cCl * f0, r1 + cBl * e1 + cCl * f1, r2 + cBl * e2 + cCl * f2};
+            REAL A[9], bt[3]; /* the segment transform exp(Omega), as chain_range computes it */
+            se3_exp(PH[0][l], PH[1][l], PH[2][l], RH[0][l], RH[1][l], RH[2][l], cA[l], cB[l], cC[l], A, bt);
             for (int i = 0; i < 3; ++i) {
                 bb[i] = R[i] * g[0] + R[3 + i] * g[1] + R[6 + i] * g[2]; /* gb = R^T Gp */
                 for (int k = 0; k < 3; ++k)
