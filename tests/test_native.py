@@ -102,6 +102,29 @@ def test_native_routing_equals_reference():
         assert a.shape == b.shape and (a - b).abs().max() < 1e-15
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_native_routing_angles_over_chunks_and_past_the_reduction(dtype):
+    """The kernel's vectorized sin/cos against torch's on the same (rounded) inputs, over 150
+    points (three of its 64-point chunks) and angles from 0 to 3e6 rad (past 1e6 the kernel uses
+    libm): r, ṙ and the backward in s, each within 8 units of its dtype's rounding of the
+    component's largest value."""
+    th = poly_coeffs([(0.3, 20.0, -50.0, 400.0), (2.0, 3e7), (-1.5, -50.0)], dtype=dtype)
+    dist = poly_coeffs([(0.01, -0.01, 0.05), (0.0025,), (0.003, 0.001)], dtype=dtype)
+    s = (torch.rand(3, 150, generator=torch.Generator().manual_seed(7), dtype=torch.float64) * 0.1).to(dtype)
+    assert (th[1, 1] * s).abs().max() > 2e6  # the second tendon's angles pass the reduction's range
+    th64, dist64, s64 = th.double(), dist.double(), s.double()
+    want = kernels.routing_soa(*routing(th64, dist64, s64))
+    got = native.routing_soa(th, dist, s)
+    eps = torch.finfo(dtype).eps
+    for a, b in zip(got, want):
+        assert a.shape == b.shape and ((a.double() - b).abs().amax(-1) <= 8 * eps * b.abs().amax(-1)).all()
+    g = torch.randn(4, 3, 3, 150, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    sr = s64.clone().requires_grad_(True)
+    ref = torch.autograd.grad((torch.stack(kernels.routing_soa(*routing(th64, dist64, sr))) * g).sum(), sr)[0]
+    gs = native.routing_backward(th, dist, s, g.to(dtype))
+    assert ((gs.double() - ref).abs().max() <= 8 * eps * ref.abs().max()).item()
+
+
 @pytest.mark.parametrize("scale", [1.0, 150.0])  # 150: most segments take the sin/cos branch (θ² ≥ 1/4)
 @pytest.mark.parametrize("B", [1, 5, 70])  # below, at and above the kernel's block of 32
 def test_native_pose_chain_equals_magnus_and_compose_chain(B, scale):

@@ -629,7 +629,7 @@ class TendonRobot(nn.Module):
         solve points: ``layout`` (int64: a header, then one record per segment of offsets into
         ``consts``) and ``consts`` (the stiffnesses, ``L``, the tendon ends, the routing
         polynomials and per segment its solve-point fractions, node fractions, interpolation
-        matrix, quadrature weights, shared routing and loaded tendons: the same grids as
+        matrix (and its transpose), quadrature weights, shared routing and loaded tendons: the same grids as
         :meth:`_segment_grids`), and the nodes' ``s``, ``σ`` ``(1, S)`` without insertion.
         Built once per grid and kept."""
         key = ("fused", S, n_colloc, self.dtype, self.device)
@@ -660,14 +660,14 @@ class TendonRobot(nn.Module):
             frac, lin, _ = self._grid_cache[(k, Sk, nc, self.dtype, self.device)]
             P = frac.numel()
             parts = self._routing(self._backend, None, g, k, n_colloc)
-            save_grid = g.M is not None and P >= 8  # the backward reads the grid strains instead of interpolating
             node_parts = routing_soa(*routing(self.theta_c, self.dist_c, g.sigma_nodes))  # for the tip Jacobian
             recs.append([P, G, Sk, o0, -1 if g.M is None else put(g.M), -1 if g.w is None else put(g.w), put(frac),
                          put(lin), put(torch.stack([c.reshape(-1, P) for c in parts])),
                          -1 if g.loaded is None else put(g.loaded), put([a]), put([b]), put(g.h),
-                         put(torch.stack([c.reshape(-1, Sk) for c in node_parts])), head[13], int(save_grid)])
+                         put(torch.stack([c.reshape(-1, Sk) for c in node_parts])), head[13],
+                         -1 if g.M is None else put(g.M.T.contiguous())])
             head[10], head[11], head[12] = max(head[10], P, Sk), max(head[11], G), head[12] + Sk
-            head[13] += P + (G if save_grid else 0)
+            head[13] += P
             first = 1 if k else 0
             s_nodes.append(g.s_nodes[:, first:])
             sig_nodes.append(g.sigma_nodes[:, first:])

@@ -344,8 +344,9 @@ def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_node
     ``insertion`` the nodes' exposed and material arc lengths ``(B, S)`` each (else ``None``),
     the most Newton iterations (an ``int``) and with ``jacobian`` the tip Jacobian by forward
     sensitivities ``(B, 3, n_q)`` (:func:`tdcr_torch.robot.sensitivity.tip_jacobian_sensitivity`;
-    else ``None``), and with ``save`` the strains at the solve points and on the grid
-    ``(B, Σ(P_k + G_k), 6)`` that :func:`fk_backward` reads (else ``None``). No autograd graph."""
+    else ``None``), and with ``save`` the strains at the solve points ``(B, Σ P_k, 6)`` (each
+    block of 16 configurations' rows in the C work layout) that :func:`fk_backward` reads (else
+    ``None``). No autograd graph."""
     dt = q.dtype
     B, S, N = q.shape[0], n_nodes, n_tendons
     if q.device.type != "cpu" or dt not in _TYPES or consts.dtype != dt:

@@ -209,7 +209,7 @@ def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_node
     ``(B,)``, residual ``(B,)``, converged ``(B,)`` (bool), with ``insertion`` the nodes' ``s``,
     ``σ`` ``(B, S)`` (else empty), the most Newton iterations ``()`` (int64), with ``jacobian``
     the tip Jacobian by forward sensitivities ``(B, 3, n_q)``, with ``save`` the strains at the
-    solve points and on the grid ``(B, Σ(P_k + G_k), 6)`` (else empty). Differentiable in ``q`` (``save`` is then what the
+    solve points ``(B, Σ P_k, 6)`` (else empty). Differentiable in ``q`` (``save`` is then what the
     backward reads): the backward is ``tdcr::fk_backward``, one C call."""
     out = native.fk_forward(q.contiguous(), layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads,
                             jacobian, save)

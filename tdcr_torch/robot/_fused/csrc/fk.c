@@ -37,15 +37,15 @@
 /* layout header; L_PMAX: the most solve points or nodes of a segment, L_GMAX: the most grid
  * points, L_SJ: the segments' nodes counted with their shared ends (sum S_k), L_SP: the rows
  * the forward saves for the backward per configuration (each segment's strains at its solve
- * points, then, where G_SAVEG, on its grid) */
+ * points; the backward interpolates them to the grid again, which costs less than writing and
+ * reading the grid) */
 enum { L_N, L_KC, L_NSEG, L_S, L_INS, L_ROT, L_NQ, L_ENDS, L_THETA, L_DIST, L_PMAX, L_GMAX, L_SJ, L_SP, L_HEAD };
 /* per segment: solve points, grid points, nodes, first output node, offsets of the interpolation
  * matrix (G, P), quadrature weights (P), solve-point fractions (P), node fractions (S_k), shared
  * routing at the solve points (4, N, P), loaded tendons (N), a, b, h (fixed), the shared
- * routing at the nodes (4, N, S_k), the segment's first row among the saved ones, and whether
- * its grid strains are saved too (where interpolating them again costs more than reading them:
- * collocation with 8 or more points) */
-enum { G_P, G_G, G_SK, G_O0, G_M, G_W, G_FRAC, G_LIN, G_PARTS, G_MASK, G_A, G_B, G_H, G_NPARTS, G_POFF, G_SAVEG, G_REC };
+ * routing at the nodes (4, N, S_k), the segment's first row among the saved ones, and the
+ * interpolation matrix transposed (P, G) for the backward */
+enum { G_P, G_G, G_SK, G_O0, G_M, G_W, G_FRAC, G_LIN, G_PARTS, G_MASK, G_A, G_B, G_H, G_NPARTS, G_POFF, G_MT, G_REC };
 
 typedef struct {
     REAL *x, *xt, *tau, *parts, *sp, *nd, *na, *nv, *h, *R0, *start, *len, *base, *mask, *st;
@@ -106,6 +106,44 @@ static void simpson_weights(int64_t n, REAL *w)
 }
 
 
+/* Y (rows, BC) = A (rows, inner) X (inner, BC), all row-major, the BC configurations of a full
+ * block in the vector lanes: two rows of Y accumulate in registers while X streams past once
+ * (to_grid: A the interpolation matrix M (G, P); the backward: its transpose (P, G)). GCC/clang
+ * vector types of 32 bytes; the compiler maps them onto the ISA it was built for. */
+#define VLEN (32 / (int)sizeof(REAL))
+#define NVEC (BC / VLEN)
+typedef REAL vreal __attribute__((vector_size(32), aligned(sizeof(REAL))));
+static void lanes_gemm(const REAL *restrict A, const REAL *restrict X, REAL *restrict Y, int64_t rows, int64_t inner)
+{
+    int64_t r = 0;
+    for (; r + 2 <= rows; r += 2) {
+        vreal a0[NVEC] = {0}, a1[NVEC] = {0};
+        const REAL *A0 = A + r * inner, *A1 = A0 + inner;
+        for (int64_t i = 0; i < inner; ++i) {
+            const REAL m0 = A0[i], m1 = A1[i];
+            const vreal *x = (const vreal *)(X + i * BC);
+            for (int v = 0; v < NVEC; ++v) {
+                const vreal xv = x[v];
+                a0[v] += m0 * xv;
+                a1[v] += m1 * xv;
+            }
+        }
+        vreal *y0 = (vreal *)(Y + r * BC), *y1 = (vreal *)(Y + (r + 1) * BC);
+        for (int v = 0; v < NVEC; ++v) { y0[v] = a0[v]; y1[v] = a1[v]; }
+    }
+    if (r < rows) {
+        vreal a0[NVEC] = {0};
+        const REAL *A0 = A + r * inner;
+        for (int64_t i = 0; i < inner; ++i) {
+            const REAL m0 = A0[i];
+            const vreal *x = (const vreal *)(X + i * BC);
+            for (int v = 0; v < NVEC; ++v) a0[v] += m0 * x[v];
+        }
+        vreal *y0 = (vreal *)(Y + r * BC);
+        for (int v = 0; v < NVEC; ++v) y0[v] = a0[v];
+    }
+}
+
 /* Strains on the half-step grid nd (6, G, Bc), batch index contiguous for the pose chain, from
  * those at the solve points x (6, Bc, P): nd[c, j, :] = sum_p M[j, p] x[c, :, p] (xt: work of
  * 6 P BC), or x itself on the grid (M NULL, G = P). */
@@ -129,19 +167,7 @@ static void to_grid(const REAL *restrict x, REAL *restrict xt, REAL *restrict nd
         for (int64_t c = 0; c < 6; ++c)
             for (int64_t b = 0; b < Bc; ++b)
                 for (int64_t p = 0; p < P; ++p) xt[(c * P + p) * BC + b] = x[c * BcP + b * P + p];
-        for (int64_t c = 0; c < 6; ++c)
-            for (int64_t j = 0; j < G; ++j) { /* accumulated in place: the row is BC contiguous values */
-                const REAL *m = M + j * P, *xc = xt + c * P * BC;
-                REAL *restrict o = nd + (c * G + j) * BC;
-                const REAL m0 = m[0];
-#pragma omp simd
-                for (int64_t b = 0; b < BC; ++b) o[b] = m0 * xc[b];
-                for (int64_t p = 1; p < P; ++p) {
-                    const REAL mp = m[p];
-#pragma omp simd
-                    for (int64_t b = 0; b < BC; ++b) o[b] += mp * xc[p * BC + b];
-                }
-            }
+        for (int64_t c = 0; c < 6; ++c) lanes_gemm(M, xt + c * P * BC, nd + c * G * BC, G, P);
     } else {
         for (int64_t c = 0; c < 6; ++c)
             for (int64_t b = 0; b < Bc; ++b)
@@ -337,19 +363,10 @@ static void fk_block(int64_t b0, int64_t Bc, const REAL *restrict q, const int64
             }
         }
         tdcr_newton_solve(Bc, P, w->x, w->tau, rx, ry, rdx, rdy, rb, kse, kbt, tol, max_iter, w->st, w->it, 1);
-        if (xs_out) { /* the solve-point strains for the backward pass: (B, L_SP, 6) */
-            const int64_t SP = lay[L_SP], po = rec[G_POFF];
-            for (int64_t b = 0; b < Bc; ++b)
-                for (int64_t p = 0; p < P; ++p)
-                    for (int64_t c = 0; c < 6; ++c) xs_out[((b0 + b) * SP + po + p) * 6 + c] = w->x[c * BcP + b * P + p];
-        }
+        /* for the backward, the block's rows of xs_out hold its solve-point strains as the work
+         * array does: per segment (6, Bc, P) */
+        if (xs_out) memcpy(xs_out + (b0 * lay[L_SP] + rec[G_POFF] * Bc) * 6, w->x, 6 * BcP * sizeof(REAL));
         to_grid(w->x, w->xt, w->nd, M, P, G, Bc);
-        if (xs_out && rec[G_SAVEG]) { /* and the grid strains after them */
-            const int64_t SP = lay[L_SP], po = rec[G_POFF] + P;
-            for (int64_t b = 0; b < Bc; ++b)
-                for (int64_t j = 0; j < G; ++j)
-                    for (int64_t c = 0; c < 6; ++c) xs_out[((b0 + b) * SP + po + j) * 6 + c] = w->nd[(c * G + j) * Bc + b];
-        }
         /* the pose chain from the previous segment's last frame */
         REAL *Rk = Rs + (b0 * S + o0) * 9, *pk = ps + (b0 * S + o0) * 3;
         const REAL *R0 = k ? Rk : w->R0, *p0 = k ? pk : NULL;
@@ -474,28 +491,26 @@ int64_t tdcr_fk_forward(int64_t B, const REAL *q, const int64_t *lay, const REAL
  * function theorem, strain_local.c), whose tension cotangents are summed over the points; the
  * base rotation's from the first frame; with insertion, ell's through the routing at the solve
  * points, the node spacing, the lengths' quadrature and the nodes' arc lengths. Reads the forward's outputs and its solve-point
- * strains xs (B, sum P_k, 6); recomputes the rest. */
+ * strains xs (B, L_SP, 6, in the block layout fk_block writes); recomputes the rest. */
 typedef struct {
     REAL *pl, *tp, *gn, *gm, *gh, *cR, *cp, *nR, *np, *gg, *gxs, *gx2, *gna, *gnv, *gtau;
     REAL *grt, *grt2, *gsp, *dstart, *dlen; /* insertion: routing cotangents (4, N, Bc, P), sigma's, d/d ell */
     void *mem;
 } BWork;
 
-/* T (P, n) = M^T gg: M (G, P) the interpolation matrix, gg (G, n) one strain component's grid
- * cotangents (rows n apart); gg is read once, row by row. */
+/* T (P, n) = M^T gg for a partial block: M (G, P) the interpolation matrix, gg (G, n) one strain
+ * component's grid cotangents (rows n apart); a full block uses lanes_gemm with M^T. */
 static inline void interp_transpose(const REAL *restrict M, const REAL *restrict gg, REAL *restrict T, int64_t P,
                                     int64_t G, int64_t n)
 {
     for (int64_t p = 0; p < P; ++p) {
         const REAL m = M[p];
-#pragma omp simd
         for (int64_t b = 0; b < n; ++b) T[p * n + b] = m * gg[b];
     }
     for (int64_t j = 1; j < G; ++j) {
         const REAL *gj = gg + j * n, *mj = M + j * P;
         for (int64_t p = 0; p < P; ++p) {
             const REAL m = mj[p];
-#pragma omp simd
             for (int64_t b = 0; b < n; ++b) T[p * n + b] += m * gj[b];
         }
     }
@@ -549,23 +564,20 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
         const int64_t *rec = lay + L_HEAD + k * G_REC;
         const int64_t P = rec[G_P], G = rec[G_G], Sk = rec[G_SK], o0 = rec[G_O0], po = rec[G_POFF], first = k ? 1 : 0;
         const REAL *M = rec[G_M] >= 0 ? cst + rec[G_M] : NULL, *wq = rec[G_W] >= 0 ? cst + rec[G_W] : NULL;
+        const REAL *Mt = rec[G_MT] >= 0 ? cst + rec[G_MT] : NULL;
         const REAL *frac = cst + rec[G_FRAC], *lin = cst + rec[G_LIN];
         const int64_t BcP = Bc * P;
         const REAL *rx;
         const int64_t rb = segment_setup(b0, Bc, k, q, lay, cst, w, v->dstart, v->dlen, &rx);
         const int64_t RS = rb ? N * Bc * P : N * P;
         const REAL *ry = rx + RS, *rdx = ry + RS, *rdy = rdx + RS;
-        for (int64_t b = 0; b < Bc; ++b) { /* the forward's solve-point and (where saved) grid strains */
-            for (int64_t p = 0; p < P; ++p)
-                for (int64_t c = 0; c < 6; ++c) w->x[c * BcP + b * P + p] = xs[((b0 + b) * SP + po + p) * 6 + c];
-            for (int64_t j = 0; rec[G_SAVEG] && j < G; ++j)
-                for (int64_t c = 0; c < 6; ++c) w->nd[(c * G + j) * Bc + b] = xs[((b0 + b) * SP + po + P + j) * 6 + c];
-        }
-        if (!rec[G_SAVEG]) to_grid(w->x, w->xt, w->nd, M, P, G, Bc);
+        /* the forward's solve-point strains, interpolated to the grid again */
+        const REAL *X = xs + (b0 * SP + po * Bc) * 6, *ND = w->nd;
+        to_grid(X, w->xt, w->nd, M, P, G, Bc);
         /* the node poses' cotangents of this segment: its first node's belongs to the previous segment
          * (k > 0), its last node gets the next segment's starting frame's (the carry, cR and cp) */
         for (int64_t l0 = 0; l0 < Bc; l0 += BLK)
-            chain_backward_block(l0, Bc - l0 < BLK ? Bc - l0 : BLK, Sk - 1, w->nd, G * Bc, 2 * Bc, w->nd + Bc, G * Bc,
+            chain_backward_block(l0, Bc - l0 < BLK ? Bc - l0 : BLK, Sk - 1, ND, G * Bc, 2 * Bc, ND + Bc, G * Bc,
                                  2 * Bc, w->h, 1, Rs + (b0 * S + o0) * 9, S,
                                  gR ? gR + (b0 * S + o0) * 9 : NULL, gp ? gp + (b0 * S + o0) * 3 : NULL, S, v->cR,
                                  v->cp, k > 0, v->gn, Bc, v->gm, v->gh, v->nR, v->np, v->pl);
@@ -601,8 +613,8 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
         for (int64_t c = 0; c < 6; ++c) {
             const REAL *gc = v->gg + c * G * Bc;
             if (M) {
-                if (Bc == BC) /* the trip count a constant: the lanes stay in registers */
-                    interp_transpose(M, gc, v->tp, P, G, BC);
+                if (Bc == BC)
+                    lanes_gemm(Mt, gc, v->tp, P, G);
                 else
                     interp_transpose(M, gc, v->tp, P, G, Bc);
                 for (int64_t b = 0; b < Bc; ++b)
@@ -616,7 +628,7 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
         const int64_t NBP = N * BcP;
         for (int64_t i = 0; ins && i < 4 * NBP; ++i) v->grt[i] = 0;
         if (glen || gbb) {
-            if (ins) tdcr_tendon_speeds(Bc, P, w->x, rx, ry, rdx, rdy, rb, w->na, w->nv, 1);
+            if (ins) tdcr_tendon_speeds(Bc, P, X, rx, ry, rdx, rdy, rb, w->na, w->nv, 1);
             for (int64_t b = 0; b < Bc; ++b) {
                 const int64_t g = b0 + b;
                 const REAL hb = w->h[b], *mk = w->mask + b * N;
@@ -634,12 +646,12 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
                 }
                 if (ins) gq[g * NQ + N] += dh * v->dlen[b] / (REAL)(Sk - 1);
             }
-            tdcr_tendon_speeds_backward(Bc, P, w->x, rx, ry, rdx, rdy, rb, v->gna, v->gnv, v->gx2, v->grt,
+            tdcr_tendon_speeds_backward(Bc, P, X, rx, ry, rdx, rdy, rb, v->gna, v->gnv, v->gx2, v->grt,
                                         v->grt + NBP, v->grt + 2 * NBP, v->grt + 3 * NBP, ins, 1);
             for (int64_t i = 0; i < 6 * BcP; ++i) v->gxs[i] += v->gx2[i];
         }
         /* the strain solve's adjoint: tension cotangents per point, summed */
-        tdcr_strain_adjoint(Bc, P, w->x, w->tau, rx, ry, rdx, rdy, rb, kse, kbt, v->gxs, v->gtau, v->grt2,
+        tdcr_strain_adjoint(Bc, P, X, w->tau, rx, ry, rdx, rdy, rb, kse, kbt, v->gxs, v->gtau, v->grt2,
                             v->grt2 + NBP, v->grt2 + 2 * NBP, v->grt2 + 3 * NBP, ins, 1);
         for (int64_t b = 0; b < Bc; ++b)
             for (int64_t n = 0; n < N; ++n) {
