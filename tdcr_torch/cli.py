@@ -463,6 +463,9 @@ def _error(e: BaseException) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
+        from .utils.threads import min_work_per_thread
+
+        min_work_per_thread()  # the environment's settings are checked before any command reads them
         if argv and argv[0] in LIGHTNING_COMMANDS:
             from .training.cli import lightning_main
 

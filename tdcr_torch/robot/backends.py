@@ -37,12 +37,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..utils.threads import thread_count
 from .lie import compose_chain, magnus4_simpson, se3_exp
 from .modes import GradMode
 from .routing import routing, routing_aos, routing_soa
 from .statics import linear_strain_guess_soa, solve_strains, strain_tangents
 
 __all__ = ["Backend", "EagerBackend", "InductorBackend", "CBackend", "BACKENDS", "AUTO", "resolve_backend"]
+
+FK_BLOCK = 16  # configurations per block of the one-call FK (csrc/fk.c: BC)
 
 
 def _records(*ts: Tensor) -> bool:
@@ -89,6 +92,11 @@ class Backend:
         (``int()`` of it), and with ``jacobian`` the tip Jacobian by forward sensitivities
         ``(B, 3, n_q)``. No graph."""
         raise NotImplementedError(f"backend {self.name!r} has no one-call forward")
+
+    def fk_threads(self, batch: int, points: int) -> int:
+        """The threads :meth:`fk_forward` runs ``batch`` configurations of ``points`` integration
+        points each on: by work size (:func:`tdcr_torch.utils.threads.thread_count`)."""
+        return thread_count(batch * points)
 
     def routing(self, theta_c: Tensor, dist_c: Tensor, sigma: Tensor) -> list[Tensor]:
         """Routing components ``[r_x, r_y, ṙ_x, ṙ_y]``, each ``(N, B, P)``, at material arc
@@ -226,6 +234,14 @@ class CBackend(Backend):
                                              int(max_iter), int(nthreads), bool(jacobian), graph)[:11]
         return native.fk_forward(q, layout, consts, n_tendons, n_nodes, insertion, float(tol), int(max_iter),
                                  int(nthreads), bool(jacobian))[:11]
+
+    def fk_threads(self, batch, points):
+        """Every thread from two blocks of configurations on: ``csrc/fk.c`` hands out blocks of
+        :data:`FK_BLOCK` configurations as threads free up, so a thread the OS deschedules holds
+        back one block, not a share of the batch, and a second thread pays from the second block
+        on (``scripts/bench_fk_threads.py``: at B = 32-144 two threads take 0.57-0.76x the time of
+        one on a quiet machine, 1.01-1.07x with the other core busy)."""
+        return max(1, min(torch.get_num_threads(), -(-int(batch) // FK_BLOCK)))
 
     def routing(self, theta_c, dist_c, sigma):
         from ._fused import ops  # noqa: F401  (registers torch.ops.tdcr)

@@ -37,7 +37,7 @@ from torch import Tensor, nn
 
 import numpy as np
 
-from ..utils.threads import thread_count, threads_for
+from ..utils.threads import threads_for
 from .collocation import clenshaw_curtis_weights, interp_matrix, lobatto_points
 from .backends import BACKENDS, Backend, resolve_backend
 from .lie import rot_z, wrap_angle
@@ -597,9 +597,8 @@ class TendonRobot(nn.Module):
             plan = self._plans[(S, n_colloc)] = self._fused_plan(S, n_colloc)
         layout, consts, s_c, sig_c = plan
         ins = self.spec.insertion
-        work = B * (2 * S - 1)
         out = list(self._backend.fk_forward(qf, layout, consts, self.n_tendons, S, ins, tol, max_iter,
-                                            thread_count(work), jacobian))
+                                            self._backend.fk_threads(B, 2 * S - 1), jacobian))
         J = out.pop()
         if not ins:
             out[7:9] = (s_c, sig_c) if B == 1 else (s_c.expand(B, S), sig_c.expand(B, S))

@@ -9,7 +9,9 @@ duration of a call whose work is below ``min_work_per_thread`` items per thread;
 every thread. The kinematics count work in integration points (batch × grid points).
 
 The threshold is ``TDCR_MIN_WORK_PER_THREAD`` (default 8192 points; FK on both paper robots gains
-from a second thread only from a few thousand points on a quiet machine).
+from a second thread only from a few thousand points on a quiet machine). The one-call FK of the
+C backend schedules its own blocks of configurations and takes every thread from two blocks on
+(:meth:`tdcr_torch.robot.backends.CBackend.fk_threads`); ``torch.set_num_threads`` bounds it.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@
 #include "routing.c"
 #include "pose_chain.c"
 
-#define BC 16 /* configurations per block */
+#define BC 16 /* configurations per block (tdcr_torch.robot.backends.FK_BLOCK) */
 
 /* layout header; L_PMAX: the most solve points or nodes of a segment, L_GMAX: the most grid
  * points, L_SJ: the segments' nodes counted with their shared ends (sum S_k), L_SP: the rows
