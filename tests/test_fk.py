@@ -146,6 +146,25 @@ def test_bad_q_errors(plane):
         plane.fk(torch.zeros(5, dtype=torch.float32))
 
 
+def test_bad_q_in_a_large_batch_errors_by_column():
+    """Past 256 numbers the bounds are read as each column's minimum and maximum: one bad entry
+    anywhere in a 300-row batch is found and named, as in a single configuration."""
+    plane, pleural = TendonRobot("paper_plane"), TendonRobot("paper_pleural")
+    for robot in (plane, pleural):
+        q = robot.q_lower + 0.5 * (robot.q_upper - robot.q_lower).expand(300, robot.n_q)
+        assert robot.check_q(q) is q and robot.check_q(q.clone().requires_grad_(True)).requires_grad
+        for value, match in ((float("nan"), "q: contains NaN or inf"), (float("inf"), "q: contains NaN or inf"),
+                             (-1.0, "q: tension tau2 = -1 N outside"), (1e3, "q: tension tau2 = 1000 N outside")):
+            bad = q.clone()
+            bad[217, 1] = value
+            with pytest.raises(ValueError, match=match):
+                robot.fk(bad)
+    bad = pleural.q_lower + 0.5 * (pleural.q_upper - pleural.q_lower).expand(300, 5).clone()
+    bad[5, 3] = 0.0  # no insertion
+    with pytest.raises(ValueError, match="q: insertion must lie in"):
+        pleural.fk(bad)
+
+
 def test_tip_load_shooting_matches_beam_theory():
     spec = single_tendon_spec(n_nodes=21)
     rob = TendonRobot(spec)

@@ -47,7 +47,7 @@ from .spec import RobotSpec, load_robot
 
 __all__ = ["FKResult", "TendonRobot", "BACKENDS"]
 
-_HOST_CHECK = 256  # configurations up to this many numbers are checked on the host (TendonRobot._in_box)
+_HOST_CHECK = 256  # configurations up to this many numbers are read whole by TendonRobot._in_box, larger by column
 
 
 @dataclass(frozen=True)
@@ -274,7 +274,7 @@ class TendonRobot(nn.Module):
             )
         if q.dtype != self.dtype:
             raise ValueError(f"{name}: dtype {q.dtype} does not match the robot's {self.dtype}")
-        if q.numel() <= _HOST_CHECK and q.device.type == "cpu" and self._in_box(q, check_bounds):
+        if self._in_box(q, check_bounds):
             return q
         if not bool(torch.isfinite(q).all()):
             raise ValueError(f"{name}: contains NaN or inf")
@@ -305,10 +305,11 @@ class TendonRobot(nn.Module):
         return box
 
     def _in_box(self, q: Tensor, check_bounds: bool) -> bool:
-        """Whether every row of a small CPU ``q`` passes :meth:`check_q`, read on the host as
-        Python floats (one copy instead of a dozen tensor operations: what a single
-        configuration's FK spends on its checks). ``False`` sends :meth:`check_q` to its tensor
-        checks, which name what is wrong."""
+        """Whether every row of ``q`` passes :meth:`check_q`, read on the host as Python floats:
+        a small CPU ``q`` itself, a larger one (or one on a device) as its columns' minima and
+        maxima (one reduction; NaN propagates into both), instead of a dozen tensor operations
+        (what a single configuration's FK spent on its checks, and 90-130 us at B = 288).
+        ``False`` sends :meth:`check_q` to its tensor checks, which name what is wrong."""
         box = self._box.get(check_bounds)
         if box is None:
             big, N = sys.float_info.max, self.n_tendons
@@ -322,11 +323,17 @@ class TendonRobot(nn.Module):
                 lo.append(-big)
                 hi.append(big)
             box = self._box[check_bounds] = tuple(zip(lo, hi))
-        rows = q.tolist()
-        if q.ndim == 1:
-            rows = [rows]
-        elif q.ndim > 2:
-            rows = q.reshape(-1, self.n_q).tolist()
+        if q.numel() == 0:
+            return True
+        if q.numel() <= _HOST_CHECK and q.device.type == "cpu":
+            rows = q.tolist()
+            if q.ndim == 1:
+                rows = [rows]
+            elif q.ndim > 2:
+                rows = q.reshape(-1, self.n_q).tolist()
+        else:
+            flat = q.detach().reshape(-1, self.n_q)
+            rows = [flat.amin(0).tolist(), flat.amax(0).tolist()]
         for row in rows:
             for v, (a, b) in zip(row, box):
                 if not a <= v <= b:  # NaN and inf fail too
