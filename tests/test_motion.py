@@ -142,3 +142,34 @@ def test_a_jumping_segment_is_bridged_over_the_surface():
     assert float(env.distance(on).max()) < 2.5e-4, float(env.distance(on).max())
     steps = torch.linalg.vector_norm(on[1:] - on[:-1], dim=-1)
     assert float(steps.max() - steps.min()) < 0.15 * float(steps.mean())
+
+
+def test_a_fresh_plans_motion_steps_stay_within_the_limits():
+    """Two plans of a fresh pleural protocol (seed 2, `tdcr fit --config pleural/mlp`; inputs
+    rounded to the micrometre): on the first the path laid on the cavity had steps of up to
+    1.93 mm (1.14 mm from the rounded inputs: its feet jumped by less than the bridging
+    threshold, and one refinement kept them); on the second the tracking lags the path by up to
+    4 mm and caught up in a 2.5 mm tip step. Now the path is made finer until no step on
+    the surface exceeds 1 mm, and no tip step exceeds 1.5 mm (the default ``max_tip_step``): the
+    lagging plan's error shows instead."""
+    from tdcr_torch.tasks import load_task
+
+    task = load_task("pleural")
+    robot = TendonRobot(task.robot)
+    ctx = torch.tensor([[0.083241, 0.006757, 0.0643, 1.210415, 1.0], [0.043735, -0.007046, 0.03307, 0.68201, 1.0]], **D)
+    W = torch.tensor([
+        [[0.083104, 0.006968, 0.06453], [0.08675, 0.019941, 0.085302], [0.08656, 0.003134, 0.097429],
+         [0.086256, -0.004427, 0.078551], [0.084375, 0.003357, 0.069552], [0.088137, -0.002357, 0.089379],
+         [0.08842, 0.009739, 0.098028], [0.085794, 0.018603, 0.081192], [0.084113, 0.006102, 0.065889]],
+        [[0.044749, -0.003716, 0.035779], [0.046991, 0.002393, 0.043388], [0.047883, -0.001971, 0.055141],
+         [0.043549, -0.011384, 0.052841], [0.043324, -0.008205, 0.036205], [0.041678, -0.012282, 0.04789],
+         [0.046118, -0.004693, 0.053335], [0.04728, 0.001298, 0.043539], [0.045393, -0.004417, 0.033398]]], **D)
+    q0 = torch.tensor([[0.582527, 0.97877, 0.00237, 0.11675, -1.085476],
+                       [0.117242, 1.239022, 0.916183, 0.068425, 1.465732]], **D)
+    m = execute_motion(robot, W, q0, environment=[task.environment(k) for k in ctx], tol=1e-5)
+    target_steps = torch.linalg.vector_norm(m.target[:, 1:] - m.target[:, :-1], dim=-1)
+    assert float(target_steps.max()) <= 1e-3 + 1e-12, target_steps.amax(-1)
+    assert float(m.max_tip_step.max()) <= 1.5e-3 + 1e-12, m.max_tip_step
+    assert float(m.error[0].max()) <= 1e-4 and float(m.error[1].max()) > 1e-3  # the second lags (reported)
+    with pytest.raises(ValueError, match="max_tip_step"):
+        execute_motion(robot, W[:1], q0[:1], max_tip_step=0.0)

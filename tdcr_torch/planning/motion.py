@@ -11,7 +11,10 @@ path through the waypoints:
   the path lies on the tissue's surface (:func:`surface_path`: every point projected onto it,
   continuously), so the tip traces over the anatomy through the waypoints' foot points instead
   of cutting chords through a sphere (a waypoint the model put 5 mm inside a sphere is touched
-  at the surface); the steps are refined once so that none exceeds ``step``;
+  at the surface); where a step on the surface exceeds ``step`` (the surface is longer than its
+  chords, or the feet jump by less than the bridging threshold), the base path is made finer
+  and laid on the surface again, its jumps bridged at the finer step, up to ``REFINE_ROUNDS``
+  times;
 * **the start and the choice**: the motion starts at the given configuration at the first
   waypoint and is tracked without the clearance term; where its body touches the tissue, two
   more candidates are tracked in one batch with the clearance term: from that start, and from
@@ -114,6 +117,8 @@ def motion_path(waypoints: Tensor, step: float = 1e-3) -> tuple[Tensor, Tensor]:
 
 
 BRIDGE_ROUNDS = 8  # surface_path: how often a bridged segment is projected onto the surface again
+TIP_HALVINGS = 6  # _track: halvings of a step whose tip would move farther than the tip-step limit
+REFINE_ROUNDS = 4  # execute_motion: finer base paths until no step on the surface is longer than ``step``
 
 
 def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) -> Tensor:
@@ -156,28 +161,45 @@ def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) 
 
 
 def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, tol: float, max_iter: int,
-           step_lim: Tensor, use: Tensor | None) -> tuple[Tensor, Tensor]:
+           step_lim: Tensor, use: Tensor | None, tip_lim: float) -> tuple[Tensor, Tensor]:
     """Track ``path (B, T, 3)`` from ``q (B, n_q)``: per step a local IK solve from the previous
     configuration, the clearance term (with ``envs``, on the rows ``use (B,)``), the joint-step
-    limit. Returns the configurations ``(B, T, n_q)`` and the clipped steps ``(B, T)``."""
+    limit and the tip-step limit ``tip_lim`` (m: a step whose tip would move farther, as when it
+    catches up with the path after lagging, has its joint change halved until it moves at most
+    that far, at most ``TIP_HALVINGS`` times). Returns the configurations ``(B, T, n_q)`` and the
+    limited steps ``(B, T)``."""
     B = q.shape[0]
     Q, clipped = [q], [torch.zeros(B, dtype=torch.bool)]
     bound = DepthBound(B)  # the environments' queries only where a body may be near the tissue
+    tip = robot.fk(q, check_bounds=False).tip
     for i in range(1, path.shape[1]):
         res = solve_ik(robot, path[:, i], q, tol=tol, max_iter=max_iter, restarts=0)
-        qn = res.q
+        qn, tip_n = res.q, res.tip
         if envs is not None:
             r = use.nonzero()[:, 0]
-            qn = qn.clone()
+            qn, tip_n = qn.clone(), tip_n.clone()
             qn[r] = keep_clear(robot, qn[r], path[r, i], [envs[j] for j in r.tolist()], settings, tol, step_lim,
                                bound, r)
+            if len(r):
+                tip_n[r] = robot.fk(qn[r], check_bounds=False).tip
         dq = robot.q_difference(qn, q)
         over = (dq.abs() / step_lim).amax(-1)
         cut = over > 1
-        if bool(cut.any()):  # never a jump: the step is limited (its tip error then shows it)
-            qn = qn.clone()
-            qn[cut] = robot.wrap_q(q[cut] + dq[cut] / over[cut, None])
-        q = qn
+        jump = torch.linalg.vector_norm(tip_n - tip, dim=-1) > tip_lim
+        if bool((cut | jump).any()):  # never a jump: the step is limited (its tip error then shows it)
+            c = (cut | jump).nonzero()[:, 0]
+            qn, tip_n = qn.clone(), tip_n.clone()
+            dc = dq[c] / over[c, None].clamp_min(1.0)
+            for _ in range(TIP_HALVINGS + 1):  # in the joints, then in the tip: the step halved while its tip jumps
+                qc = robot.wrap_q(q[c] + dc)
+                tc = robot.fk(qc, check_bounds=False).tip
+                far = torch.linalg.vector_norm(tc - tip[c], dim=-1) > tip_lim
+                qn[c], tip_n[c] = qc, tc
+                if not bool(far.any()):
+                    break
+                dc = torch.where(far[:, None], dc / 2, dc)
+            cut = cut | jump
+        q, tip = qn, tip_n
         Q.append(q)
         clipped.append(cut.cpu())
     return torch.stack(Q, 1), torch.stack(clipped, 1)
@@ -225,7 +247,7 @@ def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every:
 
 @torch.no_grad()
 def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, environment=None, step: float = 1e-3,
-                   tol: float = 1e-5, max_iter: int = 20, max_joint_step: float = 0.05,
+                   tol: float = 1e-5, max_iter: int = 20, max_joint_step: float = 0.05, max_tip_step: float | None = None,
                    clearance: ClearanceSettings | None = ClearanceSettings(), start_restarts: int = 16, seed: int = 0,
                    joint_rate: float = 0.4, max_tip_speed: float = 0.05, follow_surface: bool = True) -> Motion:
     """Execute ``waypoints (B, M, 3)`` as a continuous motion from ``q_start (B, n_q)`` (the
@@ -237,6 +259,9 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
         step: the largest step of the path (m).
         tol, max_iter: each step's IK tolerance (m) and iteration limit.
         max_joint_step: the largest change of a joint per step, as a fraction of its range.
+        max_tip_step: the largest tip move of a step (m; default ``1.5 step``): a step that would
+            move the tip farther (catching up after lagging the path) is shortened in the joints,
+            and the motion catches up over the next steps.
         clearance: the clearance term (:class:`ClearanceSettings`; ``None``: off, readings kept).
         start_restarts, seed: the random start configurations tried at the first waypoint (with an
             environment and a clearance term; drawn from ``seed``).
@@ -258,18 +283,27 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
         raise ValueError(f"environment: expected one surface or {B}, got {len(envs)}")
     path, wsteps = motion_path(W, step)
     if envs is not None and follow_surface:
-        path = surface_path(path, wsteps, envs, step)
-        longest = float(torch.linalg.vector_norm(path[:, 1:] - path[:, :-1], dim=-1).max()) if path.shape[1] > 1 else 0.0
-        if longest > step:  # the surface is longer than its chords: finer steps, once
-            fine, wsteps = motion_path(W, step * step / longest / 1.02)
-            path = surface_path(fine, wsteps, envs, step)
+        base, surf = path, surface_path(path, wsteps, envs, step)
+        fine_step = step
+        for _ in range(REFINE_ROUNDS):  # the surface is longer than its chords, or its feet jump: finer steps
+            longest = float(torch.linalg.vector_norm(surf[:, 1:] - surf[:, :-1], dim=-1).max()) if surf.shape[1] > 1 else 0.0
+            if longest <= step:
+                break
+            fine_step = fine_step * min(step / longest, 0.9) / 1.02
+            base, wsteps = motion_path(W, fine_step)
+            surf = surface_path(base, wsteps, envs, fine_step)  # jumps over twice the finer step are bridged
+        path = surf
     span = robot.q_span
     step_lim = max_joint_step * span
+    if max_tip_step is None:
+        max_tip_step = 1.5 * step
+    if not max_tip_step > 0:
+        raise ValueError(f"max_tip_step: must be > 0 (m), got {max_tip_step!r}")
     settings = clearance if clearance is not None else ClearanceSettings(iterations=0)
     q = robot.wrap_q(q_start.detach().to(dtype=robot.dtype, device=robot.device))
     first = solve_ik(robot, path[:, 0], q, tol=tol, max_iter=max_iter, restarts=0)
     q = first.q
-    Qs, clipped = _track(robot, path, q, None, settings, tol, max_iter, step_lim, None)
+    Qs, clipped = _track(robot, path, q, None, settings, tol, max_iter, step_lim, None, max_tip_step)
     tip = robot.fk(Qs, check_bounds=False).tip
     err = torch.linalg.vector_norm(tip - path, dim=-1)
     pen = tube = None
@@ -292,7 +326,7 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
             pc = path[need].repeat(len(starts), 1, 1)
             qc = keep_clear(robot, qc, pc[:, 0], rows, settings, tol, step_lim)
             use = torch.ones(len(qc), dtype=torch.bool)
-            Qc, cc = _track(robot, pc, qc, rows, settings, tol, max_iter, step_lim, use)
+            Qc, cc = _track(robot, pc, qc, rows, settings, tol, max_iter, step_lim, use, max_tip_step)
             tc = robot.fk(Qc, check_bounds=False).tip
             ec = torch.linalg.vector_norm(tc - pc, dim=-1)
             pc_, tb_ = _readings(robot, Qc, rows, settings)
