@@ -24,7 +24,8 @@ path through the waypoints:
   the clearance term never costs tracking;
 * **tracking**: every step a local IK solve warm-started from the previous step's configuration
   (no random restarts mid-motion: the configuration stays on its branch), then the step's
-  joint change limited to ``max_joint_step`` of each joint's range;
+  joint change limited to ``max_joint_step`` of each joint's range and its tip's move to
+  ``max_tip_step`` (a step that lags the path catches up over the next ones, never in a jump);
 * **clearance**: where the body comes within ``clearance.barrier`` of the tissue, the
   redundancy moves it out (:func:`~tdcr_torch.tasks.clearance.keep_clear`: null-space steps on
   the body's depth, the tip re-solved);
