@@ -166,10 +166,20 @@ def test_a_fresh_plans_motion_steps_stay_within_the_limits():
          [0.046118, -0.004693, 0.053335], [0.04728, 0.001298, 0.043539], [0.045393, -0.004417, 0.033398]]], **D)
     q0 = torch.tensor([[0.582527, 0.97877, 0.00237, 0.11675, -1.085476],
                        [0.117242, 1.239022, 0.916183, 0.068425, 1.465732]], **D)
-    m = execute_motion(robot, W, q0, environment=[task.environment(k) for k in ctx], tol=1e-5)
+    envs = [task.environment(k) for k in ctx]
+    m = execute_motion(robot, W, q0, environment=envs, tol=1e-5, start_restarts=0)  # the given start only
     target_steps = torch.linalg.vector_norm(m.target[:, 1:] - m.target[:, :-1], dim=-1)
     assert float(target_steps.max()) <= 1e-3 + 1e-12, target_steps.amax(-1)
     assert float(m.max_tip_step.max()) <= 1.5e-3 + 1e-12, m.max_tip_step
     assert float(m.error[0].max()) <= 1e-4 and float(m.error[1].max()) > 1e-3  # the second lags (reported)
+    # with the candidate starts (the default): the lagging motion is tracked again from the four
+    # clearest of 16 random-start solutions at its first waypoint, and one follows the whole path
+    # with the body out of the tissue (the given start's branch ran into a slack tendon and kept
+    # 6 mm of the body outside the cavity)
+    m = execute_motion(robot, W, q0, environment=envs, tol=1e-5)
+    assert float(m.error.max()) <= 10 * 1e-5 and float(m.penetration.max()) <= 5e-4, (m.error.amax(-1), m.penetration)
+    assert float(m.max_tip_step.max()) <= 1.5e-3 + 1e-12
     with pytest.raises(ValueError, match="max_tip_step"):
         execute_motion(robot, W[:1], q0[:1], max_tip_step=0.0)
+    with pytest.raises(ValueError, match="start_tracks"):
+        execute_motion(robot, W[:1], q0[:1], start_tracks=-1)

@@ -16,12 +16,13 @@ path through the waypoints:
   and laid on the surface again, its jumps bridged at the finer step, up to ``REFINE_ROUNDS``
   times;
 * **the start and the choice**: the motion starts at the given configuration at the first
-  waypoint and is tracked without the clearance term; where its body touches the tissue, two
-  more candidates are tracked in one batch with the clearance term: from that start, and from
-  the clearest of it and ``start_restarts`` IK solutions to the first waypoint from random
-  configurations (the only random restarts of the motion). Per trajectory the one with the body
-  clearest among those that follow the path within ``10 tol`` is kept, else the best tracked:
-  the clearance term never costs tracking;
+  waypoint and is tracked without the clearance term; where its body touches the tissue or it
+  lags the path (its branch runs into a bound: a tendon slack, the insertion's end), more
+  candidates are tracked in one batch with the clearance term: from that start, and from the
+  ``start_tracks`` clearest of it and ``start_restarts`` IK solutions to the first waypoint from
+  random configurations (the only random restarts of the motion). Per trajectory the one with
+  the body clearest among those that follow the path within ``10 tol`` is kept, else the best
+  tracked: the clearance term never costs tracking;
 * **tracking**: every step a local IK solve warm-started from the previous step's configuration
   (no random restarts mid-motion: the configuration stays on its branch), then the step's
   joint change limited to ``max_joint_step`` of each joint's range and its tip's move to
@@ -249,7 +250,8 @@ def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every:
 @torch.no_grad()
 def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, environment=None, step: float = 1e-3,
                    tol: float = 1e-5, max_iter: int = 20, max_joint_step: float = 0.05, max_tip_step: float | None = None,
-                   clearance: ClearanceSettings | None = ClearanceSettings(), start_restarts: int = 16, seed: int = 0,
+                   clearance: ClearanceSettings | None = ClearanceSettings(), start_restarts: int = 16,
+                   start_tracks: int = 4, seed: int = 0,
                    joint_rate: float = 0.4, max_tip_speed: float = 0.05, follow_surface: bool = True) -> Motion:
     """Execute ``waypoints (B, M, 3)`` as a continuous motion from ``q_start (B, n_q)`` (the
     configuration at the first waypoint).
@@ -265,7 +267,10 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
             and the motion catches up over the next steps.
         clearance: the clearance term (:class:`ClearanceSettings`; ``None``: off, readings kept).
         start_restarts, seed: the random start configurations tried at the first waypoint (with an
-            environment and a clearance term; drawn from ``seed``).
+            environment, for a motion whose body touches the tissue or that lags the path; drawn
+            from ``seed``).
+        start_tracks: how many of them (the clearest at the first waypoint) are tracked as
+            candidate motions beside the given start.
         joint_rate, max_tip_speed: the time of a step (fraction of each joint's range per second;
             m/s), the demonstrator's defaults.
         follow_surface: with an environment, the path lies on its surface (:func:`surface_path`);
@@ -300,6 +305,8 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
         max_tip_step = 1.5 * step
     if not max_tip_step > 0:
         raise ValueError(f"max_tip_step: must be > 0 (m), got {max_tip_step!r}")
+    if start_tracks < 0 or start_restarts < 0:
+        raise ValueError(f"start_tracks, start_restarts: must be >= 0, got {start_tracks}, {start_restarts}")
     settings = clearance if clearance is not None else ClearanceSettings(iterations=0)
     q = robot.wrap_q(q_start.detach().to(dtype=robot.dtype, device=robot.device))
     first = solve_ik(robot, path[:, 0], q, tol=tol, max_iter=max_iter, restarts=0)
@@ -310,18 +317,21 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
     pen = tube = None
     if envs is not None:
         pen, tube = _readings(robot, Qs, envs, settings)
-        need = (tube.amax(-1) > 0).nonzero()[:, 0] if settings.iterations > 0 else torch.zeros(0, dtype=torch.long)
+        touch = (tube.amax(-1) > 0) if settings.iterations > 0 else torch.zeros(B, dtype=torch.bool)
+        need = (touch | (err.amax(-1) > 10 * tol)).nonzero()[:, 0]
         if need.numel():
-            # the body touches the tissue: two more candidates for those trajectories, tracked in one
-            # batch with the clearance term, from the given start and from the clearest of it and
-            # ``start_restarts`` random-start IK solutions; per trajectory the clearest of the three
+            # the body touches the tissue, or the motion lags the path (its branch ends at a bound):
+            # more candidates for those trajectories, tracked in one batch with the clearance term,
+            # from the given start and from the ``start_tracks`` clearest of it and ``start_restarts``
+            # random-start IK solutions at the first waypoint; per trajectory the clearest of them
             # that follows the path within 10 tol is kept (the term never costs tracking)
             n, nb = need.tolist(), len(need)
             ev = [envs[j] for j in n]
             starts = [q[need]]
-            if start_restarts > 0:
-                starts.append(clearest_start(robot, path[need, 0], q[need], first.error[need], ev, settings, tol,
-                                             start_restarts, seed))
+            if start_restarts > 0 and start_tracks > 0:
+                cands = clearest_start(robot, path[need, 0], q[need], first.error[need], ev, settings, tol,
+                                       start_restarts, seed, k=start_tracks)
+                starts.extend(cands.unbind(1))
             qc = torch.cat(starts)
             rows = ev * len(starts)
             pc = path[need].repeat(len(starts), 1, 1)

@@ -283,12 +283,13 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
 
 
 def clearest_start(robot, x: Tensor, q0: Tensor, err0: Tensor, envs: list, settings: ClearanceSettings, tol: float,
-                    restarts: int, seed: int) -> Tensor:
+                   restarts: int, seed: int, k: int | None = None) -> Tensor:
     """Per row, the configuration reaching ``x (B, 3)`` (within ``10 tol``) whose body is clearest
     of the tissue among ``q0 (B, n_q)`` (reaching it with error ``err0 (B,)``; kept when already
     ``barrier`` clear) and ``restarts`` IK solutions from random configurations
     (:func:`~tdcr_torch.robot.ik.restart_configs` of the row's target and ``seed``): where a
-    tracking motion starts (the only place it takes random restarts)."""
+    tracking motion starts (the only place it takes random restarts). With ``k``: the ``k``
+    clearest, ``(B, k, n_q)``, clearest first (those that miss ``x`` last)."""
     from ..robot.ik import restart_configs, solve_ik
 
     B, n = q0.shape
@@ -300,4 +301,7 @@ def clearest_start(robot, x: Tensor, q0: Tensor, err0: Tensor, envs: list, setti
     score = torch.where(err <= 10 * tol, top.reshape(B, restarts + 1), torch.full_like(err, float("inf")))
     score[:, 0] = torch.where(score[:, 0] <= -settings.barrier, torch.full_like(score[:, 0], -float("inf")),
                               score[:, 0])  # a clear given start is kept
-    return cand[torch.arange(B), score.argmin(1)]
+    if k is None:
+        return cand[torch.arange(B), score.argmin(1)]
+    order = score.argsort(dim=1, stable=True)[:, :min(k, restarts + 1)]
+    return cand[torch.arange(B)[:, None], order]
