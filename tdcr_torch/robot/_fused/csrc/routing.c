@@ -85,6 +85,19 @@ static inline void trig_chunk(const double *restrict th, int64_t n, double *rest
         }
 }
 
+/* The chunk's staged values at its points x[0..n): th, th', th''/2 (where second), D, D', D''/2
+ * and the angles' sines and cosines: what both kernels below combine */
+typedef struct {
+    double th[RCH], th1[RCH], th2[RCH], D[RCH], D1[RCH], D2[RCH], sn[RCH], cs[RCH];
+} Chunk;
+
+static inline void chunk_at(const REAL *restrict x, int64_t n, const REAL *restrict tc, const REAL *restrict dc,
+                            int64_t KC, int second, Chunk *c)
+{
+    horner_chunk(x, n, tc, dc, KC, second, c->th, c->th1, c->th2, c->D, c->D1, c->D2);
+    trig_chunk(c->th, n, c->sn, c->cs);
+}
+
 void tdcr_routing(int64_t B, int64_t P, int64_t N, int64_t KC, const REAL *restrict s, const REAL *restrict theta_c,
                   const REAL *restrict dist_c, REAL *restrict rx, REAL *restrict ry, REAL *restrict rdx,
                   REAL *restrict rdy, int nthreads)
@@ -92,12 +105,12 @@ void tdcr_routing(int64_t B, int64_t P, int64_t N, int64_t KC, const REAL *restr
     const int64_t BP = B * P;
 #pragma omp parallel for num_threads(nthreads) schedule(dynamic, 16)
     for (int64_t b = 0; b < B; ++b) {
-        double th[RCH], th1[RCH], th2[RCH], D[RCH], D1[RCH], D2[RCH], sn[RCH], cs[RCH];
+        Chunk c;
+        const double *th1 = c.th1, *D = c.D, *D1 = c.D1, *sn = c.sn, *cs = c.cs;
         for (int64_t n = 0; n < N; ++n)
             for (int64_t p0 = 0; p0 < P; p0 += RCH) {
                 const int64_t m = P - p0 < RCH ? P - p0 : RCH, o = n * BP + b * P + p0;
-                horner_chunk(s + b * P + p0, m, theta_c + n * KC, dist_c + n * KC, KC, 0, th, th1, th2, D, D1, D2);
-                trig_chunk(th, m, sn, cs);
+                chunk_at(s + b * P + p0, m, theta_c + n * KC, dist_c + n * KC, KC, 0, &c);
 #pragma omp simd
                 for (int64_t p = 0; p < m; ++p) {
                     rx[o + p] = (REAL)(D[p] * sn[p]);
@@ -119,13 +132,13 @@ void tdcr_routing_backward(int64_t B, int64_t P, int64_t N, int64_t KC, const RE
     const int64_t BP = B * P, NBP = N * BP;
 #pragma omp parallel for num_threads(nthreads) schedule(dynamic, 16)
     for (int64_t b = 0; b < B; ++b) {
-        double th[RCH], th1[RCH], th2[RCH], D[RCH], D1[RCH], D2[RCH], sn[RCH], cs[RCH];
+        Chunk c;
+        const double *th1 = c.th1, *th2 = c.th2, *D = c.D, *D1 = c.D1, *D2 = c.D2, *sn = c.sn, *cs = c.cs;
         for (int64_t p = 0; p < P; ++p) gs[b * P + p] = 0;
         for (int64_t n = 0; n < N; ++n)
             for (int64_t p0 = 0; p0 < P; p0 += RCH) {
                 const int64_t m = P - p0 < RCH ? P - p0 : RCH, o = n * BP + b * P + p0;
-                horner_chunk(s + b * P + p0, m, theta_c + n * KC, dist_c + n * KC, KC, 1, th, th1, th2, D, D1, D2);
-                trig_chunk(th, m, sn, cs);
+                chunk_at(s + b * P + p0, m, theta_c + n * KC, dist_c + n * KC, KC, 1, &c);
 #pragma omp simd
                 for (int64_t p = 0; p < m; ++p) {
                     const double t1 = th1[p], t2 = 2 * th2[p], d0 = D[p], d1 = D1[p], d2 = 2 * D2[p];
