@@ -150,8 +150,9 @@ def test_body_penetration_margins_and_radius():
 
 def test_depth_bound_is_exact_and_spares_queries():
     """The Lipschitz bound of a tracking IK (DepthBound): a row it calls clear is clear by the
-    barrier (checked against the query), keep_clear gives the same configurations with and without
-    it, and along a slow motion most steps need no query of the environment."""
+    barrier (checked against the query), the rows it returns, their largest depths and its node
+    are the full query's, keep_clear gives the same configurations with and without it, and along
+    a slow motion most nodes of most steps need no query of the environment."""
     from tdcr_torch.tasks.clearance import ClearanceSettings, DepthBound, _near_rows, body_depths, keep_clear
 
     robot = TendonRobot("paper_plane")
@@ -168,21 +169,23 @@ def test_depth_bound_is_exact_and_spares_queries():
     real = box.signed_depth
 
     def counted(p, *a, **k):
-        calls["n"] += p.shape[0]  # rows queried
+        calls["n"] += p.reshape(-1, 3).shape[0]  # nodes queried
         return real(p, *a, **k)
 
     steps = 40
     for i in range(steps + 1):
         q = q0 + (q1 - q0) * (i / steps)
         box.signed_depth = counted
-        near, top = _near_rows(robot, q, envs, settings, bound, None)
+        near, top, worst = _near_rows(robot, q, envs, settings, bound, None)
         box.signed_depth = real
         _, _, full = body_depths(robot, q, envs, settings)
         want = (full > -settings.barrier).nonzero()[:, 0]
         assert near.tolist() == want.tolist()  # the same rows as the full query
         assert torch.allclose(top, full[want], atol=1e-12)
+        assert worst.tolist() == body_penetration(robot, q[want], box).worst.tolist()  # and the same node
     assert int((full > -settings.barrier).sum()) < 6  # some rows are clear ...
-    assert calls["n"] < 0.5 * 6 * (steps + 1), calls  # ... and most of their steps asked nothing
+    S = robot.fk(q).positions.shape[-2]
+    assert calls["n"] < 0.5 * 6 * (steps + 1) * S, calls  # ... and most nodes of their steps asked nothing
     x = robot.fk(q1).tip
     lim = 0.05 * robot.q_span
     a = keep_clear(robot, q1, x, envs, settings, 1e-5, lim)

@@ -183,3 +183,59 @@ def test_a_fresh_plans_motion_steps_stay_within_the_limits():
         execute_motion(robot, W[:1], q0[:1], max_tip_step=0.0)
     with pytest.raises(ValueError, match="start_tracks"):
         execute_motion(robot, W[:1], q0[:1], start_tracks=-1)
+
+
+def test_candidates_in_rounds_choose_as_all_tracked_at_once():
+    """The candidate motions of a lagging plan (the second of the fresh pleural plans above) are
+    tracked in rounds, the random starts only where the given start tracked with the clearance
+    term does not follow the path clear of the tissue, and a lagging candidate is given up while
+    another follows: the motion kept is the one the rule picks among all of them tracked to the
+    end in one batch (the given motion, the given start with the term, the four clearest starts),
+    and fewer steps are solved."""
+    from tdcr_torch.planning import motion as mo
+    from tdcr_torch.tasks import load_task
+    from tdcr_torch.tasks.clearance import ClearanceSettings, clearest_start, keep_clear
+    from tdcr_torch.robot.ik import solve_ik
+
+    task = load_task("pleural")
+    robot = TendonRobot(task.robot)
+    ctx = torch.tensor([[0.043735, -0.007046, 0.03307, 0.68201, 1.0]], **D)
+    W = torch.tensor([[[0.044749, -0.003716, 0.035779], [0.046991, 0.002393, 0.043388], [0.047883, -0.001971, 0.055141],
+                       [0.043549, -0.011384, 0.052841], [0.043324, -0.008205, 0.036205], [0.041678, -0.012282, 0.04789],
+                       [0.046118, -0.004693, 0.053335], [0.04728, 0.001298, 0.043539], [0.045393, -0.004417, 0.033398]]],
+                     **D)
+    q0 = torch.tensor([[0.117242, 1.239022, 0.916183, 0.068425, 1.465732]], **D)
+    env = task.environment(ctx[0])
+    solved = {"rows": 0}
+    real = mo.solve_ik
+
+    def counted(robot_, x, q, **kw):
+        solved["rows"] += x.shape[0]
+        return real(robot_, x, q, **kw)
+
+    mo.solve_ik = counted
+    try:
+        m = execute_motion(robot, W, q0, environment=env, tol=1e-5)
+    finally:
+        mo.solve_ik = real
+    # the reference: every candidate tracked to the end, one batch, no giving up
+    settings, tol = ClearanceSettings(), 1e-5
+    path = m.target
+    lim = 0.05 * robot.q_span
+    first = solve_ik(robot, path[:, 0], robot.wrap_q(q0), tol=tol, max_iter=20, restarts=0)
+    Qs, _, _ = mo._track(robot, path, first.q, None, settings, tol, 20, lim, None, 1.5e-3)
+    starts = torch.cat([first.q, clearest_start(robot, path[:, 0], first.q, first.error, [env], settings, tol, 16, 0,
+                                                k=4)[0]])
+    starts = keep_clear(robot, starts, path[:, 0].expand(5, 3), [env] * 5, settings, tol, lim)
+    Qc, _, gone = mo._track(robot, path.expand(5, -1, -1), starts, [env] * 5, settings, tol, 20, lim,
+                            torch.ones(5, dtype=torch.bool), 1.5e-3)
+    assert not bool(gone.any())
+    allQ = torch.cat((Qs, Qc))
+    err = torch.linalg.vector_norm(robot.fk(allQ).tip - path, dim=-1).amax(-1)
+    pen, _ = mo._readings(robot, allQ, [env] * 6, settings)
+    score = torch.where(err <= 10 * tol, pen.amax(-1), err + 1.0)
+    assert float(err[0]) > 1e-3  # the given motion lags: candidates are needed
+    best = int(score.argmin())
+    assert torch.allclose(m.q[0], allQ[best], atol=1e-12, rtol=0), (best, score)
+    T = path.shape[1]
+    assert solved["rows"] < 1 + 6 * (T - 1), solved  # the six motions' steps, tracked at once (and before)

@@ -18,9 +18,10 @@ path through the waypoints:
 * **the start and the choice**: the motion starts at the given configuration at the first
   waypoint and is tracked without the clearance term; where its body touches the tissue or it
   lags the path (its branch runs into a bound: a tendon slack, the insertion's end), more
-  candidates are tracked in one batch with the clearance term: from that start, and from the
-  ``start_tracks`` clearest of it and ``start_restarts`` IK solutions to the first waypoint from
-  random configurations (the only random restarts of the motion). Per trajectory the one with
+  candidates are tracked with the clearance term: from that start, and, where that one too
+  touches or lags, from the ``start_tracks`` clearest of it and ``start_restarts`` IK solutions
+  to the first waypoint from random configurations (the only random restarts of the motion; one
+  batch), a candidate that lags given up while another follows. Per trajectory the one with
   the body clearest among those that follow the path within ``10 tol`` is kept, else the best
   tracked: the clearance term never costs tracking;
 * **tracking**: every step a local IK solve warm-started from the previous step's configuration
@@ -163,48 +164,79 @@ def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) 
 
 
 def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, tol: float, max_iter: int,
-           step_lim: Tensor, use: Tensor | None, tip_lim: float) -> tuple[Tensor, Tensor]:
+           step_lim: Tensor, use: Tensor | None, tip_lim: float, groups: Tensor | None = None,
+           spare: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Track ``path (B, T, 3)`` from ``q (B, n_q)``: per step a local IK solve from the previous
     configuration, the clearance term (with ``envs``, on the rows ``use (B,)``), the joint-step
     limit and the tip-step limit ``tip_lim`` (m: a step whose tip would move farther, as when it
     catches up with the path after lagging, has its joint change halved until it moves at most
-    that far, at most ``TIP_HALVINGS`` times). Returns the configurations ``(B, T, n_q)`` and the
-    limited steps ``(B, T)``."""
+    that far, at most ``TIP_HALVINGS`` times).
+
+    With ``groups (B,)`` (the trajectory each row is a candidate motion of) and ``spare (G,)``
+    bool (the trajectory has a motion tracked elsewhere that follows its path): a row that lags
+    the path by more than ``10 tol`` is given up while another candidate of its trajectory (a row
+    that has not lagged, or the spare) still follows it; from then on it holds its configuration.
+
+    Returns the configurations ``(B, T, n_q)``, the limited steps ``(B, T)`` and the rows given
+    up ``(B,)``."""
     B = q.shape[0]
     Q, clipped = [q], [torch.zeros(B, dtype=torch.bool)]
     bound = DepthBound(B)  # the environments' queries only where a body may be near the tissue
     tip = robot.fk(q, check_bounds=False).tip
+    lagged = torch.zeros(B, dtype=torch.bool)
+    gave_up = torch.zeros(B, dtype=torch.bool)
+    live = None  # the rows tracked (None: all)
     for i in range(1, path.shape[1]):
-        res = solve_ik(robot, path[:, i], q, tol=tol, max_iter=max_iter, restarts=0)
+        ql, tl, pl = (q, tip, path[:, i]) if live is None else (q[live], tip[live], path[live, i])
+        ids = torch.arange(B) if live is None else live
+        res = solve_ik(robot, pl, ql, tol=tol, max_iter=max_iter, restarts=0)
         qn, tip_n = res.q, res.tip
         if envs is not None:
-            r = use.nonzero()[:, 0]
+            k = use[ids].nonzero()[:, 0]  # the rows with the clearance term, among those tracked
+            r = ids[k]
             qn, tip_n = qn.clone(), tip_n.clone()
-            qn[r] = keep_clear(robot, qn[r], path[r, i], [envs[j] for j in r.tolist()], settings, tol, step_lim,
-                               bound, r)
-            if len(r):
-                tip_n[r] = robot.fk(qn[r], check_bounds=False).tip
-        dq = robot.q_difference(qn, q)
+            qn[k] = keep_clear(robot, qn[k], pl[k], [envs[j] for j in r.tolist()], settings, tol, step_lim, bound, r)
+            if len(k):
+                tip_n[k] = robot.fk(qn[k], check_bounds=False).tip
+        dq = robot.q_difference(qn, ql)
         over = (dq.abs() / step_lim).amax(-1)
         cut = over > 1
-        jump = torch.linalg.vector_norm(tip_n - tip, dim=-1) > tip_lim
+        jump = torch.linalg.vector_norm(tip_n - tl, dim=-1) > tip_lim
         if bool((cut | jump).any()):  # never a jump: the step is limited (its tip error then shows it)
             c = (cut | jump).nonzero()[:, 0]
             qn, tip_n = qn.clone(), tip_n.clone()
             dc = dq[c] / over[c, None].clamp_min(1.0)
             for _ in range(TIP_HALVINGS + 1):  # in the joints, then in the tip: the step halved while its tip jumps
-                qc = robot.wrap_q(q[c] + dc)
+                qc = robot.wrap_q(ql[c] + dc)
                 tc = robot.fk(qc, check_bounds=False).tip
-                far = torch.linalg.vector_norm(tc - tip[c], dim=-1) > tip_lim
+                far = torch.linalg.vector_norm(tc - tl[c], dim=-1) > tip_lim
                 qn[c], tip_n[c] = qc, tc
                 if not bool(far.any()):
                     break
                 dc = torch.where(far[:, None], dc / 2, dc)
             cut = cut | jump
-        q, tip = qn, tip_n
+        if live is None:
+            q, tip, cut_all = qn, tip_n, cut.cpu()
+        else:
+            q, tip = q.clone(), tip.clone()
+            q[live], tip[live] = qn, tip_n
+            cut_all = torch.zeros(B, dtype=torch.bool)
+            cut_all[live] = cut.cpu()
         Q.append(q)
-        clipped.append(cut.cpu())
-    return torch.stack(Q, 1), torch.stack(clipped, 1)
+        clipped.append(cut_all)
+        if groups is not None:
+            lagged[ids] |= (torch.linalg.vector_norm(tip_n - pl, dim=-1) > 10 * tol).cpu()
+            follows = spare.clone()
+            follows[groups[~lagged & ~gave_up]] = True
+            drop = lagged & ~gave_up & follows[groups]
+            if bool(drop.any()):
+                gave_up |= drop
+                live = (~gave_up).nonzero()[:, 0]
+                if live.numel() == 0:  # every row given up (each trajectory's spare follows): they hold
+                    Q.extend([q] * (path.shape[1] - 1 - i))
+                    clipped.extend([torch.zeros(B, dtype=torch.bool)] * (path.shape[1] - 1 - i))
+                    break
+    return torch.stack(Q, 1), torch.stack(clipped, 1), gave_up
 
 
 def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every: int = 8) -> tuple[Tensor, Tensor]:
@@ -245,6 +277,76 @@ def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every:
             val[m] = envs[rows[0]].signed_depth(pos[m]).to(val)
     top = torch.where(checked, val, torch.full_like(val, -torch.inf)).amax(-1)
     return top.clamp_min(0.0).to(Qs), (top + radius).clamp_min(0.0).to(Qs)
+
+
+def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, given: tuple, envs: list,
+                settings: ClearanceSettings, tol: float, max_iter: int, step_lim: Tensor, tip_lim: float,
+                start_restarts: int, start_tracks: int, seed: int) -> tuple:
+    """The motions of the trajectories ``need`` chosen among candidates tracked with the clearance
+    term: the given motion ``given = (Q, clipped, tip, err, pen, tube)`` (all ``B`` rows, tracked
+    from ``q (B, n_q)`` at the first waypoint, reached with error ``err0 (B,)``), the same start
+    tracked with the term, and the ``start_tracks`` clearest of that start and ``start_restarts``
+    random-start IK solutions at the first waypoint (:func:`~tdcr_torch.tasks.clearance.clearest_start`).
+    Per trajectory the candidate with the body clearest among those that follow the path within
+    ``10 tol`` is kept (the first of equals, in that order), else the one that lags least: the
+    term never costs tracking. The candidates are tracked in rounds, the random starts only for
+    a trajectory whose clearest so far still touches the tissue or lags, and within a round a
+    candidate that lags is given up while another of its trajectory follows the path (it could
+    not be kept). Returns ``given`` with the rows ``need`` replaced."""
+    n, nb = need.tolist(), len(need)
+    ev = [envs[j] for j in n]
+    pn = path[need]
+    blocks = [tuple(x[need] for x in given) + (torch.ones(nb, dtype=torch.bool),)]  # (Q, C, X, E, P, T, tracked)
+
+    def track(rows: Tensor, starts: list) -> None:  # rows: indices into need; one block per start
+        k = len(starts)
+        qc = torch.cat(starts)
+        env_c = [ev[j] for j in rows.tolist()] * k
+        pc = pn[rows].repeat(k, 1, 1)
+        qc = keep_clear(robot, qc, pc[:, 0], env_c, settings, tol, step_lim)
+        follows = torch.zeros(nb, dtype=torch.bool)
+        for b in blocks:  # a trajectory with a motion that follows its path can give its lagging candidates up
+            follows |= b[6] & (b[3].amax(-1) <= 10 * tol)
+        groups = torch.arange(len(rows)).repeat(k)
+        Qc, cc, gone = _track(robot, pc, qc, env_c, settings, tol, max_iter, step_lim,
+                              torch.ones(len(qc), dtype=torch.bool), tip_lim, groups, follows[rows])
+        tc = robot.fk(Qc, check_bounds=False).tip
+        ec = torch.linalg.vector_norm(tc - pc, dim=-1)
+        pc_, tb_ = _readings(robot, Qc, env_c, settings)
+        for j in range(k):
+            sl = slice(j * len(rows), (j + 1) * len(rows))
+            blk = [x.clone() for x in blocks[0][:6]] + [torch.zeros(nb, dtype=torch.bool)]
+            for x, v in zip(blk, (Qc, cc, tc, ec, pc_, tb_)):
+                x[rows] = v[sl]
+            blk[6][rows] = ~gone[sl]
+            blocks.append(tuple(blk))
+
+    def best() -> tuple[Tensor, Tensor]:
+        E = torch.stack([b[3].amax(-1) for b in blocks])  # (K, nb)
+        P = torch.stack([b[4].amax(-1) for b in blocks])
+        ok = torch.stack([b[6] for b in blocks]) & (E <= 10 * tol)
+        score = torch.where(ok, P, E + 1.0)  # reached first
+        score = torch.where(torch.stack([b[6] for b in blocks]), score, torch.full_like(score, torch.inf))
+        pick = score.argmin(0)  # the first of equals
+        return pick, score[pick, torch.arange(nb)]
+
+    every = torch.arange(nb)
+    track(every, [q[need]])
+    pick, score = best()
+    rest = (score > 0).nonzero()[:, 0]  # still touching (> 0) or lagging (>= 1)
+    if rest.numel() and start_restarts > 0 and start_tracks > 0:
+        r = need[rest]
+        cands = clearest_start(robot, path[r, 0], q[r], err0[r], [ev[j] for j in rest.tolist()], settings, tol,
+                               start_restarts, seed, k=start_tracks)
+        track(rest, list(cands.unbind(1)))
+        pick, _ = best()
+    ar = torch.arange(nb)
+    out = []
+    for i, x in enumerate(given):
+        x = x.clone()
+        x[need] = torch.stack([b[i] for b in blocks])[pick, ar]
+        out.append(x)
+    return tuple(out)
 
 
 @torch.no_grad()
@@ -311,7 +413,7 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
     q = robot.wrap_q(q_start.detach().to(dtype=robot.dtype, device=robot.device))
     first = solve_ik(robot, path[:, 0], q, tol=tol, max_iter=max_iter, restarts=0)
     q = first.q
-    Qs, clipped = _track(robot, path, q, None, settings, tol, max_iter, step_lim, None, max_tip_step)
+    Qs, clipped, _ = _track(robot, path, q, None, settings, tol, max_iter, step_lim, None, max_tip_step)
     tip = robot.fk(Qs, check_bounds=False).tip
     err = torch.linalg.vector_norm(tip - path, dim=-1)
     pen = tube = None
@@ -321,39 +423,10 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
         need = (touch | (err.amax(-1) > 10 * tol)).nonzero()[:, 0]
         if need.numel():
             # the body touches the tissue, or the motion lags the path (its branch ends at a bound):
-            # more candidates for those trajectories, tracked in one batch with the clearance term,
-            # from the given start and from the ``start_tracks`` clearest of it and ``start_restarts``
-            # random-start IK solutions at the first waypoint; per trajectory the clearest of them
-            # that follows the path within 10 tol is kept (the term never costs tracking)
-            n, nb = need.tolist(), len(need)
-            ev = [envs[j] for j in n]
-            starts = [q[need]]
-            if start_restarts > 0 and start_tracks > 0:
-                cands = clearest_start(robot, path[need, 0], q[need], first.error[need], ev, settings, tol,
-                                       start_restarts, seed, k=start_tracks)
-                starts.extend(cands.unbind(1))
-            qc = torch.cat(starts)
-            rows = ev * len(starts)
-            pc = path[need].repeat(len(starts), 1, 1)
-            qc = keep_clear(robot, qc, pc[:, 0], rows, settings, tol, step_lim)
-            use = torch.ones(len(qc), dtype=torch.bool)
-            Qc, cc = _track(robot, pc, qc, rows, settings, tol, max_iter, step_lim, use, max_tip_step)
-            tc = robot.fk(Qc, check_bounds=False).tip
-            ec = torch.linalg.vector_norm(tc - pc, dim=-1)
-            pc_, tb_ = _readings(robot, Qc, rows, settings)
-            allQ = torch.cat((Qs[need][None], Qc.reshape(-1, nb, *Qc.shape[1:])))  # (1 + C, nb, T, n_q)
-            allE = torch.cat((err[need][None], ec.reshape(-1, nb, ec.shape[-1])))
-            allP = torch.cat((pen[need][None], pc_.reshape(-1, nb, pc_.shape[-1])))
-            allT = torch.cat((tube[need][None], tb_.reshape(-1, nb, tb_.shape[-1])))
-            allC = torch.cat((clipped[need][None], cc.reshape(-1, nb, cc.shape[-1])))
-            allX = torch.cat((tip[need][None], tc.reshape(-1, nb, *tc.shape[1:])))
-            ok = allE.amax(-1) <= 10 * tol
-            score = torch.where(ok, allP.amax(-1), allE.amax(-1) + 1.0)  # reached first
-            pick = score.argmin(0)
-            r = torch.arange(nb)
-            Qs, clipped, tip, err, pen, tube = (x.clone() for x in (Qs, clipped, tip, err, pen, tube))
-            Qs[need], clipped[need], tip[need] = allQ[pick, r], allC[pick, r], allX[pick, r]
-            err[need], pen[need], tube[need] = allE[pick, r], allP[pick, r], allT[pick, r]
+            # candidate motions with the clearance term, the best of which is kept per trajectory
+            Qs, clipped, tip, err, pen, tube = _candidates(
+                robot, path, q, first.error, need, (Qs, clipped, tip, err, pen, tube), envs, settings, tol, max_iter,
+                step_lim, max_tip_step, start_restarts, start_tracks, seed)
     # time: the slower of the joint-rate and tip-speed limits, per step
     dqs = robot.q_difference(Qs[:, 1:], Qs[:, :-1]).abs() / (joint_rate * span)
     dts = torch.maximum(dqs.amax(-1), torch.linalg.vector_norm(tip[:, 1:] - tip[:, :-1], dim=-1) / max_tip_speed)

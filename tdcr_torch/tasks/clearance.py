@@ -154,69 +154,92 @@ class DepthBound:
     environment's query where the body is known to be clear.
 
     A signed distance is 1-Lipschitz: a node whose depth was ``d`` (m) at position ``p`` has
-    depth at most ``d + |p' − p|`` at ``p'``. The bound keeps, per row, the nodes' positions and
-    depths of the row's last query; a row whose bound stays at or below ``−barrier`` on every
-    checked node is clear without a query (exact, not an approximation; on an open mesh, as the
-    pleural cavity at its entry, the winding number's sign is Lipschitz away from the opening,
-    which the base margin excludes). Rows are the tracking IK's rows, in a fixed order.
+    depth at most ``d + |p' − p|`` at ``p'``. The bound keeps, per row and node, the position and
+    depth of the node's last query; a row whose bound stays at or below ``−barrier`` on every
+    checked node is clear without a query, and of a row that may not be, only the nodes whose
+    bound exceeds it need one (exact, not an approximation; on an open mesh, as the pleural
+    cavity at its entry, the winding number's sign is Lipschitz away from the opening, which the
+    base margin excludes). Rows are the tracking IK's rows, in a fixed order; a row's first query
+    covers all its nodes.
     """
 
     def __init__(self, n_rows: int):
-        self.positions: Tensor | None = None  # (B, S, 3) m, of each row's last query
+        self.positions: Tensor | None = None  # (B, S, 3) m, of each node's last query
         self.depth: Tensor | None = None  # (B, S) m, signed
         self.known = torch.zeros(n_rows, dtype=torch.bool)
+
+    def node_bounds(self, ids: Tensor, positions: Tensor) -> Tensor:
+        """``(R, S)``: the upper bound on the signed depth (m) of each node of rows ``ids (R,)``,
+        now at ``positions (R, S, 3)``; ``+inf`` for a row not queried yet."""
+        if self.positions is None or self.positions.shape[1:] != positions.shape[1:]:
+            return torch.full(positions.shape[:2], torch.inf, dtype=positions.dtype, device=positions.device)
+        bound = self.depth[ids] + torch.linalg.vector_norm(positions - self.positions[ids], dim=-1)
+        return torch.where(self.known[ids].to(bound.device)[:, None], bound, torch.full_like(bound, torch.inf))
 
     def clear_rows(self, ids: Tensor, positions: Tensor, checked: Tensor, barrier: float) -> Tensor:
         """``(R,)`` bool: which rows ``ids (R,)``, now with nodes at ``positions (R, S, 3)``, are
         certainly at least ``barrier`` (m) clear on their ``checked (R, S)`` nodes."""
-        if self.positions is None or self.positions.shape[1:] != positions.shape[1:]:
-            return torch.zeros(len(ids), dtype=torch.bool)
-        bound = self.depth[ids] + torch.linalg.vector_norm(positions - self.positions[ids], dim=-1)
-        bound = torch.where(checked, bound, torch.full_like(bound, -torch.inf))
-        return self.known[ids] & (bound.amax(-1) <= -barrier).cpu()
+        bound = torch.where(checked, self.node_bounds(ids, positions), -torch.inf)
+        return (bound.amax(-1) <= -barrier).cpu()
 
-    def update(self, rows: Tensor, positions: Tensor, depth: Tensor) -> None:
+    def update(self, rows: Tensor, positions: Tensor, depth: Tensor, nodes: Tensor | None = None) -> None:
         """Record the query of ``rows (R,)``: their nodes ``positions (R, S, 3)`` and signed
-        ``depth (R, S)``."""
+        ``depth (R, S)``; with ``nodes (R, S)`` bool, of those nodes only (a row not queried
+        before must have all)."""
         if self.positions is None or self.positions.shape[1:] != positions.shape[1:]:
             B = self.known.shape[0]
             self.positions = positions.new_zeros(B, *positions.shape[1:])
             self.depth = depth.new_zeros(B, depth.shape[-1])
             self.known[:] = False
         rows = rows.cpu()
-        self.positions[rows] = positions.detach()
-        self.depth[rows] = depth.detach()
+        if nodes is None:
+            self.positions[rows] = positions.detach()
+            self.depth[rows] = depth.detach()
+        else:
+            if not bool(nodes[~self.known[rows].to(nodes.device)].all()):
+                raise ValueError("nodes: a row's first query must cover all its nodes")
+            r = rows.to(nodes.device)[:, None].expand_as(nodes)[nodes]
+            j = torch.arange(nodes.shape[1], device=nodes.device)[None].expand_as(nodes)[nodes]
+            self.positions[r, j] = positions.detach()[nodes]
+            self.depth[r, j] = depth.detach()[nodes]
         self.known[rows] = True
 
 
 def _near_rows(robot, q: Tensor, envs: list, settings: ClearanceSettings, bound: DepthBound | None,
-               rows: Tensor | None) -> tuple[Tensor, Tensor]:
-    """The rows of ``q (B, n_q)`` whose body comes within ``settings.barrier`` of the tissue and
-    their tube's signed largest depth (m), querying the environment only where ``bound`` (the
-    rows' :class:`DepthBound`, indexed by ``rows (B,)``) cannot tell the row is clear."""
-    if bound is None:
-        _, _, top = body_depths(robot, q, envs, settings)
-        a = (top > -settings.barrier).nonzero()[:, 0]
-        return a, top[a]
+               rows: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """The rows of ``q (B, n_q)`` whose body (tube) comes within ``settings.barrier`` of the
+    tissue, their tube's signed largest depth (m) and its node ``(A,)``. With ``bound`` (the
+    rows' :class:`DepthBound`, indexed by ``rows (B,)``), the environment is queried only at the
+    nodes whose bound exceeds ``−barrier − radius`` (a row's first query at all of them): the
+    nodes left out cannot be the largest depth of a returned row, so the result equals the full
+    query's (:func:`body_depths`)."""
     res = robot.fk(q, check_bounds=False)
     radius = settings.tube_radius(robot)
-    s = res.s.double()
-    checked = settings.margins.checked(s)
-    checked = checked.expand(q.shape[0], -1)
-    ids = torch.arange(q.shape[0]) if rows is None else rows.cpu()
-    sure = bound.clear_rows(ids, res.positions.double(), checked, settings.barrier + radius)
-    ask = (~sure).nonzero()[:, 0]
+    pos = res.positions.double()
+    checked = settings.margins.checked(res.s.double()).expand(q.shape[0], -1)
+    if bound is None:
+        nodes = torch.ones_like(checked)
+        val = torch.full(checked.shape, -torch.inf, dtype=torch.float64, device=pos.device)
+    else:
+        ids = torch.arange(q.shape[0]) if rows is None else rows.cpu()
+        val = bound.node_bounds(ids, pos)
+        first = torch.isinf(val)  # rows not queried before: every node
+        nodes = first | (checked & (val > -(settings.barrier + radius)))
+    ask = nodes.any(-1).nonzero()[:, 0]
     if ask.numel() == 0:
-        return ask, q.new_zeros(0)
-    pos = res.positions.double()[ask]
-    depth = torch.empty(pos.shape[:2], dtype=torch.float64, device=pos.device)
+        e = ask.new_zeros(0)
+        return e, q.new_zeros(0), e
+    pos, val, nodes = pos[ask], val[ask], nodes[ask]
     for js in env_groups([envs[b] for b in ask.tolist()]):
-        jt = torch.tensor(js)
-        depth[jt] = envs[int(ask[js[0]])].signed_depth(pos[jt])
-    bound.update(ids[ask], pos, depth)
-    top = torch.where(checked[ask], depth, torch.full_like(depth, -torch.inf)).amax(-1) + radius
+        m = torch.zeros_like(nodes)
+        m[torch.tensor(js)] = nodes[torch.tensor(js)]
+        val[m] = envs[int(ask[js[0]])].signed_depth(pos[m]).to(val)
+    if bound is not None:
+        bound.update(ids[ask], pos, val, nodes)
+    top, worst = torch.where(checked[ask], val, torch.full_like(val, -torch.inf)).max(-1)
+    top = top + radius
     near = top > -settings.barrier
-    return ask[near], top[near].to(q)
+    return ask[near], top[near].to(q), worst[near]
 
 
 def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSettings, tol: float,
@@ -246,16 +269,22 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
     eye = 1e-12 * torch.eye(3, dtype=q.dtype, device=q.device)
     for _ in range(settings.iterations):
         with torch.no_grad():  # the rows near the tissue, without a graph (most rows are clear)
-            a, top = _near_rows(robot, q, envs, settings, bound, rows)
+            a, top, worst = _near_rows(robot, q, envs, settings, bound, rows)
         stalled = top > last[a] - 1e-6  # a taken step that gained less than a micrometre: done for now
         frac[a[stalled & (frac[a] == 1)]] = 0.0
         last[a] = top
-        a = a[frac[a] > 1e-3]
+        go = frac[a] > 1e-3
+        a, worst = a[go], worst[go]
         if a.numel() == 0:
             break
         qg = q[a].detach().requires_grad_(True)
-        with torch.enable_grad():
-            _, _, top_a = body_depths(robot, qg, [envs[i] for i in a.tolist()], settings)
+        with torch.enable_grad():  # the largest depth's gradient: the query at its node only
+            at = robot.fk(qg, check_bounds=False).positions[torch.arange(len(a)), worst].double()  # (A, 3)
+            top_a = torch.empty(len(a), dtype=torch.float64)
+            for js in env_groups([envs[i] for i in a.tolist()]):
+                jt = torch.tensor(js)
+                top_a = top_a.index_put((jt,), envs[int(a[js[0]])].signed_depth(at[jt]).to(top_a))
+            top_a = (top_a + settings.tube_radius(robot)).to(q)
             (g,) = torch.autograd.grad(top_a.sum(), qg)
         g = g * span  # (A, n_q), span-scaled
         _, J = tip_jacobian_sensitivity(robot, q[a])
