@@ -40,6 +40,18 @@ def test_table1_quick_end_to_end(tmp_path):
     assert "| eight | reference |" in md and "table1.png" in md and "best of ten" in md
     assert "position score (mm)" in md
     assert (tmp_path / "rep" / "table1.png").stat().st_size > 10_000
+    # the whole motion (issue 19 §4): the runs of dataset seed 0 also run as the planner's motion
+    from tdcr_torch.apps.experiments.specs import MOTION_COLUMNS
+
+    for r in scored:
+        if r["dataset_seed"] == "0":
+            vals = {c: float(r[c]) for c in MOTION_COLUMNS}
+            assert all(math.isfinite(v) and v >= 0 for v in vals.values()), vals
+            assert 0 < vals["motion_max_tip_step_m"] < 2.5e-3 and 0 < vals["motion_frechet_to_demo_m"] < 0.2
+        else:
+            assert all(r[c] == "" for c in MOTION_COLUMNS)
+    assert "**The whole motion**" in md and "| eight | 20 | reference |" in md
+    assert (tmp_path / "rep" / "table1_execution.png").stat().st_size > 10_000
     assert res["rows"] == len(rows)
 
 
@@ -69,7 +81,8 @@ def test_bad_experiment_name(capsys, tmp_path):
 
 def test_a_run_scores_the_same_whatever_shares_its_cell():
     """Issue 21: one model's scores in a cell do not depend on the other models executed in the
-    same batched IK call (the restarts are a function of each target, not of the batch)."""
+    same batched IK call (the restarts are a function of each target, not of the batch); nor do
+    its whole motion's readings (issue 19: a run's contexts are one batch of the motion)."""
     from tdcr_torch.apps.experiments.cells import _score
     from tdcr_torch.apps.experiments.controls import Run
     from tdcr_torch.apps.experiments.specs import QUICK as budget
@@ -89,7 +102,7 @@ def test_a_run_scores_the_same_whatever_shares_its_cell():
     other = kf + 0.01 * torch.randn(kf.shape, generator=g, dtype=torch.float64)
     from tdcr_torch.apps.experiments.data import Split
 
-    test = Split(ctx, kf)
+    test = Split(ctx, kf, tips=list(kf))  # the ideal keyframes stand in for the recorded paths
     metric = task.metric(ctx, kf)
     base = {"task": "eight", "n_demos": 6, "dataset_seed": 0}
     spec = SPECS["table1"]
@@ -103,9 +116,13 @@ def test_a_run_scores_the_same_whatever_shares_its_cell():
 
     _, _, err0 = execute_from_rest(robot, off, restarts=0)
     assert bool((err0 > 1e-5).any())  # without restarts some solves miss: the restarts were taken
+    from tdcr_torch.apps.experiments.specs import MOTION_COLUMNS
+
     for key, r in alone.items():
         assert abs(r["score_m"] - shared[key]["score_m"]) <= 1e-9, key
         assert abs(r["position_m"] - shared[key]["position_m"]) <= 1e-9, key
+        for c in MOTION_COLUMNS:
+            assert r[c] is not None and abs(r[c] - shared[key][c]) <= 1e-9, (key, c)
 
 
 def test_paired_statistics_against_scipy():

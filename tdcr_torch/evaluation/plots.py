@@ -174,7 +174,13 @@ def plot_execution(panels, path: str | Path, title: str = "") -> Path:
     """The paper's Figs. 2, 4 and 6: per panel the environment, the held-out demonstration, the
     executed curve (configurations interpolated between waypoints), the executed waypoints and
     robot backbones along it. ``panels``: dicts with ``task``, ``robot``, ``context (k,)``,
-    ``demo (T, 3)``, ``q (M, n_q)``, ``dense (P, 3)`` and a ``label``. Returns the PNG path."""
+    ``demo (T, 3)``, ``q (M, n_q)``, ``dense (P, 3)`` and a ``label``; optionally ``motion``
+    (a :class:`~tdcr_torch.planning.motion.Motion` of one trajectory, the planner's continuous
+    motion): its tip path, and its backbones at four steps and at its deepest one, the nodes
+    deeper than :data:`~tdcr_torch.tasks.clearance.PENETRATION_LIMIT` in the tissue (within the
+    checked margins) marked in red. Returns the PNG path."""
+    from ..tasks.clearance import PENETRATION_LIMIT, BodyMargins
+
     plt = _plt()
     fig = plt.figure(figsize=(5.5 * len(panels), 5.2))
     for i, pn in enumerate(panels):
@@ -190,13 +196,37 @@ def plot_execution(panels, path: str | Path, title: str = "") -> Path:
         tips = fk.tip.double().numpy()
         ax.scatter(tips[:, 0], tips[:, 1], tips[:, 2], color="tab:green", s=12)
         pts = [demo, dense, np.zeros((1, 3))]
-        for j in np.linspace(0, len(q) - 1, min(4, len(q))).round().astype(int):
-            bb = fk.positions[j].double().numpy()
-            ax.plot(bb[:, 0], bb[:, 1], bb[:, 2], color="tab:red", lw=1.5, alpha=0.8,
-                    label="robot" if j == 0 else None)
-            pts.append(bb)
+        mo = pn.get("motion")
+        label = pn.get("label", task.name)
+        if mo is None:
+            for j in np.linspace(0, len(q) - 1, min(4, len(q))).round().astype(int):
+                bb = fk.positions[j].double().numpy()
+                ax.plot(bb[:, 0], bb[:, 1], bb[:, 2], color="tab:red", lw=1.5, alpha=0.8,
+                        label="robot" if j == 0 else None)
+                pts.append(bb)
+        else:
+            mt = mo.tip.double().numpy()
+            ax.plot(mt[:, 0], mt[:, 1], mt[:, 2], color="tab:purple", lw=1.2, label="motion (planner)")
+            steps = set(np.linspace(0, len(mt) - 1, min(4, len(mt))).round().astype(int).tolist())
+            if mo.penetration is not None:
+                steps.add(int(mo.penetration.argmax()))
+            with torch.no_grad():
+                fm = robot.fk(mo.q[sorted(steps)].to(robot.dtype), check_bounds=False)
+            depth = task.environment(torch.as_tensor(k)).signed_depth(fm.positions.double())
+            deep = (depth > PENETRATION_LIMIT) & BodyMargins().checked(fm.s.double())
+            for n_, j in enumerate(sorted(steps)):
+                bb = fm.positions[n_].double().numpy()
+                ax.plot(bb[:, 0], bb[:, 1], bb[:, 2], color="0.35", lw=1.3, alpha=0.8,
+                        label="robot (motion)" if n_ == 0 else None)
+                pts.append(bb)
+            if bool(deep.any()):
+                red = fm.positions.double()[deep].numpy()
+                ax.scatter(red[:, 0], red[:, 1], red[:, 2], color="red", s=10,
+                           label=f"body > {1e3 * PENETRATION_LIMIT:g} mm in the tissue")
+            if mo.penetration is not None:
+                label += f"\nmotion: body at most {1e3 * float(mo.penetration.max()):.2f} mm in the tissue"
         _equal(ax, np.concatenate(pts))
-        ax.set_title(pn.get("label", task.name), fontsize=9)
+        ax.set_title(label, fontsize=9)
         ax.legend(fontsize=7, loc="upper left")
     if title:
         fig.suptitle(title)

@@ -9,6 +9,11 @@ controls, several runs, and reports (CSV, PNG, markdown, per-context JSON) in ``
   one pool of training demonstrations), with the human band.
 * **fig5**: the models on the double sphere and the anatomy (D = 20), each also with the authors'
   context, whose start is the demonstration's recorded first keyframe (``<model> (recorded start)``).
+* the three also execute the runs of the first dataset seed as the planner's continuous motion
+  (:attr:`~.specs.ExperimentSpec.motion_seeds`; one batch per run, so a run's readings depend on
+  nothing else in its cell), scored by :func:`~tdcr_torch.evaluation.metrics.motion_metrics`
+  (columns ``motion_*`` and ``body_*``, empty for the other seeds; a table per task in each
+  report; the execution figure draws the motion and marks the body's nodes in the tissue).
 * **robot** (not one of the paper's; not in ``all``): the trajectory network trained on the tip
   MSE alone against the same network trained through the robot: ``mlp_config``
   (+ L_config), ``mlp_exec`` (+ L_exec) and ``mlp_robot`` (both), with the λ's and IK settings of

@@ -70,28 +70,29 @@ def _at_keyframes(w, M: int):
     return w[:, ::(m - 1) // (M - 1)]
 
 
-def _motion_scores(task, robot, preds: list, q0, contexts, demo_tips) -> dict:
+def _motion_scores(task, robot, preds: list, q0, contexts, demo_tips) -> tuple[dict, dict]:
     """Per row (runs in order, ``n`` test contexts each) the readings of
     :func:`~tdcr_torch.evaluation.metrics.motion_metrics` for every run's waypoints ``preds[r]
     (n, m_r, 3)`` executed as continuous motions (:func:`~tdcr_torch.planning.motion.execute_motion`,
-    the planner's: steps of 1 mm on the surface, the clearance term on; one batch per number of
-    waypoints) from ``q0 (len(preds) n, n_q)``, against the demonstrations' recorded paths."""
+    the planner's: steps of 1 mm on the surface, the clearance term on) from ``q0 (len(preds) n,
+    n_q)``, against the demonstrations' recorded paths ``demo_tips`` (``None``: no Fréchet); and
+    the motion of each run's first context, ``{run index: Motion}`` (what its figure draws). One
+    batch per run: the motion's steps are shared by a batch, so a run's readings depend on its
+    own waypoints and contexts only, not on the other models of its cell."""
     from ...evaluation.metrics import motion_metrics
     from ...planning.motion import execute_motion
 
     n = len(contexts)
-    groups: dict[int, list[int]] = {}
-    for i, w in enumerate(preds):
-        groups.setdefault(w.shape[1], []).append(i)
+    envs = [task.environment(k) for k in contexts]
     out: dict = {}
-    for idx in groups.values():
-        rows = torch.cat([torch.arange(i * n, (i + 1) * n) for i in idx])
-        K = contexts.repeat(len(idx), 1)
-        mo = execute_motion(robot, torch.cat([preds[i] for i in idx]), q0[rows],
-                            environment=[task.environment(k) for k in K])
-        for key, v in motion_metrics(task, K, mo, demo_tips * len(idx)).items():
+    first: dict = {}
+    for i, w in enumerate(preds):
+        rows = slice(i * n, (i + 1) * n)
+        mo = execute_motion(robot, w, q0[rows], environment=envs)
+        for key, v in motion_metrics(task, contexts, mo, demo_tips).items():
             out.setdefault(key, torch.full((len(preds) * n,), float("nan"), dtype=torch.float64))[rows] = v.double()
-    return out
+        first[i] = mo.index(0)
+    return out, first
 
 
 def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict, figure):
@@ -104,8 +105,11 @@ def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict,
     K_all, T_all = test.contexts.repeat(len(runs), 1), test.keyframes.repeat(len(runs), 1, 1)
     s_all = metric(K_all, E_all, T_all)
     extra_all = metric.secondary(K_all, E_all, T_all)
-    if spec.motion:  # the whole motion from the first waypoint's configuration, as the planner runs it
-        extra_all.update(_motion_scores(task, robot, preds, q_all[:, 0], test.contexts, test.tips))
+    motions: dict = {}
+    if spec.motion and (spec.motion_seeds is None or base["dataset_seed"] < spec.motion_seeds):
+        # the whole motion from the first waypoint's configuration, as the planner runs it
+        scores, motions = _motion_scores(task, robot, preds, q_all[:, 0], test.contexts, test.tips)
+        extra_all.update(scores)
     for r_i, r in enumerate(runs):
         sl = slice(r_i * n, (r_i + 1) * n)
         s, E, err, q = s_all[sl], E_all[sl], err_all[sl], q_all[sl]
@@ -113,7 +117,7 @@ def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict,
             ds = load_dataset(figure[1])
             dense = dense_execution(robot, task, test.contexts[:1], q[:1])["dense"][0]
             figure[0].append({"task": task, "robot": robot, "context": test.contexts[0],
-                              "demo": ds.split("test")[0].tip, "q": q[0], "dense": dense,
+                              "demo": ds.split("test")[0].tip, "q": q[0], "dense": dense, "motion": motions.get(r_i),
                               "label": f"{task.name}: network {r.arch} (project recipe), D = {base['n_demos']}, "
                                        f"score {1e3 * float(s[0]):.1f} mm"})
         for i in range(n):
@@ -122,6 +126,6 @@ def _score(spec, budget, task, robot, metric, test, runs: list[Run], base: dict,
                    "init": r.init, "context_index": i, "score_m": float(s[i]), "max_ik_error_m": float(err[i].max())}
             extra = {"unreachable_share": float((err[i] > UNREACHABLE_M).double().mean()), **r.statistics(),
                      **{c: float(v[sl][i]) for c, v in extra_all.items()}}
-            row.update({c: extra[c] for c in spec.columns})
+            row.update({c: extra.get(c) for c in spec.columns})  # None (empty): a reading this row has not
             row["executed"] = E[i].tolist()
             yield row

@@ -93,6 +93,8 @@ class ExperimentSpec:
             as ``<model> (recorded start)``.
         motion: every run's waypoints are also executed as the planner's continuous motion and
             scored by :func:`~tdcr_torch.evaluation.metrics.motion_metrics` (the columns it names).
+        motion_seeds: with ``motion``, only the runs of the first ``motion_seeds`` dataset seeds
+            (``None``: every seed); the other rows leave the motion's columns empty.
     """
 
     name: str
@@ -111,6 +113,7 @@ class ExperimentSpec:
     paper: bool = True
     context_starts: tuple[str, ...] = ("nominal",)
     motion: bool = False
+    motion_seeds: int | None = None
 
     def budget(self, quick: bool) -> Budget:
         return self.budgets[1 if quick else 0]
@@ -121,17 +124,17 @@ _PAPER_MODELS = ("ridge", "kernel_ridge", "mlp_authors", "mlp_project", "linear_
 SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
     ExperimentSpec("table1", "Table I", ("eight",), ("mlp_authors", "mlp_project", "linear_ols", "gmr"),
                    (FULL, QUICK), _d_protocol, _archs_budget, controls.paper_runs, True, ("mlp_project", "2x128"),
-                   ("position_m",), plot_score_bars, tables.score_table),
+                   ("position_m", *MOTION_COLUMNS), plot_score_bars, tables.score_table, motion=True, motion_seeds=1),
     ExperimentSpec("fig3", "Fig. 3: error against the number of demonstrations (mean, ± std over runs)", ("eight",),
                    _PAPER_MODELS, (FULL, QUICK), _d_grid, _archs_default, controls.paper_runs, True,
-                   ("mlp_project", "2x128"), ("position_m",),
+                   ("mlp_project", "2x128"), ("position_m", *MOTION_COLUMNS),
                    lambda summ, path, title: plot_scores_against_d(
                        summ, path, title, ylabel="score (mm): the authors' eight metric",
                        dashed=("reference", "linear_ols"), panel_size=(7, 4.5)),
-                   tables.score_table),
+                   tables.score_table, motion=True, motion_seeds=1),
     ExperimentSpec("fig5", "Fig. 5", ("double_sphere", "pleural"), _PAPER_MODELS, (FULL, QUICK), _d_protocol,
-                   _archs_default, controls.paper_runs, True, ("mlp_project", "2x128"), (), plot_score_bars,
-                   tables.score_table, context_starts=("nominal", "recorded")),
+                   _archs_default, controls.paper_runs, True, ("mlp_project", "2x128"), MOTION_COLUMNS, plot_score_bars,
+                   tables.score_table, context_starts=("nominal", "recorded"), motion=True, motion_seeds=1),
     ExperimentSpec("nonlinear", "the ablation line: a task whose context acts nonlinearly (mean, ± std over runs)",
                    ("ablation",), _PAPER_MODELS, (NONLINEAR_FULL, NONLINEAR_QUICK), _d_grid, _archs_default,
                    controls.paper_runs, True, ("mlp_project", "2x128"), (),
