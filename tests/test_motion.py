@@ -239,3 +239,38 @@ def test_candidates_in_rounds_choose_as_all_tracked_at_once():
     assert torch.allclose(m.q[0], allQ[best], atol=1e-12, rtol=0), (best, score)
     T = path.shape[1]
     assert solved["rows"] < 1 + 6 * (T - 1), solved  # the six motions' steps, tracked at once (and before)
+
+
+def test_the_last_round_tracks_the_other_random_starts():
+    """A double-sphere plan (the shipped network's waypoints for a sampled context, rounded to the
+    micrometre) whose given start and its four clearest random starts all keep the node 1 cm
+    before the tip 2.2 mm inside a sphere: the last round tracks the other random starts that
+    reach the first waypoint (each given up as soon as it lags), and one follows the path with
+    the body out."""
+    from tdcr_torch.planning import motion as mo
+    from tdcr_torch.tasks import load_task
+
+    task = load_task("double_sphere")
+    robot = TendonRobot(task.robot)
+    ctx = torch.tensor([0.112268, -0.029654, 0.097552, 0.019218, 0.024167, 1.0], **D)
+    W = torch.tensor([[[0.111252, -0.030704, 0.099806], [0.121488, -0.021991, 0.101877], [0.110799, -0.022539, 0.10683],
+                       [0.103045, -0.021969, 0.121595], [0.103965, -0.015359, 0.131289]]], **D)
+    q0 = torch.tensor([[10.604448, 18.139582, 0.0, 0.0, 7.536108]], **D)
+    env = task.environment(ctx)
+    m = execute_motion(robot, W, q0, environment=env, tol=1e-5, start_restarts=0)  # the given start only
+    assert float(m.penetration.max()) > 2e-3 and float(m.error.max()) <= 1e-4
+    calls = []
+    real = mo._track
+
+    def counted(*a, **k):
+        out = real(*a, **k)
+        calls.append(int(a[2].shape[0]))  # rows tracked
+        return out
+
+    mo._track = counted
+    try:
+        m = execute_motion(robot, W, q0, environment=env, tol=1e-5)
+    finally:
+        mo._track = real
+    assert len(calls) == 4 and calls[:3] == [1, 1, 4], calls  # the given motion, then three rounds
+    assert float(m.penetration.max()) <= 5e-4 and float(m.error.max()) <= 1e-4, (m.penetration.max(), m.error.max())

@@ -21,7 +21,8 @@ path through the waypoints:
   candidates are tracked with the clearance term: from that start, and, where that one too
   touches or lags, from the ``start_tracks`` clearest of it and ``start_restarts`` IK solutions
   to the first waypoint from random configurations (the only random restarts of the motion; one
-  batch), a candidate that lags given up while another follows. Per trajectory the one with
+  batch), a candidate that lags given up while another follows; where still none follows the
+  path with the body at most 0.5 mm in the tissue, the other random starts. Per trajectory the one with
   the body clearest among those that follow the path within ``10 tol`` is kept, else the best
   tracked: the clearance term never costs tracking;
 * **tracking**: every step a local IK solve warm-started from the previous step's configuration
@@ -47,7 +48,8 @@ from torch import Tensor
 
 from ..robot import TendonRobot
 from ..robot.ik import solve_ik
-from ..tasks.clearance import ClearanceSettings, DepthBound, clearest_start, env_groups, keep_clear
+from ..tasks.clearance import (PENETRATION_LIMIT, ClearanceSettings, DepthBound, clearest_start, env_groups,
+                               keep_clear)
 
 __all__ = ["ClearanceSettings", "Motion", "motion_path", "surface_path", "execute_motion"]  # ClearanceSettings: tasks.clearance
 
@@ -292,19 +294,24 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
     term never costs tracking. The candidates are tracked in rounds, the random starts only for
     a trajectory whose clearest so far still touches the tissue or lags, and within a round a
     candidate that lags is given up while another of its trajectory follows the path (it could
-    not be kept). Returns ``given`` with the rows ``need`` replaced."""
+    not be kept). Where after those no candidate follows the path with the body at most
+    :data:`~tdcr_torch.tasks.clearance.PENETRATION_LIMIT` in the tissue, the other random starts
+    that reach the first waypoint are tracked too, each given up as soon as it lags (the
+    clearest starts can all lie on one branch that ends at a bound). Returns ``given`` with the
+    rows ``need`` replaced."""
     n, nb = need.tolist(), len(need)
     ev = [envs[j] for j in n]
     pn = path[need]
     blocks = [tuple(x[need] for x in given) + (torch.ones(nb, dtype=torch.bool),)]  # (Q, C, X, E, P, T, tracked)
 
-    def track(rows: Tensor, starts: list) -> None:  # rows: indices into need; one block per start
+    def track(rows: Tensor, starts: list, only_followers: bool = False) -> None:
+        # rows: indices into need; one block per start; only_followers: every lagging candidate is given up
         k = len(starts)
         qc = torch.cat(starts)
         env_c = [ev[j] for j in rows.tolist()] * k
         pc = pn[rows].repeat(k, 1, 1)
         qc = keep_clear(robot, qc, pc[:, 0], env_c, settings, tol, step_lim)
-        follows = torch.zeros(nb, dtype=torch.bool)
+        follows = torch.full((nb,), only_followers)
         for b in blocks:  # a trajectory with a motion that follows its path can give its lagging candidates up
             follows |= b[6] & (b[3].amax(-1) <= 10 * tol)
         groups = torch.arange(len(rows)).repeat(k)
@@ -337,9 +344,23 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
     if rest.numel() and start_restarts > 0 and start_tracks > 0:
         r = need[rest]
         cands = clearest_start(robot, path[r, 0], q[r], err0[r], [ev[j] for j in rest.tolist()], settings, tol,
-                               start_restarts, seed, k=start_tracks)
-        track(rest, list(cands.unbind(1)))
-        pick, _ = best()
+                               start_restarts, seed, k=start_restarts + 1)  # all of them, clearest first
+        track(rest, list(cands[:, :start_tracks].unbind(1)))
+        pick, score = best()
+        # the last round: where no candidate follows the path with the body out of the tissue (all
+        # of them on branches that end at a bound, or deeper than PENETRATION_LIMIT), the other
+        # random starts that reach the first waypoint; a lagging one is given up at once (the
+        # earlier rounds hold the motions that lag least)
+        late = cands[:, start_tracks:]
+        if late.shape[1]:
+            reach = torch.linalg.vector_norm(robot.fk(late.reshape(-1, late.shape[-1]), check_bounds=False).tip
+                                             .reshape(*late.shape[:2], 3) - path[r, None, 0], dim=-1) <= 10 * tol
+            fresh = ~(late == q[r, None]).all(-1)  # not the given start again
+            again = (score[rest] > PENETRATION_LIMIT) & (reach & fresh).any(-1)
+            if bool(again.any()):
+                use = (reach & fresh)[again].any(0)  # the ranks some trajectory can use (the others lag at once)
+                track(rest[again], list(late[again][:, use].unbind(1)), only_followers=True)
+                pick, _ = best()
     ar = torch.arange(nb)
     out = []
     for i, x in enumerate(given):

@@ -24,6 +24,7 @@ dependency is needed at these mesh sizes (≤ ~10^4 triangles).
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -710,9 +711,11 @@ _KERNELS = {  # C kernels of csrc/closest_point.c: argument types
 }
 
 
+@functools.lru_cache(maxsize=None)
 def _kernel(name: str):
     """A kernel of ``csrc/closest_point.c`` (``_KERNELS``), or ``None`` (torch is used; the
-    closest-point kernel warns once)."""
+    closest-point kernel warns once). Resolved once per process (a query of a few points costs
+    less than the lookup)."""
     from ..utils import cbuild
 
     return cbuild.function(Path(__file__).with_name("csrc") / "closest_point.c", name, tuple(_KERNELS[name]),
