@@ -209,6 +209,19 @@ def write_claims(out: str | Path = "reports") -> Path:
              "|---|---|---|---|---|"]
     rows = {n: _rows(out / f"{n}.csv") for n in PAPER + ("nonlinear",) if (out / f"{n}.csv").exists()}
     lines += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in _claims(rows)]
+    motion = [r for n in ("fig3", "fig5") if n in rows for r in rows[n]
+              if r["n_demos"] == max(x["n_demos"] for x in rows[n] if x["task"] == r["task"])]
+    if any(r.get("motion_frechet_to_demo_m") not in (None, "") for r in motion):
+        from .tables import _motion_lines
+
+        lines += ["", "## The whole motion", "",
+                  "What the planner executes between the waypoints and where the robot's body goes (issue 19), per "
+                  "task at the largest D of its paper report (Fig. 3, Fig. 5), on the runs the reports execute as motions. "
+                  "The eight's waypoint score does not see where the eight is drawn (it compares displacements "
+                  "from the executed start), so there the motion's Fréchet to the held-out demonstration's path "
+                  "exceeds it by the position error; on the double sphere the models whose waypoints leave the "
+                  "robot no way around a sphere keep part of the body in it."]
+        lines += _motion_lines(("eight", "double_sphere", "pleural"), motion, title="The motion")[1:]
     lines += ["", "## Deviations from the paper and the authors' code", "",
               "| what | paper / authors' code | here | why |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in DEVIATIONS]

@@ -42,17 +42,19 @@ def summary(rows) -> dict:
     return out
 
 
-def _motion_lines(spec, rows) -> list[str]:
-    """The paper experiments' motion table: per task, D and model, over the rows executed as the
-    planner's continuous motion (``spec.motion_seeds`` dataset seeds), the waypoint score and the
-    motion's readings (:func:`~tdcr_torch.evaluation.metrics.motion_metrics`)."""
+def _motion_lines(tasks, rows, title: str = "**The whole motion** (issue 19)") -> list[str]:
+    """The paper experiments' motion table: per task (in the order of ``tasks``), D, model and
+    architecture, over the rows executed as the planner's continuous motion (the spec's
+    ``motion_seeds`` dataset seeds), the waypoint score and the motion's readings
+    (:func:`~tdcr_torch.evaluation.metrics.motion_metrics`); rows as written (numbers or their
+    CSV strings)."""
     from ...tasks.clearance import PENETRATION_LIMIT
 
     have = [r for r in rows if r.get("motion_frechet_to_demo_m") not in (None, "")]
     if not have:
         return []
     seeds = sorted({int(r["dataset_seed"]) for r in have})
-    lines = ["", f"**The whole motion** (issue 19), on the runs of dataset seed{'s' if len(seeds) > 1 else ''} "
+    lines = ["", f"{title}, on the runs of dataset seed{'s' if len(seeds) > 1 else ''} "
              f"{', '.join(map(str, seeds))} (every model's test contexts): each execution's waypoints also run as "
              "the planner runs them, a continuous motion from the first waypoint's configuration "
              "(`planning/motion.execute_motion`: 1 mm steps on the tissue's surface, the clearance term on, the "
@@ -63,20 +65,20 @@ def _motion_lines(spec, rows) -> list[str]:
              f"penetration (centerline; tube of the spec's collision radius), the plans with the centerline "
              f"deeper than {1e3 * PENETRATION_LIMIT:g} mm and the share of their steps, the largest tip step; "
              "mm unless marked.", "",
-             "| task | D | model | contexts | waypoint score | motion Fréchet | excess | off the surface (max) | "
+             "| task | D | model | arch | contexts | waypoint score | motion Fréchet | excess | off the surface (max) | "
              "body, centerline (max) | body, tube (max) | plans > 0.5 mm | steps > 0.5 mm (%) | tip step (max) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     groups: dict[tuple, list] = {}
     for r in have:
-        groups.setdefault((r["task"], int(r["n_demos"]), r["model"]), []).append(r)
-    order = sorted(groups, key=lambda g: (spec.tasks.index(g[0]) if g[0] in spec.tasks else 0, g[1],
+        groups.setdefault((r["task"], int(r["n_demos"]), r["model"], r.get("arch") or ""), []).append(r)
+    order = sorted(groups, key=lambda g: (tasks.index(g[0]) if g[0] in tasks else len(tasks), g[1],
                                           np.mean([float(x["score_m"]) for x in groups[g]])))
     for g in order:
         v = groups[g]
         col = lambda k: np.array([float(x[k]) for x in v])  # noqa: E731
         sc, fr = col("score_m"), col("motion_frechet_to_demo_m")
         pen = col("body_penetration_m")
-        lines.append(f"| {g[0]} | {g[1]} | {g[2]} | {len(v)} | {1e3 * sc.mean():.2f} | {1e3 * fr.mean():.2f} | "
+        lines.append(f"| {g[0]} | {g[1]} | {g[2]} | {g[3] or '–'} | {len(v)} | {1e3 * sc.mean():.2f} | {1e3 * fr.mean():.2f} | "
                      f"{1e3 * (fr - sc).mean():+.2f} | {1e3 * col('motion_off_surface_m').max():.2f} | "
                      f"{1e3 * pen.max():.2f} | {1e3 * col('body_penetration_tube_m').max():.2f} | "
                      f"{int((pen > PENETRATION_LIMIT).sum())} | {100 * col('motion_share_penetrating').mean():.2f} | "
@@ -108,7 +110,7 @@ def score_table(spec, rows, summ, budget, png, shots, cache=None) -> list[str]:
                   "*position score* is the keyframe Fréchet distance to the held-out demonstration in the robot "
                   "frame. The ideal curve's row is called `reference`: under the paper's score it is no floor "
                   "(a model can match the demonstrations' mean displacement better than the ideal eight)."]
-    lines += _motion_lines(spec, rows)
+    lines += _motion_lines(spec.tasks, rows)
     if any("(recorded start)" in k[1] for k in summ):
         lines += ["", "`<model> (recorded start)`: trained and tested with the authors' context, whose start is "
                   "each demonstration's recorded first keyframe (for a test context, the held-out "
