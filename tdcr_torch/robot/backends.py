@@ -89,8 +89,10 @@ class Backend:
         positions ``(B, S, 3)``, node strains ``(B, S, 6)``, tendon lengths ``(B, N)``, backbone
         length ``(B,)``, residual ``(B,)``, converged ``(B,)``, with insertion the nodes' ``s``,
         ``σ`` ``(B, S)`` (else anything: the robot has them), the most Newton iterations
-        (``int()`` of it), and with ``jacobian`` the tip Jacobian by forward sensitivities
-        ``(B, 3, n_q)``. No graph."""
+        (``int()`` of it), with ``jacobian`` the tip Jacobian by forward sensitivities
+        ``(B, 3, n_q)`` (else anything), and the tip ``(B, 3)`` as an output of its own where the
+        call records a graph (``None``: the robot takes the last node's positions). Without a
+        graph where ``q`` needs none."""
         raise NotImplementedError(f"backend {self.name!r} has no one-call forward")
 
     def fk_threads(self, batch: int, points: int) -> int:
@@ -230,10 +232,11 @@ class CBackend(Backend):
 
         graph = _records(q)
         if graph or torch.compiler.is_compiling():
-            return torch.ops.tdcr.fk_forward(q, layout, consts, n_tendons, n_nodes, insertion, float(tol),
-                                             int(max_iter), int(nthreads), bool(jacobian), graph)[:11]
-        return native.fk_forward(q, layout, consts, n_tendons, n_nodes, insertion, float(tol), int(max_iter),
-                                 int(nthreads), bool(jacobian))[:11]
+            out = torch.ops.tdcr.fk_forward(q, layout, consts, n_tendons, n_nodes, insertion, float(tol),
+                                            int(max_iter), int(nthreads), bool(jacobian), graph)
+            return (*out[:11], out[12])
+        return (*native.fk_forward(q, layout, consts, n_tendons, n_nodes, insertion, float(tol), int(max_iter),
+                                   int(nthreads), bool(jacobian))[:11], None)
 
     def fk_threads(self, batch, points):
         """Every thread from two blocks of configurations on: ``csrc/fk.c`` hands out blocks of

@@ -606,13 +606,16 @@ class TendonRobot(nn.Module):
         ins = self.spec.insertion
         out = list(self._backend.fk_forward(qf, layout, consts, self.n_tendons, S, ins, tol, max_iter,
                                             self._backend.fk_threads(B, 2 * S - 1), jacobian))
+        tip = out.pop()  # the tip as an output of its own (recording a graph), else None: the last node's view
         J = out.pop()
         if not ins:
             out[7:9] = (s_c, sig_c) if B == 1 else (s_c.expand(B, S), sig_c.expand(B, S))
         if len(batch) != 1:
             out[:9] = [t.reshape(tuple(batch) + t.shape[1:]) for t in out[:9]]
+            tip = None if tip is None else tip.reshape(tuple(batch) + (3,))
         Rs, ps, x, lengths, bb, step, conv, s, sigma, iters = out
-        res = FKResult(tip=ps.select(-2, -1), positions=ps, rotations=Rs, s=s, sigma=sigma, v=x.narrow(-1, 0, 3),
+        res = FKResult(tip=ps.select(-2, -1) if tip is None else tip, positions=ps, rotations=Rs, s=s, sigma=sigma,
+                       v=x.narrow(-1, 0, 3),
                        u=x.narrow(-1, 3, 3), tendon_lengths=lengths, backbone_length=bb, residual=step,
                        converged=conv, iterations=int(iters))
         if jacobian:

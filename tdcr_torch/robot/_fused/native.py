@@ -61,7 +61,7 @@ _SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
     "pose_chain_backward": [_I64, _I64, _P, _I64, _I64, _P, _I64, _I64, _P, _I64, _P, _P, _P, _P, _P, _P, _P, _P,
                             ctypes.c_int],
     "fk_forward": [_I64, _P, _P, _P, ctypes.c_double, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
-    "fk_backward": [_I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
+    "fk_backward": [_I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
 }
 _RESTYPES = {"fk_forward": ctypes.c_int64, "fk_backward": ctypes.c_int64}  # the others return nothing
 _SOURCES = {"pose_chain": "pose_chain.c", "newton_solve": "strain_local.c", "strain_tangents": "strain_local.c",
@@ -376,15 +376,16 @@ _L_SP = 13  # the layout header's entry with the rows saved for the backward (cs
 
 def fk_backward(q: Tensor, layout: Tensor, consts: Tensor, xs: Tensor, Rs: Tensor, ps: Tensor, gR: Tensor | None,
                 gp: Tensor | None, gx: Tensor | None, glen: Tensor | None, gbb: Tensor | None,
-                gs: Tensor | None, gsig: Tensor | None, nthreads: int) -> Tensor:
+                gs: Tensor | None, gsig: Tensor | None, nthreads: int, gtip: Tensor | None = None) -> Tensor:
     """Backward of :func:`fk_forward` in one C call (``csrc/fk.c``): from the forward's
     ``q (B, n_q)``, saved solve-point strains ``xs``, rotations ``Rs``, positions ``ps`` and the
     cotangents of rotations ``(B, S, 3, 3)``, positions ``(B, S, 3)``, node strains ``(B, S, 6)``,
     tendon lengths ``(B, N)``, backbone length ``(B,)`` and (with insertion) the nodes' ``s``,
-    ``σ`` ``(B, S)`` (``None``: zero), the cotangent of ``q`` ``(B, n_q)``."""
+    ``σ`` ``(B, S)`` and the tip's own ``(B, 3)`` (added to the last node's; ``None``: zero), the
+    cotangent of ``q`` ``(B, n_q)``."""
     dt = q.dtype
     q = q.contiguous()
-    args = [t if t is None or t.numel() == 0 else t.contiguous() for t in (gR, gp, gx, glen, gbb, gs, gsig)]
+    args = [t if t is None or t.numel() == 0 else t.contiguous() for t in (gR, gp, gx, glen, gbb, gs, gsig, gtip)]
     gq = torch.empty_like(q)
     rc = _lib("fk_backward", _TYPES[dt], int(layout[0]))(
         q.shape[0], q.data_ptr(), layout.data_ptr(), consts.data_ptr(), xs.data_ptr(), Rs.data_ptr(), ps.data_ptr(),

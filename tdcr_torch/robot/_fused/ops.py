@@ -196,9 +196,10 @@ tendon_speeds.register_autograd(_speeds_backward, setup_context=_speeds_setup)
 _LIB = torch.library.Library("tdcr", "FRAGMENT")
 _LIB.define("fk_forward(Tensor q, Tensor layout, Tensor consts, int n_tendons, int n_nodes, bool insertion, "
             "float tol, int max_iter, int nthreads, bool jacobian, bool save) -> (Tensor, Tensor, Tensor, Tensor, "
-            "Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)")
+            "Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)")
 _LIB.define("fk_backward(Tensor q, Tensor layout, Tensor consts, Tensor xs, Tensor Rs, Tensor ps, Tensor? gR, "
-            "Tensor? gp, Tensor? gx, Tensor? glen, Tensor? gbb, Tensor? gs, Tensor? gsig, int nthreads) -> Tensor")
+            "Tensor? gp, Tensor? gx, Tensor? glen, Tensor? gbb, Tensor? gs, Tensor? gsig, Tensor? gtip, "
+            "int nthreads) -> Tensor")
 
 
 def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool, tol: float,
@@ -209,13 +210,15 @@ def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_node
     ``(B,)``, residual ``(B,)``, converged ``(B,)`` (bool), with ``insertion`` the nodes' ``s``,
     ``σ`` ``(B, S)`` (else empty), the most Newton iterations ``()`` (int64), with ``jacobian``
     the tip Jacobian by forward sensitivities ``(B, 3, n_q)``, with ``save`` the strains at the
-    solve points ``(B, Σ P_k, 6)`` (else empty). Differentiable in ``q`` (``save`` is then what the
-    backward reads): the backward is ``tdcr::fk_backward``, one C call."""
+    solve points ``(B, Σ P_k, 6)`` (else empty), and the tip position ``(B, 3)`` (the last node's,
+    an output of its own: a loss on the tip passes its cotangent as it is, not as a full
+    ``(B, S, 3)`` one). Differentiable in ``q`` (``save`` is then what the backward reads): the
+    backward is ``tdcr::fk_backward``, one C call."""
     out = native.fk_forward(q.contiguous(), layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads,
                             jacobian, save)
     e = q.new_empty(0)
     return (*out[:7], out[7] if insertion else e, out[8] if insertion else q.new_empty(0), torch.tensor(out[9]),
-            out[10] if jacobian else q.new_empty(0), out[11] if save else q.new_empty(0))
+            out[10] if jacobian else q.new_empty(0), out[11] if save else q.new_empty(0), out[1][:, -1].clone())
 
 
 _LIB.impl("fk_forward", fk_forward, "CPU")
@@ -229,23 +232,23 @@ def _(q, layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads,
     return (q.new_empty(B, S, 3, 3), q.new_empty(B, S, 3), q.new_empty(B, S, 6), q.new_empty(B, N), q.new_empty(B),
             q.new_empty(B), q.new_empty(B, dtype=torch.bool), q.new_empty(sz), q.new_empty(sz),
             q.new_empty((), dtype=torch.int64), q.new_empty((B, 3, q.shape[1]) if jacobian else (0,)),
-            q.new_empty((B, sp, 6) if save else (0,)))
+            q.new_empty((B, sp, 6) if save else (0,)), q.new_empty(B, 3))
 
 
 def fk_backward(q: Tensor, layout: Tensor, consts: Tensor, xs: Tensor, Rs: Tensor, ps: Tensor, gR: Optional[Tensor],
                 gp: Optional[Tensor], gx: Optional[Tensor], glen: Optional[Tensor], gbb: Optional[Tensor],
-                gs: Optional[Tensor], gsig: Optional[Tensor], nthreads: int) -> Tensor:
+                gs: Optional[Tensor], gsig: Optional[Tensor], gtip: Optional[Tensor], nthreads: int) -> Tensor:
     """``tdcr::fk_backward``: the cotangent of ``q`` from those of ``fk_forward``'s rotations,
-    positions, node strains, tendon and backbone lengths and the nodes' arc lengths (``None``:
-    zero), in one C call (:func:`tdcr_torch.robot._fused.native.fk_backward`)."""
-    return native.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, nthreads)
+    positions, node strains, tendon and backbone lengths, the nodes' arc lengths and the tip
+    (``None``: zero), in one C call (:func:`tdcr_torch.robot._fused.native.fk_backward`)."""
+    return native.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, nthreads, gtip)
 
 
 _LIB.impl("fk_backward", fk_backward, "CPU")
 
 
 @torch.library.register_fake("tdcr::fk_backward", lib=_LIB)
-def _(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, nthreads):
+def _(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, gtip, nthreads):
     return torch.empty_like(q)
 
 
@@ -258,9 +261,10 @@ def _fk_setup(ctx, inputs, output):
     ctx.set_materialize_grads(False)  # an output the loss does not use passes None, not zeros to read
 
 
-def _fk_backward(ctx, gR, gp, gx, glen, gbb, _gstep, _gconv, gs, gsig, *_):
+def _fk_backward(ctx, gR, gp, gx, glen, gbb, _gstep, _gconv, gs, gsig, _giters, _gJ, _gxs, gtip):
     q, layout, consts, xs, Rs, ps = ctx.saved_tensors
-    gq = torch.ops.tdcr.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, ctx.nthreads)
+    gq = torch.ops.tdcr.fk_backward(q, layout, consts, xs, Rs, ps, gR, gp, gx, glen, gbb, gs, gsig, gtip,
+                                    ctx.nthreads)
     return (gq,) + (None,) * 10
 
 

@@ -551,7 +551,8 @@ static int bwork_alloc(BWork *v, const int64_t *lay)
 static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, const int64_t *restrict lay,
                               const REAL *restrict cst, const REAL *restrict xs, const REAL *Rs,
                               const REAL *gR, const REAL *gp, const REAL *gx, const REAL *glen, const REAL *gbb,
-                              const REAL *gs, const REAL *gsig, REAL *restrict gq, Work *w, BWork *v)
+                              const REAL *gs, const REAL *gsig, const REAL *gtip, REAL *restrict gq, Work *w,
+                              BWork *v)
 {
     const int64_t N = lay[L_N], nseg = lay[L_NSEG], S = lay[L_S], NQ = lay[L_NQ], SP = lay[L_SP], KC = lay[L_KC];
     const int rot = (int)lay[L_ROT], ins = (int)lay[L_INS];
@@ -559,7 +560,8 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
     for (int64_t b = 0; b < Bc; ++b)
         for (int64_t i = 0; i < NQ; ++i) gq[(b0 + b) * NQ + i] = 0;
     for (int64_t i = 0; i < 9 * Bc; ++i) v->cR[i] = 0;
-    for (int64_t i = 0; i < 3 * Bc; ++i) v->cp[i] = 0;
+    /* the tip's own cotangent enters as the carry into the last segment's last node */
+    for (int64_t i = 0; i < 3 * Bc; ++i) v->cp[i] = gtip ? gtip[b0 * 3 + i] : 0;
     for (int64_t k = nseg - 1; k >= 0; --k) {
         const int64_t *rec = lay + L_HEAD + k * G_REC;
         const int64_t P = rec[G_P], G = rec[G_G], Sk = rec[G_SK], o0 = rec[G_O0], po = rec[G_POFF], first = k ? 1 : 0;
@@ -678,10 +680,11 @@ static void fk_backward_block(int64_t b0, int64_t Bc, const REAL *restrict q, co
 }
 
 /* Returns 0, or -1 when a work array could not be allocated. gs, gsig (B, S): the cotangents of
- * the nodes' exposed and material arc lengths (with insertion; NULL: zero). */
+ * the nodes' exposed and material arc lengths (with insertion; NULL: zero); gtip (B, 3): the
+ * tip position's own cotangent (the forward's tip output), added to the last node's (NULL: zero). */
 int64_t tdcr_fk_backward(int64_t B, const REAL *q, const int64_t *lay, const REAL *cst, const REAL *xs, const REAL *Rs,
                          const REAL *ps, const REAL *gR, const REAL *gp, const REAL *gx, const REAL *glen,
-                         const REAL *gbb, const REAL *gs, const REAL *gsig, REAL *gq, int nthreads)
+                         const REAL *gbb, const REAL *gs, const REAL *gsig, const REAL *gtip, REAL *gq, int nthreads)
 {
     const int64_t blocks = (B + BC - 1) / BC;
     int failed = 0;
@@ -695,7 +698,7 @@ int64_t tdcr_fk_backward(int64_t B, const REAL *q, const int64_t *lay, const REA
         for (int64_t i = 0; i < blocks; ++i) {
             const int64_t b0 = i * BC, n = B - b0 < BC ? B - b0 : BC;
             if (okb)
-                fk_backward_block(b0, n, q, lay, cst, xs, Rs, gR, gp, gx, glen, gbb, gs, gsig, gq, &w, &v);
+                fk_backward_block(b0, n, q, lay, cst, xs, Rs, gR, gp, gx, glen, gbb, gs, gsig, gtip, gq, &w, &v);
             else
                 failed = 1;
         }
