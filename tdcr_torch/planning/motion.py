@@ -331,9 +331,9 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
     def best() -> tuple[Tensor, Tensor]:
         E = torch.stack([b[3].amax(-1) for b in blocks])  # (K, nb)
         P = torch.stack([b[4].amax(-1) for b in blocks])
-        ok = torch.stack([b[6] for b in blocks]) & (E <= 10 * tol)
-        score = torch.where(ok, P, E + 1.0)  # reached first
-        score = torch.where(torch.stack([b[6] for b in blocks]), score, torch.full_like(score, torch.inf))
+        tracked = torch.stack([b[6] for b in blocks])
+        score = torch.where(E <= 10 * tol, P, E + 1.0)  # reached first
+        score = torch.where(tracked, score, torch.full_like(score, torch.inf))
         pick = score.argmin(0)  # the first of equals
         return pick, score[pick, torch.arange(nb)]
 

@@ -196,8 +196,6 @@ class DepthBound:
             self.positions[rows] = positions.detach()
             self.depth[rows] = depth.detach()
         else:
-            if not bool(nodes[~self.known[rows].to(nodes.device)].all()):
-                raise ValueError("nodes: a row's first query must cover all its nodes")
             r = rows.to(nodes.device)[:, None].expand_as(nodes)[nodes]
             j = torch.arange(nodes.shape[1], device=nodes.device)[None].expand_as(nodes)[nodes]
             self.positions[r, j] = positions.detach()[nodes]

@@ -209,8 +209,11 @@ def write_claims(out: str | Path = "reports") -> Path:
              "|---|---|---|---|---|"]
     rows = {n: _rows(out / f"{n}.csv") for n in PAPER + ("nonlinear",) if (out / f"{n}.csv").exists()}
     lines += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in _claims(rows)]
-    motion = [r for n in ("fig3", "fig5") if n in rows for r in rows[n]
-              if r["n_demos"] == max(x["n_demos"] for x in rows[n] if x["task"] == r["task"])]
+    top_d: dict[tuple, int] = {}  # (report, task) -> its largest D
+    for n in ("fig3", "fig5"):
+        for r in rows.get(n, ()):
+            top_d[n, r["task"]] = max(top_d.get((n, r["task"]), 0), r["n_demos"])
+    motion = [r for n in ("fig3", "fig5") for r in rows.get(n, ()) if r["n_demos"] == top_d[n, r["task"]]]
     if any(r.get("motion_frechet_to_demo_m") not in (None, "") for r in motion):
         from .tables import _motion_lines
 
