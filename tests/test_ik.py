@@ -266,3 +266,29 @@ def test_single_target_solve_equals_the_batched_loop(which, plane, pleural):
         assert int(a.iterations) == int(b.iterations) and bool(a.converged) == bool(b.converged)
         assert robot.q_difference(a.q, b.q).abs().max() < 1e-9
         assert abs(float(a.error) - float(b.error)) < 1e-12
+
+
+@pytest.mark.parametrize("which", ["plane", "pleural"])
+def test_return_fk_is_the_fk_at_the_solution(which, plane, pleural):
+    """solve_ik(return_fk=True) returns the FK at the solutions: the one the single-target solve
+    evaluated (warm or cold, with or without the start's tip and Jacobian) or, batched, one FK;
+    its backbone is robot.fk's of the returned q exactly (the same native forward)."""
+    robot = {"plane": plane, "pleural": pleural}[which]
+    g = torch.Generator().manual_seed(5)
+    q = robot.q_lower + (robot.q_upper - robot.q_lower) * (0.1 + 0.8 * torch.rand(4, robot.n_q, generator=g,
+                                                                                  dtype=torch.float64))
+    with torch.no_grad():
+        tips = robot.fk(q).tip
+    x = tips + 1e-3 * torch.randn(4, 3, generator=g, dtype=torch.float64)
+    from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+    t0, J0 = tip_jacobian_sensitivity(robot, q[:1])
+    cases = [(x[:1], q[:1], None), (x[:1], q[:1], (t0, J0)), (tips[:1], q[:1], (t0, J0)), (x, q, None), (x[0], q[0], None)]
+    for target, q0, start in cases:
+        res, J, fk = solve_ik(robot, target, q0, restarts=0, return_jacobian=True, q0_tip_jacobian=start, return_fk=True)
+        with torch.no_grad():
+            ref = robot.fk(res.q, check_bounds=False)
+        assert fk.positions.shape == ref.positions.shape == (*target.shape[:-1], robot.spec.backbone.n_nodes, 3)
+        assert torch.equal(fk.positions, ref.positions) and torch.equal(fk.s, ref.s)
+        assert torch.equal(fk.tip, res.tip)
+        res2, fk2 = solve_ik(robot, target, q0, restarts=0, q0_tip_jacobian=start, return_fk=True)
+        assert torch.equal(res2.q, res.q) and torch.equal(fk2.positions, fk.positions)

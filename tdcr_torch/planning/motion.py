@@ -48,6 +48,7 @@ from torch import Tensor
 
 from ..robot import TendonRobot
 from ..robot.ik import solve_ik
+from ..robot.sensitivity import tip_jacobian_sensitivity
 from ..tasks.clearance import (PENETRATION_LIMIT, ClearanceSettings, DepthBound, clearest_start, env_groups,
                                keep_clear)
 
@@ -184,44 +185,49 @@ def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, to
     B = q.shape[0]
     Q, clipped = [q], [torch.zeros(B, dtype=torch.bool)]
     bound = DepthBound(B)  # the environments' queries only where a body may be near the tissue
-    tip = robot.fk(q, check_bounds=False).tip
+    tip, J = tip_jacobian_sensitivity(robot, q)  # each step's IK starts from the last one's tip and Jacobian
     lagged = torch.zeros(B, dtype=torch.bool)
     gave_up = torch.zeros(B, dtype=torch.bool)
     live = None  # the rows tracked (None: all)
     for i in range(1, path.shape[1]):
-        ql, tl, pl = (q, tip, path[:, i]) if live is None else (q[live], tip[live], path[live, i])
+        ql, tl, Jl, pl = (q, tip, J, path[:, i]) if live is None else (q[live], tip[live], J[live], path[live, i])
         ids = torch.arange(B) if live is None else live
-        res = solve_ik(robot, pl, ql, tol=tol, max_iter=max_iter, restarts=0)
+        res, Jn, *fk = solve_ik(robot, pl, ql, tol=tol, max_iter=max_iter, restarts=0, return_jacobian=True,
+                                q0_tip_jacobian=(tl, Jl), return_fk=envs is not None)
         qn, tip_n = res.q, res.tip
         if envs is not None:
             k = use[ids].nonzero()[:, 0]  # the rows with the clearance term, among those tracked
-            r = ids[k]
-            qn, tip_n = qn.clone(), tip_n.clone()
-            qn[k] = keep_clear(robot, qn[k], pl[k], [envs[j] for j in r.tolist()], settings, tol, step_lim, bound, r)
             if len(k):
-                tip_n[k] = robot.fk(qn[k], check_bounds=False).tip
+                r = ids[k]
+                qk = keep_clear(robot, qn[k], pl[k], [envs[j] for j in r.tolist()], settings, tol, step_lim, bound, r,
+                                fk=fk[0] if len(k) == len(ids) else fk[0].index(k))
+                m = k[(qk != qn[k]).any(-1)]  # the rows the term moved: their tip and Jacobian again
+                if m.numel():
+                    qn, tip_n, Jn = qn.clone(), tip_n.clone(), Jn.clone()
+                    qn[m] = qk[(qk != qn[k]).any(-1)]
+                    tip_n[m], Jn[m] = tip_jacobian_sensitivity(robot, qn[m])
         dq = robot.q_difference(qn, ql)
         over = (dq.abs() / step_lim).amax(-1)
         cut = over > 1
         jump = torch.linalg.vector_norm(tip_n - tl, dim=-1) > tip_lim
         if bool((cut | jump).any()):  # never a jump: the step is limited (its tip error then shows it)
             c = (cut | jump).nonzero()[:, 0]
-            qn, tip_n = qn.clone(), tip_n.clone()
+            qn, tip_n, Jn = qn.clone(), tip_n.clone(), Jn.clone()
             dc = dq[c] / over[c, None].clamp_min(1.0)
             for _ in range(TIP_HALVINGS + 1):  # in the joints, then in the tip: the step halved while its tip jumps
                 qc = robot.wrap_q(ql[c] + dc)
-                tc = robot.fk(qc, check_bounds=False).tip
+                tc, Jc = tip_jacobian_sensitivity(robot, qc)
                 far = torch.linalg.vector_norm(tc - tl[c], dim=-1) > tip_lim
-                qn[c], tip_n[c] = qc, tc
+                qn[c], tip_n[c], Jn[c] = qc, tc, Jc
                 if not bool(far.any()):
                     break
                 dc = torch.where(far[:, None], dc / 2, dc)
             cut = cut | jump
         if live is None:
-            q, tip, cut_all = qn, tip_n, cut.cpu()
+            q, tip, J, cut_all = qn, tip_n, Jn, cut.cpu()
         else:
-            q, tip = q.clone(), tip.clone()
-            q[live], tip[live] = qn, tip_n
+            q, tip, J = q.clone(), tip.clone(), J.clone()
+            q[live], tip[live], J[live] = qn, tip_n, Jn
             cut_all = torch.zeros(B, dtype=torch.bool)
             cut_all[live] = cut.cpu()
         Q.append(q)

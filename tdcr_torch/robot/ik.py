@@ -127,8 +127,9 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
     at ``q``, if known. ``final_jacobian``: form the Jacobian at every accepted point (from the
     trial's FK), so that ``J`` is the one at every returned ``q``.
 
-    Returns ``q, tip, err, iters``, the Jacobians ``J (B, 3, n_q)`` and ``fresh (B,)``: whether
-    ``J`` is the one at the returned ``q``.
+    Returns ``q, tip, err, iters``, the Jacobians ``J (B, 3, n_q)``, ``fresh (B,)``: whether
+    ``J`` is the one at the returned ``q``, and the :class:`~tdcr_torch.robot.FKResult` at the
+    returned ``q`` where the loop evaluated it (:func:`_lm_one`), else ``None``.
     """
     sens = JacobianMode.resolve(jacobian, "jacobian") is JacobianMode.SENSITIVITY
     B = x.shape[0]
@@ -182,7 +183,7 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
                 J[idx[need]] = tip_jacobian_sensitivity(robot, q_try[need], n_nodes=n_nodes, fk=res.index(need))[1]
             else:
                 J[idx[need]] = _jac_from_graph(tip_g, qg)[need]
-    return q, tip, err, iters, J, fresh
+    return q, tip, err, iters, J, fresh, None
 
 
 def _lm_step_host(robot, q: list, J: list, e: list, lam: float) -> list:
@@ -230,14 +231,16 @@ def _lm_one(robot, x, q, tol, max_iter, lam0, n_nodes, start):
     forward: the same iteration, the same damping schedule and stopping rule, with its control
     flow on host scalars (no index tensors), and every trial's FK and Jacobian from one native
     call (:meth:`TendonRobot.fk_and_tip_jacobian`), so that an accepted step needs no second
-    call. The Jacobian returned is always the one at the returned ``q``. A single warm-started
+    call. The Jacobian returned is always the one at the returned ``q``, and so is the FK result
+    returned (``None`` only where ``start`` was given and no step was taken). A single warm-started
     solve (the demonstrator's and teleop's tick, the planner's motion) is mostly this loop's
     overhead. Tests check it against :func:`_lm` on the batched path."""
+    fk = None  # the FK at q
     if start is not None:
         tip, J = start[0].clone(), start[1].clone()
     else:
-        res, J = robot.fk_and_tip_jacobian(q, n_nodes=n_nodes)
-        tip = res.tip
+        fk, J = robot.fk_and_tip_jacobian(q, n_nodes=n_nodes)
+        tip = fk.tip
     host = robot.dtype == torch.float64  # the step on host floats (float32: the tensor step, in its rounding)
     xl = x[0].tolist()
 
@@ -259,7 +262,7 @@ def _lm_one(robot, x, q, tol, max_iter, lam0, n_nodes, start):
         err_try, e_try = error(res.tip)
         iters += 1
         if err_try < err:
-            q, tip, err, e, J = q_try, res.tip, err_try, e_try, J_try
+            q, tip, err, e, J, fk = q_try, res.tip, err_try, e_try, J_try, res
             lam = max(lam / 3, 1e-9)
         else:
             lam = lam * 4
@@ -267,7 +270,7 @@ def _lm_one(robot, x, q, tol, max_iter, lam0, n_nodes, start):
             lam = float(torch.tensor(lam, dtype=robot.dtype))
     kw = dict(dtype=robot.dtype, device=robot.device)
     return (q, tip, torch.tensor([err], **kw), torch.tensor([iters], dtype=torch.long, device=robot.device), J,
-            torch.ones(1, dtype=torch.bool, device=robot.device))
+            torch.ones(1, dtype=torch.bool, device=robot.device), fk)
 
 
 def seed_table(robot: TendonRobot, n: int = 2048, seed: int = 0) -> tuple[Tensor, Tensor]:
@@ -338,7 +341,8 @@ def solve_ik(
     jacobian: str = "sensitivity",
     return_jacobian: bool = False,
     q0_tip_jacobian: tuple[Tensor, Tensor] | None = None,
-) -> IKResult | tuple[IKResult, Tensor]:
+    return_fk: bool = False,
+) -> IKResult | tuple:
     """Bounded damped least squares on the tip position.
 
     Args:
@@ -365,10 +369,16 @@ def solve_ik(
             not projected): the solve starts without evaluating them. A training loop that
             re-solves slowly moving targets from their last solutions saves one FK and one
             Jacobian per call.
+        return_fk: also return the :class:`~tdcr_torch.robot.FKResult` at the solutions
+            (leading dims those of ``target``; ``n_nodes``), the one the solve evaluated where it
+            has it (a single target on a backend with a one-call forward), else one FK: a
+            caller that needs the backbone at the solution (the clearance term of a tracking IK)
+            spares that call.
 
     Returns:
         :class:`IKResult` with the batch shape of ``target``; ``iterations`` counts all starts.
-        With ``return_jacobian``: ``(IKResult, J)``.
+        With ``return_jacobian``: ``(IKResult, J)``; with ``return_fk`` the FK result last:
+        ``(IKResult, fk)`` or ``(IKResult, J, fk)``.
     """
     jacobian = JacobianMode.resolve(jacobian, "jacobian")
     if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
@@ -378,15 +388,23 @@ def solve_ik(
     target = _check_target(robot, target)
     S = int(robot.spec.backbone.n_nodes if n_nodes is None else n_nodes)
     with threads_for(target[..., 0].numel() * (2 * S - 1)):  # small batches: one thread
-        res, J = _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian, return_jacobian,
-                           q0_tip_jacobian)
-    return (res, J.reshape(*target.shape[:-1], 3, robot.n_q)) if return_jacobian else res
+        res, J, fk = _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian,
+                               return_jacobian, q0_tip_jacobian)
+    out = (res,) + ((J.reshape(*target.shape[:-1], 3, robot.n_q),) if return_jacobian else ())
+    if return_fk:
+        if fk is None or target.ndim != 2:
+            with torch.no_grad():
+                fk = robot.fk(res.q, n_nodes=n_nodes, check_bounds=False)
+        out = out + (fk,)
+    return out if len(out) > 1 else res
 
 
 def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian,
-              want_jacobian: bool = False, start=None) -> tuple[IKResult, Tensor | None]:
+              want_jacobian: bool = False, start=None) -> tuple[IKResult, Tensor | None, object]:
     """:func:`solve_ik` on checked arguments; with ``want_jacobian`` also the tip Jacobian at the
-    solutions ``(B, 3, n_q)`` (flat batch), mostly the one the solve already formed."""
+    solutions ``(B, 3, n_q)`` (flat batch), mostly the one the solve already formed; last the
+    :class:`~tdcr_torch.robot.FKResult` at the solutions (flat batch) where the solve has it,
+    else ``None``."""
     batch = target.shape[:-1]
     x = target.reshape(-1, 3)
     B = x.shape[0]
@@ -406,18 +424,20 @@ def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, j
         start = (tip0, J0.expand(*batch, 3, robot.n_q).reshape(B, 3, robot.n_q))
     else:
         q = project_q(robot, q.detach())
-    q, tip, err, iters, J, fresh = _lm(robot, x, q.detach(), tol, max_iter, lam0, n_nodes, jacobian, start,
-                                       want_jacobian)
+    q, tip, err, iters, J, fresh, fk = _lm(robot, x, q.detach(), tol, max_iter, lam0, n_nodes, jacobian, start,
+                                           want_jacobian)
     for r in range(restarts):
         bad = (err > tol).nonzero()[:, 0]
         if bad.numel() == 0:
             break
         qs = restart_configs(robot, x[bad], seed, r + 1)[:, r]
-        q2, tip2, err2, it2, J2, fresh2 = _lm(robot, x[bad], qs, tol, max_iter, lam0, n_nodes, jacobian,
-                                              final_jacobian=want_jacobian)
+        q2, tip2, err2, it2, J2, fresh2, _ = _lm(robot, x[bad], qs, tol, max_iter, lam0, n_nodes, jacobian,
+                                                 final_jacobian=want_jacobian)
         iters[bad] += it2
         better = err2 < err[bad]
         sel = bad[better]
+        if sel.numel():
+            fk = None  # the FK of the rows replaced is not kept
         q[sel], tip[sel], err[sel] = q2[better], tip2[better], err2[better]
         J[sel], fresh[sel] = J2[better], fresh2[better]
     if want_jacobian and not bool(fresh.all()):
@@ -430,7 +450,7 @@ def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, j
         error=err.reshape(batch),
         iterations=iters.reshape(batch),
         converged=(err <= tol).reshape(batch),
-    ), (J if want_jacobian else None)
+    ), (J if want_jacobian else None), fk
 
 
 def solve_ik_trajectory(

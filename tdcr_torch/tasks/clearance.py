@@ -204,14 +204,14 @@ class DepthBound:
 
 
 def _near_rows(robot, q: Tensor, envs: list, settings: ClearanceSettings, bound: DepthBound | None,
-               rows: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+               rows: Tensor | None, fk=None) -> tuple[Tensor, Tensor, Tensor]:
     """The rows of ``q (B, n_q)`` whose body (tube) comes within ``settings.barrier`` of the
     tissue, their tube's signed largest depth (m) and its node ``(A,)``. With ``bound`` (the
     rows' :class:`DepthBound`, indexed by ``rows (B,)``), the environment is queried only at the
     nodes whose bound exceeds ``−barrier − radius`` (a row's first query at all of them): the
     nodes left out cannot be the largest depth of a returned row, so the result equals the full
-    query's (:func:`body_depths`)."""
-    res = robot.fk(q, check_bounds=False)
+    query's (:func:`body_depths`). ``fk``: the FK result of ``q``, if known."""
+    res = robot.fk(q, check_bounds=False) if fk is None else fk
     radius = settings.tube_radius(robot)
     pos = res.positions.double()
     checked = settings.margins.checked(res.s.double()).expand(q.shape[0], -1)
@@ -241,7 +241,7 @@ def _near_rows(robot, q: Tensor, envs: list, settings: ClearanceSettings, bound:
 
 
 def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSettings, tol: float,
-               step_lim: Tensor, bound: DepthBound | None = None, rows: Tensor | None = None) -> Tensor:
+               step_lim: Tensor, bound: DepthBound | None = None, rows: Tensor | None = None, fk=None) -> Tensor:
     """The clearance term of an IK that tracks tips ``x (B, 3)`` (m) with configurations
     ``q (B, n_q)``: the rows whose body (tube) comes within ``settings.barrier`` of the tissue of
     ``envs`` (one surface per row) are moved in the null space of the tip Jacobian, scaled by each
@@ -256,7 +256,8 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
     1 µm of depth is left as it is. With a ``bound``
     (a :class:`DepthBound` over the tracking's rows; ``rows (B,)``: which of them ``q`` holds,
     default all) the environment is queried only where the body may be within the barrier.
-    Returns the new ``q``."""
+    ``fk``: the :class:`~tdcr_torch.robot.FKResult` of ``q`` when known (a tracking IK's solve
+    has it), sparing the first round its FK. Returns the new ``q``."""
     from ..robot.ik import solve_ik
     from ..robot.sensitivity import tip_jacobian_sensitivity
 
@@ -267,7 +268,8 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
     eye = 1e-12 * torch.eye(3, dtype=q.dtype, device=q.device)
     for _ in range(settings.iterations):
         with torch.no_grad():  # the rows near the tissue, without a graph (most rows are clear)
-            a, top, worst = _near_rows(robot, q, envs, settings, bound, rows)
+            a, top, worst = _near_rows(robot, q, envs, settings, bound, rows, fk)
+        fk = None  # q changes from here on
         stalled = top > last[a] - 1e-6  # a taken step that gained less than a micrometre: done for now
         frac[a[stalled & (frac[a] == 1)]] = 0.0
         last[a] = top
