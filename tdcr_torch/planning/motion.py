@@ -189,22 +189,30 @@ def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, to
     lagged = torch.zeros(B, dtype=torch.bool)
     gave_up = torch.zeros(B, dtype=torch.bool)
     live = None  # the rows tracked (None: all)
+    term = envs is not None and bool(use.any())
+    every, env_rows = torch.arange(B), None  # all rows; with the term everywhere, their environments
+    if term and bool(use.all()):
+        env_rows = list(envs)
     for i in range(1, path.shape[1]):
         ql, tl, Jl, pl = (q, tip, J, path[:, i]) if live is None else (q[live], tip[live], J[live], path[live, i])
-        ids = torch.arange(B) if live is None else live
+        ids = every if live is None else live
         res, Jn, *fk = solve_ik(robot, pl, ql, tol=tol, max_iter=max_iter, restarts=0, return_jacobian=True,
-                                q0_tip_jacobian=(tl, Jl), return_fk=envs is not None)
+                                q0_tip_jacobian=(tl, Jl), return_fk=term)
         qn, tip_n = res.q, res.tip
-        if envs is not None:
-            k = use[ids].nonzero()[:, 0]  # the rows with the clearance term, among those tracked
-            if len(k):
+        if term:
+            if live is None and env_rows is not None:  # every row, with the term
+                k, r, ek, fkk = every, every, env_rows, fk[0]
+            else:
+                k = use[ids].nonzero()[:, 0]  # the rows with the clearance term, among those tracked
                 r = ids[k]
-                qk = keep_clear(robot, qn[k], pl[k], [envs[j] for j in r.tolist()], settings, tol, step_lim, bound, r,
-                                fk=fk[0] if len(k) == len(ids) else fk[0].index(k))
-                m = k[(qk != qn[k]).any(-1)]  # the rows the term moved: their tip and Jacobian again
-                if m.numel():
+                ek, fkk = [envs[j] for j in r.tolist()], (fk[0] if len(k) == len(ids) else fk[0].index(k))
+            if len(k):
+                qk = keep_clear(robot, qn[k], pl[k], ek, settings, tol, step_lim, bound, r, fk=fkk)
+                moved = (qk != qn[k]).any(-1)
+                if bool(moved.any()):  # the rows the term moved: their tip and Jacobian again
+                    m = k[moved]
                     qn, tip_n, Jn = qn.clone(), tip_n.clone(), Jn.clone()
-                    qn[m] = qk[(qk != qn[k]).any(-1)]
+                    qn[m] = qk[moved]
                     tip_n[m], Jn[m] = tip_jacobian_sensitivity(robot, qn[m])
         dq = robot.q_difference(qn, ql)
         over = (dq.abs() / step_lim).amax(-1)
@@ -232,8 +240,9 @@ def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, to
             cut_all[live] = cut.cpu()
         Q.append(q)
         clipped.append(cut_all)
-        if groups is not None:
-            lagged[ids] |= (torch.linalg.vector_norm(tip_n - pl, dim=-1) > 10 * tol).cpu()
+        if groups is not None and bool((lag := torch.linalg.vector_norm(tip_n - pl, dim=-1) > 10 * tol).any()):
+            # (a row is given up only on a step where one lags: the followers only ever become fewer)
+            lagged[ids] |= lag.cpu()
             follows = spare.clone()
             follows[groups[~lagged & ~gave_up]] = True
             drop = lagged & ~gave_up & follows[groups]

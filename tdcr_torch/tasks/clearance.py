@@ -227,14 +227,19 @@ def _near_rows(robot, q: Tensor, envs: list, settings: ClearanceSettings, bound:
     if ask.numel() == 0:
         e = ask.new_zeros(0)
         return e, q.new_zeros(0), e
-    pos, val, nodes = pos[ask], val[ask], nodes[ask]
-    for js in env_groups([envs[b] for b in ask.tolist()]):
-        m = torch.zeros_like(nodes)
-        m[torch.tensor(js)] = nodes[torch.tensor(js)]
-        val[m] = envs[int(ask[js[0]])].signed_depth(pos[m]).to(val)
+    al = ask.tolist()
+    if len(al) < q.shape[0]:
+        pos, val, nodes, checked = pos[ask], val[ask], nodes[ask], checked[ask]
+    groups = env_groups([envs[b] for b in al])
+    for js in groups:
+        m = nodes
+        if len(groups) > 1:
+            m = torch.zeros_like(nodes)
+            m[torch.tensor(js)] = nodes[torch.tensor(js)]
+        val[m] = envs[al[js[0]]].signed_depth(pos[m]).to(val)
     if bound is not None:
         bound.update(ids[ask], pos, val, nodes)
-    top, worst = torch.where(checked[ask], val, torch.full_like(val, -torch.inf)).max(-1)
+    top, worst = torch.where(checked, val, torch.full_like(val, -torch.inf)).max(-1)
     top = top + radius
     near = top > -settings.barrier
     return ask[near], top[near].to(q), worst[near]
@@ -261,15 +266,19 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
     from ..robot.ik import solve_ik
     from ..robot.sensitivity import tip_jacobian_sensitivity
 
-    span = robot.q_span
-    step_lim = torch.where(step_lim > 0, step_lim, torch.full_like(step_lim, torch.inf))  # 0: no limit
-    frac = torch.ones(q.shape[0], dtype=q.dtype, device=q.device)  # per row: the step's share (backtracking)
-    last = torch.full((q.shape[0],), torch.inf, dtype=q.dtype, device=q.device)  # the row's depth last round
-    eye = 1e-12 * torch.eye(3, dtype=q.dtype, device=q.device)
+    frac = None  # set up when a row is near the tissue (most calls of a tracking IK find none)
     for _ in range(settings.iterations):
         with torch.no_grad():  # the rows near the tissue, without a graph (most rows are clear)
             a, top, worst = _near_rows(robot, q, envs, settings, bound, rows, fk)
         fk = None  # q changes from here on
+        if a.numel() == 0:
+            break
+        if frac is None:
+            span = robot.q_span
+            step_lim = torch.where(step_lim > 0, step_lim, torch.full_like(step_lim, torch.inf))  # 0: no limit
+            frac = torch.ones(q.shape[0], dtype=q.dtype, device=q.device)  # per row: the step's share (backtracking)
+            last = torch.full((q.shape[0],), torch.inf, dtype=q.dtype, device=q.device)  # the row's depth last round
+            eye = 1e-12 * torch.eye(3, dtype=q.dtype, device=q.device)
         stalled = top > last[a] - 1e-6  # a taken step that gained less than a micrometre: done for now
         frac[a[stalled & (frac[a] == 1)]] = 0.0
         last[a] = top

@@ -33,6 +33,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..utils.threads import thread_count
+
 __all__ = ["Surface", "Plane", "Sphere", "SphereUnion", "TriangleMesh", "parse_transform"]
 
 _KW = dict(dtype=torch.float64)
@@ -638,9 +640,10 @@ class TriangleMesh(Surface):
             return None
         q, fi = closest
         order, start, a, b, c, lc, lr, lA = self._clusters
-        w = torch.empty(len(P), dtype=torch.float64)
-        fw(len(P), len(self.faces), P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), len(lr), start.data_ptr(),
-           lc.data_ptr(), lr.data_ptr(), lA.data_ptr(), float(self.FAR_FIELD), w.data_ptr(), torch.get_num_threads())
+        n, L = P.shape[0], lr.shape[0]
+        w = torch.empty(n, dtype=torch.float64)
+        fw(n, self.faces.shape[0], P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), L, start.data_ptr(),
+           lc.data_ptr(), lr.data_ptr(), lA.data_ptr(), float(self.FAR_FIELD), w.data_ptr(), thread_count(n * L))
         return q, order[fi], w
 
     def _closest_clustered(self, P: Tensor) -> tuple[Tensor, Tensor] | None:
@@ -651,10 +654,11 @@ class TriangleMesh(Surface):
         if fq is None:
             return None
         order, start, a, b, c, lc, lr, _ = self._clusters
+        n, L = P.shape[0], lr.shape[0]
         q = torch.empty_like(P)
-        fi = torch.empty(len(P), dtype=torch.int64)
-        fq(len(P), len(self.faces), P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), len(lr), start.data_ptr(),
-           lc.data_ptr(), lr.data_ptr(), q.data_ptr(), fi.data_ptr(), torch.get_num_threads())
+        fi = torch.empty(n, dtype=torch.int64)
+        fq(n, self.faces.shape[0], P.data_ptr(), a.data_ptr(), b.data_ptr(), c.data_ptr(), L, start.data_ptr(),
+           lc.data_ptr(), lr.data_ptr(), q.data_ptr(), fi.data_ptr(), thread_count(n * L))
         return q, fi
 
     def signed_depth(self, p, native: bool = True):
@@ -665,8 +669,12 @@ class TriangleMesh(Surface):
         that cannot hold a closer triangle skipped), the winding number with leaves farther than
         :attr:`FAR_FIELD` radii by their dipole term (Barill et al. 2018), which decides the side
         as the exact sum does except on the surface itself (``tests/test_clearance.py``);
-        ``native=False``: the torch reference for both queries (exact)."""
-        return _MeshDepth.apply(p, self, native)
+        ``native=False``: the torch reference for both queries (exact). The clustered kernels run
+        on :func:`~tdcr_torch.utils.threads.thread_count` threads for points × leaves of work
+        (every point visits every leaf's sphere): a tracking IK's few points on one."""
+        if torch.is_grad_enabled() and p.requires_grad:
+            return _MeshDepth.apply(p, self, native)
+        return _mesh_depth(p, self, native, False)[0]
 
     @property
     def bounds(self) -> Tensor:
@@ -674,25 +682,36 @@ class TriangleMesh(Surface):
         return torch.stack((self.vertices.min(0).values, self.vertices.max(0).values))
 
 
+def _mesh_depth(p: Tensor, mesh: "TriangleMesh", native: bool, direction: bool) -> tuple[Tensor, Tensor | None]:
+    """Signed depth ``(...)`` of points ``p (..., 3)`` in the tissue of ``mesh`` and, with
+    ``direction``, its gradient ``(..., 3)``: the unit vector from the closest point, into the
+    tissue (else ``None``)."""
+    with torch.no_grad():
+        P = p.reshape(-1, 3).to(torch.float64)
+        fast = mesh._clustered(P) if native and P.device.type == "cpu" else None
+        if fast is not None:
+            q, _, w = fast
+            q, inside = q.reshape(p.shape).to(p), (w.abs() > 0.5).reshape(p.shape[:-1])
+        else:
+            q, _ = mesh.closest_point(p, native=native)
+            inside = mesh.winding_number(p, native=native).abs() > 0.5
+        e = p - q
+        d = torch.linalg.vector_norm(e, dim=-1)
+        depth = torch.where(inside, -d, d)
+        if not direction:
+            return depth, None
+        sign = torch.where(inside, -torch.ones_like(d), torch.ones_like(d))
+        return depth, sign[..., None] * e / d.clamp_min(1e-300)[..., None]
+
+
 class _MeshDepth(torch.autograd.Function):
     """Signed depth of points in a mesh's tissue, with the closest-point direction as gradient."""
 
     @staticmethod
     def forward(ctx, p, mesh, native):
-        with torch.no_grad():
-            P = p.reshape(-1, 3).to(torch.float64)
-            fast = mesh._clustered(P) if native and P.device.type == "cpu" else None
-            if fast is not None:
-                q, _, w = fast
-                q, inside = q.reshape(p.shape).to(p), (w.abs() > 0.5).reshape(p.shape[:-1])
-            else:
-                q, _ = mesh.closest_point(p, native=native)
-                inside = mesh.winding_number(p, native=native).abs() > 0.5
-            e = p - q
-            d = torch.linalg.vector_norm(e, dim=-1)
-            sign = torch.where(inside, -torch.ones_like(d), torch.ones_like(d))
-            ctx.save_for_backward(sign[..., None] * e / d.clamp_min(1e-300)[..., None])
-        return sign * d
+        depth, direction = _mesh_depth(p, mesh, native, True)
+        ctx.save_for_backward(direction)
+        return depth
 
     @staticmethod
     def backward(ctx, g):
