@@ -334,3 +334,48 @@ def test_walk_kernels_match_the_torch_reference():
     for x in line[1:]:
         ref.append(m.project_near(x[None], ref[-1][None], 2 * float((x - ref[-1]).norm()) + 1e-4, native=False)[0][0])
     assert float((feet - torch.stack(ref)).abs().max()) < 1e-15
+
+
+def test_the_clustered_walk_equals_the_walk_over_every_triangle():
+    """The surface walk by leaves (tdcr_follow_clustered, what Surface.follow runs on a mesh)
+    visits only the leaves near each seed and gives the same foot points and triangles, bit for
+    bit, as the walk that tests every triangle's sphere (tdcr_follow): on polylines near the
+    surface, noisy ones, and ones a centimetre off it (where a step can find no candidate)."""
+    import ctypes
+
+    from tdcr_torch.tasks.anatomy import default_pleural_mesh
+    from tdcr_torch.tasks.geometry import _kernel
+
+    m = default_pleural_mesh()
+    every, clustered = _kernel("tdcr_follow"), _kernel("tdcr_follow_clustered")
+    if every is None or clustered is None:
+        pytest.skip("no C compiler")
+    order, start, a, b, c, lc, lr, cen, rad = m._follow_clusters
+    g = torch.Generator().manual_seed(3)
+    seed = m.project(m.vertices[torch.randint(len(m.vertices), (40,), generator=g)])
+    for k in range(20):
+        u, v = seed[k], seed[k + 20]
+        line = u + torch.linspace(0, 1, 150, dtype=torch.float64)[:, None] * (v - u)
+        line = (line + [0.0, 1e-3, 1e-2][k % 3] * torch.randn(line.shape, generator=g, dtype=torch.float64)).contiguous()
+        s0 = (line[0] + 1e-3 * torch.randn(3, generator=g, dtype=torch.float64)).contiguous()
+        out = []
+        for fn, args in ((every, (m._corners_soa[0], m._corners_soa[1], m._corners_soa[2], m._centers_soa, m._radii)),
+                         (clustered, (a, b, c, lr.shape[0], start, lc, lr, cen, rad, order))):
+            q = torch.empty_like(line)
+            fi = torch.empty(len(line), dtype=torch.int64)
+            ptrs = [x if isinstance(x, int) else x.data_ptr() for x in args]
+            fn(len(line), len(m.faces), line.data_ptr(), s0.data_ptr(), ctypes.c_double(1e-4), *ptrs, q.data_ptr(),
+               fi.data_ptr())
+            out.append((q, fi))
+        assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1]), k
+    # Surface.follow: the walk from the first point's closest point, with or without its normals
+    feet, nrm = m.follow(line)
+    q0 = m.closest_point(line[:1])[0][0].contiguous()
+    q = torch.empty_like(line)
+    fi = torch.empty(len(line), dtype=torch.int64)
+    every(len(line), len(m.faces), line.data_ptr(), q0.data_ptr(), ctypes.c_double(1e-4), m._corners_soa[0].data_ptr(),
+          m._corners_soa[1].data_ptr(), m._corners_soa[2].data_ptr(), m._centers_soa.data_ptr(), m._radii.data_ptr(),
+          q.data_ptr(), fi.data_ptr())
+    assert torch.equal(feet, q) and torch.equal(nrm, m.smooth_normal(q, fi))
+    f2, n2 = m.follow(line, normals=False)
+    assert torch.equal(f2, feet) and n2 is None

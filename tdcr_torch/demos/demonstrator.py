@@ -329,7 +329,7 @@ class ScriptedDemonstrator:
                             torch.cumsum(torch.linalg.vector_norm(y1[1:] - y1[:-1], dim=-1), 0)))
             # where the hand is when the intended point reaches each via-point (continuous in time)
             via_shape = torch.from_numpy(np.interp(t_via.numpy(), np.arange(len(s1)) * _FINE_DT, s1.numpy())) / s1[-1]
-            shape = surf.follow(resample_polyline(y1, n_pts))[0]  # the cut chords back onto the surface
+            shape = surf.follow(resample_polyline(y1, n_pts), normals=False)[0]  # the cut chords back onto the surface
         f_nom, t_end = power_law_timing(shape, via_shape, Pt, _FINE_DT, via_times=True)
         T_nom = float(t_end[-1])
         # actual time as a function of nominal time (every step continuous in the geometry, so the

@@ -144,7 +144,7 @@ def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) 
     idx = waypoint_steps.tolist()
     out = path.clone()
     for b, env in enumerate(envs):
-        feet = env.follow(path[b])[0].to(path)
+        feet = env.follow(path[b], normals=False)[0].to(path)
         for j in range(len(idx) - 1):
             lo, hi = idx[j], idx[j + 1]
             seg = feet[lo:hi + 1]
@@ -153,7 +153,7 @@ def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) 
                 if float(polyline_length(seg)) <= 1.5 * chord + 2 * step:
                     for _ in range(BRIDGE_ROUNDS):  # the bridged polyline's points projected again, bridged again
                         seg = resample_polyline(seg.clone(), hi - lo + 1)
-                        again = env.follow(seg)[0].to(path)
+                        again = env.follow(seg, normals=False)[0].to(path)
                         again[0], again[-1] = seg[0], seg[-1]
                         if float(polyline_length(again)) > 1.5 * chord + 2 * step:
                             break
@@ -256,7 +256,7 @@ def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, to
     return torch.stack(Q, 1), torch.stack(clipped, 1), gave_up
 
 
-def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every: int = 8) -> tuple[Tensor, Tensor]:
+def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every: int = 32) -> tuple[Tensor, Tensor]:
     """Centerline and tube penetration ``(B, T)`` of motions ``Qs (B, T, n_q)`` (row ``b`` in
     ``envs[b]``), what :func:`~tdcr_torch.tasks.clearance.body_depths` gives step by step, with
     the environment queried only where a node may be in the tissue: every node at every

@@ -84,18 +84,19 @@ class Surface:
         spheres) have no such far parts: there it is :meth:`closest_point`."""
         return self.closest_point(p)
 
-    def follow(self, p: Tensor) -> tuple[Tensor, Tensor]:
+    def follow(self, p: Tensor, normals: bool = True) -> tuple[Tensor, Tensor | None]:
         """Foot points ``(P, 3)`` and normals ``(P, 3)`` of a dense polyline ``p (P, 3)`` near the
         surface, projected in order, each near the previous foot point (within twice its
         distance from it, which always holds the local closest point): a continuous path on
         the surface wherever the polyline stays closer to the local part of the surface than to
-        any other. Analytic surfaces: :meth:`closest_point`."""
+        any other. Analytic surfaces: :meth:`closest_point`. ``normals=False``: the normals may
+        be left out (``None``; a mesh's cost as much as the walk)."""
         if type(self).project_near is Surface.project_near:
             return self.closest_point(p)
         q0, n0 = self.closest_point(p[:1])
         fast = getattr(self, "_follow_native", None)
         if fast is not None:
-            out = fast(p, q0[0])
+            out = fast(p, q0[0], normals)
             if out is not None:
                 return out
         feet, nrms = [q0[0]], [n0[0]]
@@ -526,8 +527,11 @@ class TriangleMesh(Surface):
             out.append(x + torch.linspace(0, 1, n + 1, dtype=x.dtype)[1:, None] * (y - x))
         return torch.cat(out)
 
-    def _follow_native(self, p: Tensor, seed0: Tensor):
-        """:meth:`Surface.follow` in C (``None`` where the kernel is unavailable)."""
+    def _follow_native(self, p: Tensor, seed0: Tensor, normals: bool = True):
+        """:meth:`Surface.follow` in C (``None`` where the kernel is unavailable): by the leaves of
+        :attr:`_follow_clusters` where that kernel is built (the same foot points and triangles,
+        visiting only the leaves near each seed), else over every triangle."""
+        fc_ = _kernel("tdcr_follow_clustered")
         fn = _kernel("tdcr_follow")
         if fn is None or p.device.type != "cpu":
             return None
@@ -535,10 +539,36 @@ class TriangleMesh(Surface):
         s0 = seed0.to(torch.float64).contiguous()
         q = torch.empty_like(P)
         fi = torch.empty(len(P), dtype=torch.int64)
-        a, b, c = self._corners_soa
-        fn(len(P), len(self.faces), P.data_ptr(), s0.data_ptr(), ctypes.c_double(1e-4), a.data_ptr(), b.data_ptr(),
-           c.data_ptr(), self._centers_soa.data_ptr(), self._radii.data_ptr(), q.data_ptr(), fi.data_ptr())
-        return q.to(p), self.smooth_normal(q, fi).to(p)
+        if fc_ is not None:
+            order, start, a, b, c, lc, lr, cen, rad = self._follow_clusters
+            fc_(P.shape[0], self.faces.shape[0], P.data_ptr(), s0.data_ptr(), ctypes.c_double(1e-4), a.data_ptr(),
+                b.data_ptr(), c.data_ptr(), lr.shape[0], start.data_ptr(), lc.data_ptr(), lr.data_ptr(), cen.data_ptr(),
+                rad.data_ptr(), order.data_ptr(), q.data_ptr(), fi.data_ptr())
+        else:
+            a, b, c = self._corners_soa
+            fn(len(P), len(self.faces), P.data_ptr(), s0.data_ptr(), ctypes.c_double(1e-4), a.data_ptr(), b.data_ptr(),
+               c.data_ptr(), self._centers_soa.data_ptr(), self._radii.data_ptr(), q.data_ptr(), fi.data_ptr())
+        return q.to(p), (self.smooth_normal(q, fi).to(p) if normals else None)
+
+    @property
+    def _follow_clusters(self):
+        """:attr:`_clusters` for the surface walk (built once): ``(order, start, a, b, c, leaf
+        centre (3, L), leaf radius (L,), triangle centre (3, F), triangle radius (F,))`` in the
+        clustered order, each leaf's radius grown to hold its triangles' bounding spheres (and a
+        relative 1e-9 more: a leaf the walk skips holds no triangle its sphere test would keep)."""
+        fcl = getattr(self, "_follow_cache", None)
+        if fcl is not None:
+            return fcl
+        order, start, a, b, c, lc, _, _ = self._clusters
+        cen = self._centers_soa[:, order].contiguous()
+        rad = self._radii[order].contiguous()
+        seg = torch.repeat_interleave(torch.arange(start.numel() - 1), start.diff())
+        reach = torch.linalg.vector_norm(cen.T - lc.T[seg], dim=-1) + rad
+        lr = torch.zeros(start.numel() - 1, dtype=torch.float64).scatter_reduce_(0, seg, reach, "amax")
+        lr = (lr * (1 + 1e-9) + 1e-12).contiguous()
+        fcl = (order.contiguous(), start.contiguous(), a, b, c, lc, lr, cen, rad)
+        self._follow_cache = fcl
+        return fcl
 
     def smooth_normal(self, q: Tensor, fi: Tensor) -> Tensor:
         """Unit normals ``(P, 3)`` into the cavity at points ``q (P, 3)`` on triangles ``fi (P,)``:
@@ -724,6 +754,7 @@ _KERNELS = {  # C kernels of csrc/closest_point.c: argument types
     "tdcr_closest_point": [_I64, _I64, _P, _P, _P, _P, _P, _P, ctypes.c_int],
     "tdcr_closest_point_near": [_I64, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
     "tdcr_follow": [_I64, _I64, _P, _P, _D, _P, _P, _P, _P, _P, _P, _P],
+    "tdcr_follow_clustered": [_I64, _I64, _P, _P, _D, _P, _P, _P, _I64, _P, _P, _P, _P, _P, _P, _P, _P],
     "tdcr_winding_number": [_I64, _I64, _P, _P, _P, _P, _P, ctypes.c_int],
     "tdcr_closest_point_clustered": [_I64, _I64, _P, _P, _P, _P, _I64, _P, _P, _P, _P, _P, ctypes.c_int],
     "tdcr_winding_number_clustered": [_I64, _I64, _P, _P, _P, _P, _I64, _P, _P, _P, _P, _D, _P, ctypes.c_int],

@@ -158,6 +158,67 @@ void tdcr_follow(int64_t P, int64_t F, const double *restrict p, const double *r
     }
 }
 
+/* tdcr_follow on a mesh whose triangles are grouped into leaves (tdcr_closest_point_clustered's
+ * layout): a, b, c (3, F), fc (3, F), fr (F) in the clustered order, order (F) the original index
+ * of each; leaf l holds start[l] .. start[l + 1] - 1, and its sphere (lc (3, L), lr (L)) holds the
+ * bounding spheres of its triangles, so a leaf farther than r from the seed holds no candidate.
+ * The same candidates, the same arithmetic per triangle and the same tie-break (the first
+ * triangle in the original order) as tdcr_follow: the same foot points and triangles (original
+ * indices), without visiting every triangle's sphere. */
+static int64_t near_one_clustered(int64_t F, double x0, double x1, double x2, double s0, double s1, double s2,
+                                  double ri, const double *restrict a, const double *restrict b,
+                                  const double *restrict c, int64_t L, const int64_t *restrict start,
+                                  const double *restrict lc, const double *restrict lr, const double *restrict fc,
+                                  const double *restrict fr, const int64_t *restrict order, double *restrict out)
+{
+    int64_t best = -1;
+    double bd = INFINITY;
+    for (int64_t l = 0; l < L; ++l) {
+        const double h0 = lc[l] - s0, h1 = lc[L + l] - s1, h2 = lc[2 * L + l] - s2;
+        if (sqrt(h0 * h0 + h1 * h1 + h2 * h2) - lr[l] > ri) continue;
+        for (int64_t f = start[l]; f < start[l + 1]; ++f) {
+            const double g0 = fc[f] - s0, g1 = fc[F + f] - s1, g2 = fc[2 * F + f] - s2;
+            if (sqrt(g0 * g0 + g1 * g1 + g2 * g2) - fr[f] > ri) continue;
+            CANDIDATE(f)
+            const double e0 = q0 - x0, e1 = q1 - x1, e2 = q2 - x2;
+            const double d = sqrt(e0 * e0 + e1 * e1 + e2 * e2);
+            if (d < bd || (d == bd && order[f] < order[best])) { bd = d; best = f; }
+        }
+    }
+    if (best < 0) { /* no candidate: every triangle */
+        for (int64_t f = 0; f < F; ++f) {
+            CANDIDATE(f)
+            const double e0 = q0 - x0, e1 = q1 - x1, e2 = q2 - x2;
+            const double d = sqrt(e0 * e0 + e1 * e1 + e2 * e2);
+            if (d < bd || (d == bd && order[f] < order[best])) { bd = d; best = f; }
+        }
+    }
+    {
+        CANDIDATE(best)
+        out[0] = q0; out[1] = q1; out[2] = q2;
+    }
+    return order[best];
+}
+
+void tdcr_follow_clustered(int64_t P, int64_t F, const double *restrict p, const double *restrict seed0, double r0,
+                           const double *restrict a, const double *restrict b, const double *restrict c, int64_t L,
+                           const int64_t *restrict start, const double *restrict lc, const double *restrict lr,
+                           const double *restrict fc, const double *restrict fr, const int64_t *restrict order,
+                           double *restrict q, int64_t *restrict idx)
+{
+    for (int64_t i = 0; i < P; ++i) {
+        const double *s = i ? q + 3 * (i - 1) : seed0;
+        const double x0 = p[3 * i], x1 = p[3 * i + 1], x2 = p[3 * i + 2];
+        double ri = r0;
+        if (i) {
+            const double e0 = x0 - s[0], e1 = x1 - s[1], e2 = x2 - s[2];
+            ri = 2 * sqrt(e0 * e0 + e1 * e1 + e2 * e2) + 1e-4;
+        }
+        idx[i] = near_one_clustered(F, x0, x1, x2, s[0], s[1], s[2], ri, a, b, c, L, start, lc, lr, fc, fr, order,
+                                    q + 3 * i);
+    }
+}
+
 /* Half the solid angle of triangle f seen from x (van Oosterom & Strackee 1983). */
 static inline double half_solid_angle(int64_t F, int64_t f, const double *restrict a, const double *restrict b,
                                       const double *restrict c, double x0, double x1, double x2)
