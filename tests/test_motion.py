@@ -187,11 +187,12 @@ def test_a_fresh_plans_motion_steps_stay_within_the_limits():
 
 def test_candidates_in_rounds_choose_as_all_tracked_at_once():
     """The candidate motions of a lagging plan (the second of the fresh pleural plans above) are
-    tracked in rounds, the random starts only where the given start tracked with the clearance
-    term does not follow the path clear of the tissue, and a lagging candidate is given up while
-    another follows: the motion kept is the one the rule picks among all of them tracked to the
-    end in one batch (the given motion, the given start with the term, the four clearest starts),
-    and fewer steps are solved."""
+    tracked in rounds, the random starts only where neither the given motion (its start moved
+    clear, with the clearance term) nor the given start without the term follows the path clear
+    of the tissue, and a lagging candidate is given up while another follows: the motion kept is
+    the one the rule picks among all of them tracked to the end in one batch (in the rule's
+    order: the given motion, the given start without the term, the four clearest starts), and
+    fewer steps are solved."""
     from tdcr_torch.planning import motion as mo
     from tdcr_torch.tasks import load_task
     from tdcr_torch.tasks.clearance import ClearanceSettings, clearest_start, keep_clear
@@ -230,11 +231,12 @@ def test_candidates_in_rounds_choose_as_all_tracked_at_once():
     Qc, _, gone = mo._track(robot, path.expand(5, -1, -1), starts, [env] * 5, settings, tol, 20, lim,
                             torch.ones(5, dtype=torch.bool), 1.5e-3)
     assert not bool(gone.any())
-    allQ = torch.cat((Qs, Qc))
+    allQ = torch.cat((Qc[:1], Qs, Qc[1:]))
     err = torch.linalg.vector_norm(robot.fk(allQ).tip - path, dim=-1).amax(-1)
-    pen, _ = mo._readings(robot, allQ, [env] * 6, settings)
+    pen, tube = mo._readings(robot, allQ, [env] * 6, settings)
     score = torch.where(err <= 10 * tol, pen.amax(-1), err + 1.0)
-    assert float(err[0]) > 1e-3  # the given motion lags: candidates are needed
+    assert float(err[0]) > 1e-3 or float(tube[0].max()) > 0  # the given motion lags or touches: candidates
+    assert float(err[1]) > 1e-3 and float(score[2:].min()) < float(score[:2].min())  # a random start wins
     best = int(score.argmin())
     assert torch.allclose(m.q[0], allQ[best], atol=1e-12, rtol=0), (best, score)
     T = path.shape[1]
@@ -274,3 +276,44 @@ def test_the_last_round_tracks_the_other_random_starts():
         mo._track = real
     assert len(calls) == 4 and calls[:3] == [1, 1, 4], calls  # the given motion, then three rounds
     assert float(m.penetration.max()) <= 5e-4 and float(m.error.max()) <= 1e-4, (m.penetration.max(), m.error.max())
+
+
+def test_a_given_motion_that_lags_is_tracked_to_the_end_where_nothing_else_follows():
+    """The given motion (its start moved clear, the clearance term on) is given up as soon as it
+    lags the path; where the same start without the term lags too (here the path runs out of the
+    workspace, 5 cm past its reach), it is tracked to the end after all, and the motion kept is
+    the one of the two that lags least (the given one first of equals): each equal, step by step,
+    to that start tracked alone to the end."""
+    from tdcr_torch.planning import motion as mo
+    from tdcr_torch.tasks.clearance import keep_clear
+
+    robot = TendonRobot("paper_plane")
+    qa = torch.tensor([[6.0, 0.0, 0.0, 3.0, 0.0]], **D)
+    env = _wall()
+    tip = robot.fk(qa).tip[0]
+    out = tip + 0.05 * tip / tip.norm()
+    W = torch.stack((tip, tip + torch.tensor([0.0, 0.0, -0.002], **D), out))[None]
+    calls = []
+    real = mo._track
+
+    def counted(*a, **k):
+        res = real(*a, **k)
+        calls.append((int(a[2].shape[0]), a[3] is not None and bool(a[8].any()), int(res[2].sum())))
+        return res
+
+    mo._track = counted
+    try:
+        m = execute_motion(robot, W, qa, environment=env, follow_surface=False, start_restarts=0)
+    finally:
+        mo._track = real
+    # the given motion given up, the start without the term, the given motion to the end
+    assert calls == [(1, True, 1), (1, False, 0), (1, True, 0)], calls
+    settings, tol, lim = ClearanceSettings(), 1e-5, 0.05 * robot.q_span
+    path = m.target
+    first = mo.solve_ik(robot, path[:, 0], qa, tol=tol, max_iter=20, restarts=0).q
+    given, _, _ = real(robot, path, keep_clear(robot, first, path[:, 0], [env], settings, tol, lim), [env], settings,
+                       tol, 20, lim, torch.ones(1, dtype=torch.bool), 1.5e-3)
+    plain, _, _ = real(robot, path, first, None, settings, tol, 20, lim, None, 1.5e-3)
+    lag = [float(torch.linalg.vector_norm(robot.fk(Q).tip - path, dim=-1).max()) for Q in (given, plain)]
+    assert min(lag) > 0.04  # both lag: the path leaves the workspace
+    assert torch.equal(m.q, given if lag[0] <= lag[1] else plain), lag

@@ -16,15 +16,17 @@ path through the waypoints:
   and laid on the surface again, its jumps bridged at the finer step, up to ``REFINE_ROUNDS``
   times;
 * **the start and the choice**: the motion starts at the given configuration at the first
-  waypoint and is tracked without the clearance term; where its body touches the tissue or it
-  lags the path (its branch runs into a bound: a tendon slack, the insertion's end), more
-  candidates are tracked with the clearance term: from that start, and, where that one too
-  touches or lags, from the ``start_tracks`` clearest of it and ``start_restarts`` IK solutions
-  to the first waypoint from random configurations (the only random restarts of the motion; one
-  batch), a candidate that lags given up while another follows; where still none follows the
-  path with the body at most 0.5 mm in the tissue, the other random starts. Per trajectory the one with
-  the body clearest among those that follow the path within ``10 tol`` is kept, else the best
-  tracked: the clearance term never costs tracking;
+  waypoint, moved clear of the tissue by the clearance term, and is tracked with the term; where
+  its body touches the tissue or it lags the path (its branch runs into a bound: a tendon slack,
+  the insertion's end; it is then given up at once, and tracked to the end only where nothing
+  else follows), more candidates are tracked: the same start without the term, and, where
+  neither follows the path clear of the tissue, the ``start_tracks`` clearest of that start and
+  ``start_restarts`` IK solutions to the first waypoint from random configurations (the only
+  random restarts of the motion; one batch), with the term, a candidate that lags given up
+  while another follows; where still none follows the path with the body at most 0.5 mm in the
+  tissue, the other random starts. Per trajectory the one with the body clearest among those
+  that follow the path within ``10 tol`` is kept (the given motion first of equals), else the
+  one that lags least: the clearance term never costs tracking;
 * **tracking**: every step a local IK solve warm-started from the previous step's configuration
   (no random restarts mid-motion: the configuration stays on its branch), then the step's
   joint change limited to ``max_joint_step`` of each joint's range and its tip's move to
@@ -296,20 +298,23 @@ def _readings(robot, Qs: Tensor, envs: list, settings: ClearanceSettings, every:
     return top.clamp_min(0.0).to(Qs), (top + radius).clamp_min(0.0).to(Qs)
 
 
-def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, given: tuple, envs: list,
-                settings: ClearanceSettings, tol: float, max_iter: int, step_lim: Tensor, tip_lim: float,
-                start_restarts: int, start_tracks: int, seed: int) -> tuple:
-    """The motions of the trajectories ``need`` chosen among candidates tracked with the clearance
-    term: the given motion ``given = (Q, clipped, tip, err, pen, tube)`` (all ``B`` rows, tracked
-    from ``q (B, n_q)`` at the first waypoint, reached with error ``err0 (B,)``), the same start
-    tracked with the term, and the ``start_tracks`` clearest of that start and ``start_restarts``
-    random-start IK solutions at the first waypoint (:func:`~tdcr_torch.tasks.clearance.clearest_start`).
+def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, given: tuple, given_gone: Tensor,
+                q_clear: Tensor, envs: list, settings: ClearanceSettings, tol: float, max_iter: int, step_lim: Tensor,
+                tip_lim: float, start_restarts: int, start_tracks: int, seed: int) -> tuple:
+    """The motions of the trajectories ``need`` chosen among candidates: the given motion
+    ``given = (Q, clipped, tip, err, pen, tube)`` (all ``B`` rows: the start ``q (B, n_q)`` at the
+    first waypoint, reached with error ``err0 (B,)``, moved clear as ``q_clear (B, n_q)`` and
+    tracked with the clearance term; ``given_gone (B,)``: the rows given up where they lagged the
+    path), the same start tracked without the term, and the ``start_tracks`` clearest of that
+    start and ``start_restarts`` random-start IK solutions at the first waypoint
+    (:func:`~tdcr_torch.tasks.clearance.clearest_start`), tracked with the term.
     Per trajectory the candidate with the body clearest among those that follow the path within
     ``10 tol`` is kept (the first of equals, in that order), else the one that lags least: the
     term never costs tracking. The candidates are tracked in rounds, the random starts only for
     a trajectory whose clearest so far still touches the tissue or lags, and within a round a
     candidate that lags is given up while another of its trajectory follows the path (it could
-    not be kept). Where after those no candidate follows the path with the body at most
+    not be kept); a given motion that was given up is tracked to the end where the motion
+    without the term lags too. Where after those no candidate follows the path with the body at most
     :data:`~tdcr_torch.tasks.clearance.PENETRATION_LIMIT` in the tissue, the other random starts
     that reach the first waypoint are tracked too, each given up as soon as it lags (the
     clearest starts can all lie on one branch that ends at a bound). Returns ``given`` with the
@@ -317,31 +322,41 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
     n, nb = need.tolist(), len(need)
     ev = [envs[j] for j in n]
     pn = path[need]
-    blocks = [tuple(x[need] for x in given) + (torch.ones(nb, dtype=torch.bool),)]  # (Q, C, X, E, P, T, tracked)
+    blocks = [tuple(x[need] for x in given) + (~given_gone[need],)]  # (Q, C, X, E, P, T, tracked)
 
-    def track(rows: Tensor, starts: list, only_followers: bool = False) -> None:
-        # rows: indices into need; one block per start; only_followers: every lagging candidate is given up
+    def track(rows: Tensor, starts: list, term: bool = True, clear_start: bool = True,
+              only_followers: bool = False, into: int | None = None) -> None:
+        # rows: indices into need; one block per start (or the rows of block ``into``); term: with
+        # the clearance term, from starts moved clear first (clear_start); only_followers: every
+        # lagging candidate is given up
         k = len(starts)
         qc = torch.cat(starts)
         env_c = [ev[j] for j in rows.tolist()] * k
         pc = pn[rows].repeat(k, 1, 1)
-        qc = keep_clear(robot, qc, pc[:, 0], env_c, settings, tol, step_lim)
+        if term and clear_start:
+            qc = keep_clear(robot, qc, pc[:, 0], env_c, settings, tol, step_lim)
         follows = torch.full((nb,), only_followers)
         for b in blocks:  # a trajectory with a motion that follows its path can give its lagging candidates up
             follows |= b[6] & (b[3].amax(-1) <= 10 * tol)
         groups = torch.arange(len(rows)).repeat(k)
         Qc, cc, gone = _track(robot, pc, qc, env_c, settings, tol, max_iter, step_lim,
-                              torch.ones(len(qc), dtype=torch.bool), tip_lim, groups, follows[rows])
+                              torch.full((len(qc),), term, dtype=torch.bool), tip_lim, groups, follows[rows])
         tc = robot.fk(Qc, check_bounds=False).tip
         ec = torch.linalg.vector_norm(tc - pc, dim=-1)
         pc_, tb_ = _readings(robot, Qc, env_c, settings)
         for j in range(k):
             sl = slice(j * len(rows), (j + 1) * len(rows))
-            blk = [x.clone() for x in blocks[0][:6]] + [torch.zeros(nb, dtype=torch.bool)]
+            if into is None:
+                blk = [x.clone() for x in blocks[0][:6]] + [torch.zeros(nb, dtype=torch.bool)]
+            else:
+                blk = list(blocks[into])
             for x, v in zip(blk, (Qc, cc, tc, ec, pc_, tb_)):
                 x[rows] = v[sl]
             blk[6][rows] = ~gone[sl]
-            blocks.append(tuple(blk))
+            if into is None:
+                blocks.append(tuple(blk))
+            else:
+                blocks[into] = tuple(blk)
 
     def best() -> tuple[Tensor, Tensor]:
         E = torch.stack([b[3].amax(-1) for b in blocks])  # (K, nb)
@@ -353,7 +368,10 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
         return pick, score[pick, torch.arange(nb)]
 
     every = torch.arange(nb)
-    track(every, [q[need]])
+    track(every, [q[need]], term=False)  # the given start without the term
+    again = (~blocks[0][6] & (blocks[1][3].amax(-1) > 10 * tol)).nonzero()[:, 0]
+    if again.numel():  # the given motion was given up where it lagged, but the one without the term lags too
+        track(again, [q_clear[need][again]], clear_start=False, into=0)  # tracked to the end after all
     pick, score = best()
     rest = (score > 0).nonzero()[:, 0]  # still touching (> 0) or lagging (>= 1)
     if rest.numel() and start_restarts > 0 and start_tracks > 0:
@@ -449,20 +467,27 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
     q = robot.wrap_q(q_start.detach().to(dtype=robot.dtype, device=robot.device))
     first = solve_ik(robot, path[:, 0], q, tol=tol, max_iter=max_iter, restarts=0)
     q = first.q
-    Qs, clipped, _ = _track(robot, path, q, None, settings, tol, max_iter, step_lim, None, max_tip_step)
+    term = envs is not None and settings.iterations > 0
+    if term:  # from the start moved clear, with the clearance term; given up where it lags the path
+        q_clear = keep_clear(robot, q, path[:, 0], envs, settings, tol, step_lim)
+        Qs, clipped, gone = _track(robot, path, q_clear, envs, settings, tol, max_iter, step_lim,
+                                   torch.ones(B, dtype=torch.bool), max_tip_step, torch.arange(B),
+                                   torch.ones(B, dtype=torch.bool))
+    else:
+        Qs, clipped, gone = _track(robot, path, q, None, settings, tol, max_iter, step_lim, None, max_tip_step)
     tip = robot.fk(Qs, check_bounds=False).tip
     err = torch.linalg.vector_norm(tip - path, dim=-1)
     pen = tube = None
     if envs is not None:
         pen, tube = _readings(robot, Qs, envs, settings)
-        touch = (tube.amax(-1) > 0) if settings.iterations > 0 else torch.zeros(B, dtype=torch.bool)
-        need = (touch | (err.amax(-1) > 10 * tol)).nonzero()[:, 0]
+    if term:
+        need = ((tube.amax(-1) > 0) | (err.amax(-1) > 10 * tol) | gone).nonzero()[:, 0]
         if need.numel():
             # the body touches the tissue, or the motion lags the path (its branch ends at a bound):
-            # candidate motions with the clearance term, the best of which is kept per trajectory
+            # more candidate motions, the best of which is kept per trajectory
             Qs, clipped, tip, err, pen, tube = _candidates(
-                robot, path, q, first.error, need, (Qs, clipped, tip, err, pen, tube), envs, settings, tol, max_iter,
-                step_lim, max_tip_step, start_restarts, start_tracks, seed)
+                robot, path, q, first.error, need, (Qs, clipped, tip, err, pen, tube), gone, q_clear, envs, settings,
+                tol, max_iter, step_lim, max_tip_step, start_restarts, start_tracks, seed)
     # time: the slower of the joint-rate and tip-speed limits, per step
     dqs = robot.q_difference(Qs[:, 1:], Qs[:, :-1]).abs() / (joint_rate * span)
     dts = torch.maximum(dqs.amax(-1), torch.linalg.vector_norm(tip[:, 1:] - tip[:, :-1], dim=-1) / max_tip_speed)
