@@ -271,8 +271,9 @@ def test_single_target_solve_equals_the_batched_loop(which, plane, pleural):
 @pytest.mark.parametrize("which", ["plane", "pleural"])
 def test_return_fk_is_the_fk_at_the_solution(which, plane, pleural):
     """solve_ik(return_fk=True) returns the FK at the solutions: the one the single-target solve
-    evaluated (warm or cold, with or without the start's tip and Jacobian) or, batched, one FK;
-    its backbone is robot.fk's of the returned q exactly (the same native forward)."""
+    evaluated (warm or cold, with or without the start's tip and Jacobian) or, batched, the
+    accepted trials' (and one FK for the rows no trial moved from a given start); its backbone
+    is robot.fk's of the returned q exactly (the same native forward)."""
     robot = {"plane": plane, "pleural": pleural}[which]
     g = torch.Generator().manual_seed(5)
     q = robot.q_lower + (robot.q_upper - robot.q_lower) * (0.1 + 0.8 * torch.rand(4, robot.n_q, generator=g,
@@ -282,7 +283,10 @@ def test_return_fk_is_the_fk_at_the_solution(which, plane, pleural):
     x = tips + 1e-3 * torch.randn(4, 3, generator=g, dtype=torch.float64)
     from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
     t0, J0 = tip_jacobian_sensitivity(robot, q[:1])
-    cases = [(x[:1], q[:1], None), (x[:1], q[:1], (t0, J0)), (tips[:1], q[:1], (t0, J0)), (x, q, None), (x[0], q[0], None)]
+    ta, Ja = tip_jacobian_sensitivity(robot, q)
+    xm = torch.where(torch.arange(4)[:, None] % 2 == 0, x, tips)  # batched: some rows already at their target
+    cases = [(x[:1], q[:1], None), (x[:1], q[:1], (t0, J0)), (tips[:1], q[:1], (t0, J0)), (x, q, None), (x[0], q[0], None),
+             (x, q, (ta, Ja)), (xm, q, (ta, Ja)), (xm, q, None)]
     for target, q0, start in cases:
         res, J, fk = solve_ik(robot, target, q0, restarts=0, return_jacobian=True, q0_tip_jacobian=start, return_fk=True)
         with torch.no_grad():

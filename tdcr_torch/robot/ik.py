@@ -38,7 +38,7 @@ from torch import Tensor
 
 from ..utils.threads import threads_for
 from .modes import BackwardMode, JacobianMode
-from .robot import TendonRobot
+from .robot import FKResult, TendonRobot
 from .sensitivity import tip_jacobian_sensitivity
 
 __all__ = ["implicit_sensitivity", "implicit_ik", "IKResult", "tip_jacobian", "project_q", "seed_table", "restart_configs",
@@ -115,7 +115,23 @@ def _lm_step(robot, q, J, err_vec, lam):
     return project_q(robot, q + dq)
 
 
-def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start=None, final_jacobian=False):
+def _put_fk(fk, rows: Tensor, res, sel: Tensor, B: int):
+    """``fk`` (an :class:`~tdcr_torch.robot.FKResult` of ``B`` rows, ``None``: not yet allocated)
+    with its ``rows`` set to the rows ``sel`` of ``res``; returns it."""
+    if fk is None:
+        fk = FKResult(**{f.name: (getattr(res, f.name) if f.name == "iterations" else
+                                  torch.empty((B,) + getattr(res, f.name).shape[1:], dtype=getattr(res, f.name).dtype,
+                                              device=getattr(res, f.name).device)) for f in fields(res)})
+    for f in fields(res):
+        if f.name == "iterations":
+            fk.iterations = max(int(fk.iterations), int(res.iterations))
+        else:
+            getattr(fk, f.name)[rows] = getattr(res, f.name)[sel]
+    return fk
+
+
+def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start=None, final_jacobian=False,
+        want_fk=False):
     """Batched LM loop on flat tensors ``x (B, 3)``, ``q (B, n_q)``.
 
     Each trial point is evaluated by one FK; its Jacobian is formed only if some trial was
@@ -129,16 +145,24 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
 
     Returns ``q, tip, err, iters``, the Jacobians ``J (B, 3, n_q)``, ``fresh (B,)``: whether
     ``J`` is the one at the returned ``q``, and the :class:`~tdcr_torch.robot.FKResult` at the
-    returned ``q`` where the loop evaluated it (:func:`_lm_one`), else ``None``.
+    returned ``q`` where the loop evaluated it (:func:`_lm_one`; with ``want_fk`` on a backend
+    with a one-call forward, the trials' results kept for the rows they moved, and one FK for
+    the rows no trial moved from a given ``start``), else ``None``.
     """
     sens = JacobianMode.resolve(jacobian, "jacobian") is JacobianMode.SENSITIVITY
     B = x.shape[0]
     if B == 1 and sens and robot.backend.fused:
         return _lm_one(robot, x, q, tol, max_iter, lam0, n_nodes, start)
+    keep = want_fk and sens and robot.backend.fused  # the FK at the returned q, from the trials
+    fk, known = None, torch.zeros(B, dtype=torch.bool, device=robot.device)
     lam = torch.full((B,), lam0, dtype=robot.dtype, device=robot.device)
     iters = torch.zeros(B, dtype=torch.long, device=robot.device)
     if start is not None:  # tip and Jacobian at q known (a warm start from an earlier solve)
         tip, J = start[0].clone(), start[1].clone()
+    elif keep:
+        res0, J = robot.fk_and_tip_jacobian(q, n_nodes=n_nodes)
+        tip = res0.tip.clone()
+        fk, known = _put_fk(None, torch.arange(B, device=q.device), res0, torch.arange(B, device=q.device), B), ~known
     elif sens:
         tip, J = tip_jacobian_sensitivity(robot, q, n_nodes=n_nodes)
     else:
@@ -170,6 +194,9 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
         iters[idx] += 1
         acc = idx[better]
         q[acc], tip[acc], err[acc] = q_try[better], tip_try[better], err_try[better]
+        if keep and acc.numel():
+            fk = _put_fk(fk, acc, res, better, B)
+            known[acc] = True
         lam[idx] = torch.where(better, (lam[idx] / 3).clamp_min(1e-9), lam[idx] * 4)
         # Done: reached, or damping so large that no step helps any more (stalled at the boundary).
         active = (err > tol) & (lam < 1e8)
@@ -183,7 +210,11 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
                 J[idx[need]] = tip_jacobian_sensitivity(robot, q_try[need], n_nodes=n_nodes, fk=res.index(need))[1]
             else:
                 J[idx[need]] = _jac_from_graph(tip_g, qg)[need]
-    return q, tip, err, iters, J, fresh, None
+    if keep and not bool(known.all()):  # rows no trial moved from a given start
+        rest = (~known).nonzero()[:, 0]
+        with torch.no_grad():
+            fk = _put_fk(fk, rest, robot.fk(q[rest], n_nodes=n_nodes, check_bounds=False), torch.arange(len(rest)), B)
+    return q, tip, err, iters, J, fresh, fk if keep else None
 
 
 def _lm_step_host(robot, q: list, J: list, e: list, lam: float) -> list:
@@ -371,9 +402,9 @@ def solve_ik(
             Jacobian per call.
         return_fk: also return the :class:`~tdcr_torch.robot.FKResult` at the solutions
             (leading dims those of ``target``; ``n_nodes``), the one the solve evaluated where it
-            has it (a single target on a backend with a one-call forward), else one FK: a
-            caller that needs the backbone at the solution (the clearance term of a tracking IK)
-            spares that call.
+            has it (on a backend with a one-call forward: the accepted trials', and one FK for
+            the rows no trial moved), else one FK: a caller that needs the backbone at the
+            solution (the clearance term of a tracking IK) spares that call.
 
     Returns:
         :class:`IKResult` with the batch shape of ``target``; ``iterations`` counts all starts.
@@ -389,7 +420,7 @@ def solve_ik(
     S = int(robot.spec.backbone.n_nodes if n_nodes is None else n_nodes)
     with threads_for(target[..., 0].numel() * (2 * S - 1)):  # small batches: one thread
         res, J, fk = _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian,
-                               return_jacobian, q0_tip_jacobian)
+                               return_jacobian, q0_tip_jacobian, return_fk)
     out = (res,) + ((J.reshape(*target.shape[:-1], 3, robot.n_q),) if return_jacobian else ())
     if return_fk:
         if fk is None or target.ndim != 2:
@@ -400,7 +431,7 @@ def solve_ik(
 
 
 def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, jacobian,
-              want_jacobian: bool = False, start=None) -> tuple[IKResult, Tensor | None, object]:
+              want_jacobian: bool = False, start=None, want_fk: bool = False) -> tuple[IKResult, Tensor | None, object]:
     """:func:`solve_ik` on checked arguments; with ``want_jacobian`` also the tip Jacobian at the
     solutions ``(B, 3, n_q)`` (flat batch), mostly the one the solve already formed; last the
     :class:`~tdcr_torch.robot.FKResult` at the solutions (flat batch) where the solve has it,
@@ -425,7 +456,7 @@ def _solve_ik(robot, target, q0, tol, max_iter, lam0, restarts, seed, n_nodes, j
     else:
         q = project_q(robot, q.detach())
     q, tip, err, iters, J, fresh, fk = _lm(robot, x, q.detach(), tol, max_iter, lam0, n_nodes, jacobian, start,
-                                           want_jacobian)
+                                           want_jacobian, want_fk)
     for r in range(restarts):
         bad = (err > tol).nonzero()[:, 0]
         if bad.numel() == 0:
