@@ -21,9 +21,13 @@ def test_path_steps_and_waypoints():
     W = torch.tensor([[[0, 0, 0], [0.0105, 0, 0], [0.0105, 0.002, 0]],
                       [[0, 0, 0], [0.002, 0, 0], [0.002, 0.0031, 0]]], **D)
     path, steps = motion_path(W, 1e-3)
-    assert steps.tolist() == [0, 11, 15]  # 10.5 mm -> 11 steps, 3.1 mm -> 4 steps, for both rows
-    assert torch.equal(path[:, steps], W)
+    # per row: 10.5 mm -> 11 steps, 2 mm -> 2; 2 mm -> 2, 3.1 mm -> 4; the shorter path holds its end
+    assert steps.tolist() == [[0, 11, 13], [0, 2, 6]] and path.shape == (2, 14, 3)
+    assert torch.equal(path[0, steps[0]], W[0]) and torch.equal(path[1, steps[1]], W[1])
     assert float(torch.linalg.vector_norm(path[:, 1:] - path[:, :-1], dim=-1).max()) <= 1e-3 + 1e-15
+    assert bool((path[1, 6:] == W[1, -1]).all())
+    one, s1 = motion_path(W[1:], 1e-3)  # a row's path is its own, whatever shares the batch
+    assert s1.tolist() == [[0, 2, 6]] and torch.equal(one[0], path[1, :7])
     with pytest.raises(ValueError, match="step"):
         motion_path(W, 0.0)
 
@@ -52,7 +56,7 @@ def test_motion_uses_the_redundancy_to_keep_clear():
     assert float(m.penetration.max()) <= 5e-4, m.penetration
     assert float(m.error.max()) <= 1e-5
     assert float(m.max_tip_step) <= 1e-3 + 2e-5
-    assert torch.allclose(m.tip[0, m.waypoint_steps], W, atol=1e-5)
+    assert torch.allclose(m.tip[0, m.waypoint_steps[0]], W, atol=1e-5)
     assert bool((m.t[0, 1:] >= m.t[0, :-1]).all()) and float(m.t[0, -1]) > 0
 
 
@@ -71,7 +75,7 @@ def test_the_motion_traces_the_surface_between_waypoints():
     assert float(sph.distance(path[0]).max()) > 1.5e-3  # the chords cut in
     on = surface_path(path, idx, [sph], 1e-3)
     assert float(sph.distance(on[0]).max()) < 1e-12
-    assert torch.allclose(on[0, idx[2]], sph.project(W[2:3])[0], atol=1e-12)
+    assert torch.allclose(on[0, idx[0, 2]], sph.project(W[2:3])[0], atol=1e-12)
     plane = Plane([0.1, 0.0, 0.1], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0])
     Wp = plane.from_plane(torch.tensor([[0.0, 0.0, 0.0], [0.01, 0.0, 0.02], [0.03, 0.0, 0.0]], **D))
     pp, ip = motion_path(Wp[None], 1e-3)
@@ -317,3 +321,31 @@ def test_a_given_motion_that_lags_is_tracked_to_the_end_where_nothing_else_follo
     lag = [float(torch.linalg.vector_norm(robot.fk(Q).tip - path, dim=-1).max()) for Q in (given, plain)]
     assert min(lag) > 0.04  # both lag: the path leaves the workspace
     assert torch.equal(m.q, given if lag[0] <= lag[1] else plain), lag
+
+
+def test_a_motion_is_its_own_whatever_shares_its_batch():
+    """Three anatomy plans executed in one batch give each the motion it gets alone (its path's
+    steps are its own; a shorter one holds its last waypoint until the longest ends, and
+    Motion.index trims it): the same steps, configurations to the batched IK's rounding, the same
+    readings."""
+    from tdcr_torch.planning import load_planner
+
+    pl = load_planner(ROOT / "checkpoints" / "pleural_mlp.ckpt")
+    task = pl.task_model()
+    k = task.sample_contexts(3, torch.Generator().manual_seed(5))
+    W = pl.model(k).double()
+    from tdcr_torch.planning.execute import execute_waypoints
+
+    q, _, _ = execute_waypoints(pl.robot, W)
+    envs = [task.environment(c) for c in k]
+    both = execute_motion(pl.robot, W, q[:, 0], environment=envs)
+    ends = (both.waypoint_steps[:, -1] + 1).tolist()
+    assert len(set(ends)) > 1  # paths of different lengths
+    for i in range(3):
+        one = execute_motion(pl.robot, W[i:i + 1], q[i:i + 1, 0], environment=envs[i]).index(0)
+        mi = both.index(i)
+        assert mi.q.shape == one.q.shape and torch.equal(mi.waypoint_steps, one.waypoint_steps)
+        assert torch.equal(mi.target, one.target)
+        assert float(pl.robot.q_difference(mi.q, one.q).abs().max()) < 1e-7
+        assert abs(float(mi.penetration.max()) - float(one.penetration.max())) < 1e-9
+        assert float((mi.tip - one.tip).abs().max()) < 1e-8

@@ -100,7 +100,8 @@ def evaluate(ckpt: str | Path, data: str | Path, out: str | Path, split: str = "
                                                              dense["off_surface_m"])]
     for i, row in enumerate(res["contexts"]):
         row.update({k: float(v[i]) for k, v in mm.items()})
-        row["trajectory"] = {"t": motion.t[i].tolist(), "q": motion.q[i].tolist(), "tip": motion.tip[i].tolist()}
+        mi = motion.index(i)  # up to its last waypoint
+        row["trajectory"] = {"t": mi.t.tolist(), "q": mi.q.tolist(), "tip": mi.tip.tolist()}
     if oracle is not None:
         for row, o in zip(res["contexts"], oracle):
             row["oracle_floor"] = float(o)

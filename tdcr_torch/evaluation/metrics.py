@@ -301,9 +301,11 @@ def motion_metrics(task: Task, contexts: Tensor, motion, demo_paths: list[Tensor
     ``body_penetration_tube_m`` (the body's largest penetration into the tissue over the motion)
     and ``motion_share_penetrating`` (the share of steps with the centerline deeper than
     :data:`PENETRATION_LIMIT`), for a :class:`~tdcr_torch.planning.motion.Motion` of ``n`` rows
-    executed with the task's environments."""
+    executed with the task's environments; each row read up to its last waypoint (a batch's
+    shorter motions hold it until the longest ends)."""
     contexts = task.check_context(contexts)
-    tips = motion.tip.double()
+    ends = (motion.waypoint_steps[..., -1] + 1).tolist()  # each row's steps
+    tips = [t[:e] for t, e in zip(motion.tip.double(), ends)]
     out: dict[str, Tensor] = {}
     if demo_paths is not None:
         A = torch.stack([resample_polyline(t, points) for t in tips])
@@ -315,5 +317,6 @@ def motion_metrics(task: Task, contexts: Tensor, motion, demo_paths: list[Tensor
     if motion.penetration is not None:
         out["body_penetration_m"] = motion.penetration.amax(-1).double()
         out["body_penetration_tube_m"] = motion.tube.amax(-1).double()
-        out["motion_share_penetrating"] = (motion.penetration > PENETRATION_LIMIT).double().mean(-1)
+        out["motion_share_penetrating"] = torch.stack([(p[:e] > PENETRATION_LIMIT).double().mean()
+                                                       for p, e in zip(motion.penetration, ends)])
     return out

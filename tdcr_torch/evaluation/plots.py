@@ -189,7 +189,8 @@ def plot_execution(panels, path: str | Path, title: str = "") -> Path:
         _draw_env(ax, task, k, (0.06, 0.04))
         demo, dense = np.asarray(pn["demo"]), np.asarray(pn["dense"])
         ax.plot(demo[:, 0], demo[:, 1], demo[:, 2], color="tab:blue", lw=1, label="demonstration (held out)")
-        ax.plot(dense[:, 0], dense[:, 1], dense[:, 2], color="tab:green", lw=1.6, label="executed")
+        ax.plot(dense[:, 0], dense[:, 1], dense[:, 2], color="tab:green", lw=1.6,
+                label="executed (waypoint IK, joints interpolated)")
         q = pn["q"]
         with torch.no_grad():
             fk = robot.fk(torch.as_tensor(q).to(robot.dtype), check_bounds=False)

@@ -5,9 +5,10 @@ unchanged); a surgeon runs everything in between. :func:`execute_motion` drives 
 path through the waypoints:
 
 * **the path**: the polyline through the M waypoints (piecewise linear in the tip position),
-  each segment cut into the same number of equal steps for every trajectory of the batch, that
-  number the smallest giving steps of at most ``step`` (default 1 mm) for all of them; the
-  waypoints are steps of the motion. With an environment (and ``follow_surface``, the default)
+  each segment cut into the fewest equal steps of at most ``step`` (default 1 mm), per
+  trajectory (a trajectory's motion does not depend on the others of its batch: a batch's
+  shorter paths hold their last waypoint until the longest ends); the waypoints are steps of
+  the motion. With an environment (and ``follow_surface``, the default)
   the path lies on the tissue's surface (:func:`surface_path`: every point projected onto it,
   continuously), so the tip traces over the anatomy through the waypoints' foot points instead
   of cutting chords through a sphere (a waypoint the model put 5 mm inside a sphere is touched
@@ -67,7 +68,8 @@ class Motion:
         tip: executed tips ``(..., T, 3)`` (m), FK of ``q``.
         target: the path's points ``(..., T, 3)`` (m).
         error: ``‖tip − target‖`` ``(..., T)`` (m).
-        waypoint_steps: the steps that are the waypoints ``(M,)`` (the same for the batch).
+        waypoint_steps: the steps that are the waypoints ``(..., M)``; after the last one the
+            motion holds (a batch's shorter paths, until its longest ends).
         penetration: the body's largest penetration at each step, centerline ``(..., T)`` (m),
             ``None`` without an environment; ``tube``: the same for the collision tube.
         clipped: steps whose joint change was limited ``(..., T)`` bool.
@@ -88,11 +90,12 @@ class Motion:
         """Largest distance between consecutive executed tips ``(...)`` (m)."""
         return torch.linalg.vector_norm(self.tip[..., 1:, :] - self.tip[..., :-1, :], dim=-1).amax(-1)
 
-    def index(self, i) -> "Motion":
-        """The motion of batch element ``i``."""
-        pick = lambda x: None if x is None else x[i]  # noqa: E731
-        return Motion(self.t[i], self.q[i], self.tip[i], self.target[i], self.error[i], self.waypoint_steps,
-                      pick(self.penetration), pick(self.tube), pick(self.clipped))
+    def index(self, i: int) -> "Motion":
+        """The motion of batch element ``i``, up to its last waypoint (``T_i`` steps)."""
+        e = int(self.waypoint_steps[i, -1]) + 1
+        pick = lambda x: None if x is None else x[i, :e]  # noqa: E731
+        return Motion(self.t[i, :e], self.q[i, :e], self.tip[i, :e], self.target[i, :e], self.error[i, :e],
+                      self.waypoint_steps[i], pick(self.penetration), pick(self.tube), pick(self.clipped))
 
     def to_dict(self) -> dict:
         """Plain types (SI units) for JSON."""
@@ -105,23 +108,34 @@ class Motion:
         return out
 
 
-def motion_path(waypoints: Tensor, step: float = 1e-3) -> tuple[Tensor, Tensor]:
+def motion_path(waypoints: Tensor, step: float | Tensor = 1e-3) -> tuple[Tensor, Tensor]:
     """The motion's targets ``(B, T, 3)`` along the polylines through ``waypoints (B, M, 3)``,
-    each segment cut into the same number of equal steps across the batch (the fewest with every
-    step ≤ ``step`` m), and the steps that are the waypoints ``(M,)``."""
-    if not step > 0:
-        raise ValueError(f"step: must be > 0 (m), got {step!r}")
+    each segment of each row cut into the fewest equal steps of at most ``step`` m (a number,
+    or one per row ``(B,)``; a row's path does not depend on the others), a row that ends
+    before the longest holding its last waypoint, and the steps that are the waypoints
+    ``(B, M)``."""
+    B, M = waypoints.shape[:2]
+    st = torch.as_tensor(step, dtype=waypoints.dtype).reshape(-1).to(waypoints.device)
+    if st.numel() not in (1, B) or not bool((st > 0).all()):
+        raise ValueError(f"step: must be > 0 (m), one or one per row, got {step!r}")
     seg = torch.linalg.vector_norm(waypoints[:, 1:] - waypoints[:, :-1], dim=-1)  # (B, M-1)
-    n = torch.clamp(torch.ceil(seg.amax(0) / step), min=1).long().tolist()  # steps per segment
-    pts, idx = [waypoints[:, :1]], [0]
-    for j, k in enumerate(n):
-        f = torch.arange(1, k + 1, dtype=waypoints.dtype, device=waypoints.device) / k
-        a, b = waypoints[:, j:j + 1], waypoints[:, j + 1:j + 2]
-        pts.append(a + f[None, :, None] * (b - a))
-        idx.append(idx[-1] + k)
-    path = torch.cat(pts, 1)
-    path[:, idx] = waypoints  # the waypoints exactly
-    return path, torch.tensor(idx)
+    n = torch.clamp(torch.ceil(seg / st.expand(B)[:, None]), min=1).long()  # steps per segment and row
+    idx = torch.cat((torch.zeros(B, 1, dtype=torch.long), torch.cumsum(n, 1).cpu()), 1)  # (B, M)
+    T = int(idx[:, -1].max()) + 1
+    t = torch.arange(T)
+    j = (torch.searchsorted(idx.contiguous(), t.expand(B, T).contiguous(), right=True) - 1).clamp(max=M - 2)  # segment
+    j = j.clamp(min=0)
+    lo = idx.gather(1, j)
+    f = ((t[None] - lo).to(waypoints.dtype) / n.cpu().gather(1, j).to(waypoints.dtype)).clamp(max=1.0)
+    jd, fd = j.to(waypoints.device), f.to(waypoints.device)
+    a = waypoints.gather(1, jd[..., None].expand(B, T, 3))
+    b = waypoints.gather(1, (jd + 1)[..., None].expand(B, T, 3))
+    path = a + fd[..., None] * (b - a)
+    rows = torch.arange(B)[:, None].expand(B, M)
+    path[rows, idx] = waypoints  # the waypoints exactly
+    last = t[None] > idx[:, -1:]  # after the last waypoint: hold it
+    path[last] = waypoints[:, -1:].expand(B, T, 3)[last]
+    return path, idx
 
 
 BRIDGE_ROUNDS = 8  # surface_path: how often a bridged segment is projected onto the surface again
@@ -129,7 +143,7 @@ TIP_HALVINGS = 6  # _track: halvings of a step whose tip would move farther than
 REFINE_ROUNDS = 4  # execute_motion: finer base paths until no step on the surface is longer than ``step``
 
 
-def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) -> Tensor:
+def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float | Tensor) -> Tensor:
     """The motion's targets ``path (B, T, 3)`` (:func:`motion_path`) on the surfaces ``envs``
     (one per row): every point, the waypoints included, replaced by its continuous foot point on
     the surface (:meth:`~tdcr_torch.tasks.geometry.Surface.follow`), so the tip traces over the
@@ -143,9 +157,10 @@ def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float) 
     a plane through points on it is unchanged. One query per environment."""
     from ..tasks.base import polyline_length, resample_polyline
 
-    idx = waypoint_steps.tolist()
     out = path.clone()
+    steps = torch.as_tensor(step, dtype=torch.float64).reshape(-1).expand(len(envs)).tolist()
     for b, env in enumerate(envs):
+        idx, step = waypoint_steps[b].tolist(), steps[b]
         feet = env.follow(path[b], normals=False)[0].to(path)
         for j in range(len(idx) - 1):
             lo, hi = idx[j], idx[j + 1]
@@ -443,17 +458,21 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
                                              else [environment] * B)
     if envs is not None and len(envs) != B:
         raise ValueError(f"environment: expected one surface or {B}, got {len(envs)}")
+    if not step > 0:
+        raise ValueError(f"step: must be > 0 (m), got {step!r}")
     path, wsteps = motion_path(W, step)
     if envs is not None and follow_surface:
-        base, surf = path, surface_path(path, wsteps, envs, step)
-        fine_step = step
+        fine = torch.full((B,), float(step), dtype=torch.float64)  # per row: its own finer steps
+        surf = surface_path(path, wsteps, envs, fine)
         for _ in range(REFINE_ROUNDS):  # the surface is longer than its chords, or its feet jump: finer steps
-            longest = float(torch.linalg.vector_norm(surf[:, 1:] - surf[:, :-1], dim=-1).max()) if surf.shape[1] > 1 else 0.0
-            if longest <= step:
+            longest = (torch.linalg.vector_norm(surf[:, 1:] - surf[:, :-1], dim=-1).amax(-1).double().cpu()
+                       if surf.shape[1] > 1 else torch.zeros(B, dtype=torch.float64))
+            far = longest > step
+            if not bool(far.any()):
                 break
-            fine_step = fine_step * min(step / longest, 0.9) / 1.02
-            base, wsteps = motion_path(W, fine_step)
-            surf = surface_path(base, wsteps, envs, fine_step)  # jumps over twice the finer step are bridged
+            fine = torch.where(far, fine * torch.clamp(step / longest, max=0.9) / 1.02, fine)
+            base, wsteps = motion_path(W, fine)
+            surf = surface_path(base, wsteps, envs, fine)  # jumps over twice the finer step are bridged
         path = surf
     span = robot.q_span
     step_lim = max_joint_step * span

@@ -77,8 +77,8 @@ def _motion_scores(task, robot, preds: list, q0, contexts, demo_tips) -> tuple[d
     the planner's: steps of 1 mm on the surface, the clearance term on) from ``q0 (len(preds) n,
     n_q)``, against the demonstrations' recorded paths ``demo_tips`` (``None``: no Fréchet); and
     the motion of each run's first context, ``{run index: Motion}`` (what its figure draws). One
-    batch per run: the motion's steps are shared by a batch, so a run's readings depend on its
-    own waypoints and contexts only, not on the other models of its cell."""
+    batch per run; a context's motion is the one the planner runs for it alone (its path's steps
+    are its own), whatever else shares the batch."""
     from ...evaluation.metrics import motion_metrics
     from ...planning.motion import execute_motion
 
