@@ -28,6 +28,8 @@ def test_path_steps_and_waypoints():
     assert bool((path[1, 6:] == W[1, -1]).all())
     one, s1 = motion_path(W[1:], 1e-3)  # a row's path is its own, whatever shares the batch
     assert s1.tolist() == [[0, 2, 6]] and torch.equal(one[0], path[1, :7])
+    p1, s1 = motion_path(W[:, :1], 1e-3)  # one waypoint: the motion is that point
+    assert s1.tolist() == [[0], [0]] and torch.equal(p1, W[:, :1])
     with pytest.raises(ValueError, match="step"):
         motion_path(W, 0.0)
 

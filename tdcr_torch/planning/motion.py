@@ -118,13 +118,14 @@ def motion_path(waypoints: Tensor, step: float | Tensor = 1e-3) -> tuple[Tensor,
     st = torch.as_tensor(step, dtype=waypoints.dtype).reshape(-1).to(waypoints.device)
     if st.numel() not in (1, B) or not bool((st > 0).all()):
         raise ValueError(f"step: must be > 0 (m), one or one per row, got {step!r}")
+    if M == 1:  # one waypoint: the motion is that point
+        return waypoints.clone(), torch.zeros(B, 1, dtype=torch.long)
     seg = torch.linalg.vector_norm(waypoints[:, 1:] - waypoints[:, :-1], dim=-1)  # (B, M-1)
     n = torch.clamp(torch.ceil(seg / st.expand(B)[:, None]), min=1).long()  # steps per segment and row
     idx = torch.cat((torch.zeros(B, 1, dtype=torch.long), torch.cumsum(n, 1).cpu()), 1)  # (B, M)
     T = int(idx[:, -1].max()) + 1
     t = torch.arange(T)
-    j = (torch.searchsorted(idx.contiguous(), t.expand(B, T).contiguous(), right=True) - 1).clamp(max=M - 2)  # segment
-    j = j.clamp(min=0)
+    j = (torch.searchsorted(idx.contiguous(), t.expand(B, T).contiguous(), right=True) - 1).clamp(0, M - 2)  # segment
     lo = idx.gather(1, j)
     f = ((t[None] - lo).to(waypoints.dtype) / n.cpu().gather(1, j).to(waypoints.dtype)).clamp(max=1.0)
     jd, fd = j.to(waypoints.device), f.to(waypoints.device)
