@@ -243,18 +243,24 @@ def test_host_lm_step_equals_the_tensor_step(plane, pleural):
             assert d <= 1e-15 * cond * max(step, 1e-3), (k, float(d), cond, step)
 
 
+def _near_targets(robot, n: int, seed: int, offset: float):
+    """``n`` configurations inside the bounds (10–90 % of each range, drawn from ``seed``), their tips
+    and targets ``offset`` m (per coordinate, normal) away from them."""
+    g = torch.Generator().manual_seed(seed)
+    q = robot.q_lower + (robot.q_upper - robot.q_lower) * (0.1 + 0.8 * torch.rand(n, robot.n_q, generator=g,
+                                                                                  dtype=torch.float64))
+    with torch.no_grad():
+        tips = robot.fk(q).tip
+    return q, tips, tips + offset * torch.randn(n, 3, generator=g, dtype=torch.float64)
+
+
 @pytest.mark.parametrize("which", ["plane", "pleural"])
 def test_single_target_solve_equals_the_batched_loop(which, plane, pleural):
     """One target on the one-call backend runs ik._lm_one (scalar control flow, FK and Jacobian
     from one native call); it takes the batched loop's iterations and reaches its solution (to
     1e-9 in q), warm and cold, and a bad warm start stays unconverged the same way."""
     robot = {"plane": plane, "pleural": pleural}[which]
-    g = torch.Generator().manual_seed(2)
-    q = robot.q_lower + (robot.q_upper - robot.q_lower) * (0.1 + 0.8 * torch.rand(6, robot.n_q, generator=g,
-                                                                                  dtype=torch.float64))
-    with torch.no_grad():
-        tips = robot.fk(q).tip
-    targets = tips + 2e-3 * torch.randn(6, 3, generator=g, dtype=torch.float64)
+    q, _, targets = _near_targets(robot, 6, 2, 2e-3)
     for i in range(6):
         q0 = q[(i + 1) % 6] if i % 2 else q[i]  # far and near warm starts
         a = solve_ik(robot, targets[i], q0, restarts=0)
@@ -275,12 +281,7 @@ def test_return_fk_is_the_fk_at_the_solution(which, plane, pleural):
     accepted trials' (and one FK for the rows no trial moved from a given start); its backbone
     is robot.fk's of the returned q exactly (the same native forward)."""
     robot = {"plane": plane, "pleural": pleural}[which]
-    g = torch.Generator().manual_seed(5)
-    q = robot.q_lower + (robot.q_upper - robot.q_lower) * (0.1 + 0.8 * torch.rand(4, robot.n_q, generator=g,
-                                                                                  dtype=torch.float64))
-    with torch.no_grad():
-        tips = robot.fk(q).tip
-    x = tips + 1e-3 * torch.randn(4, 3, generator=g, dtype=torch.float64)
+    q, tips, x = _near_targets(robot, 4, 5, 1e-3)
     from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
     t0, J0 = tip_jacobian_sensitivity(robot, q[:1])
     ta, Ja = tip_jacobian_sensitivity(robot, q)

@@ -121,13 +121,13 @@ def motion_path(waypoints: Tensor, step: float | Tensor = 1e-3) -> tuple[Tensor,
     if M == 1:  # one waypoint: the motion is that point
         return waypoints.clone(), torch.zeros(B, 1, dtype=torch.long)
     seg = torch.linalg.vector_norm(waypoints[:, 1:] - waypoints[:, :-1], dim=-1)  # (B, M-1)
-    n = torch.clamp(torch.ceil(seg / st.expand(B)[:, None]), min=1).long()  # steps per segment and row
-    idx = torch.cat((torch.zeros(B, 1, dtype=torch.long), torch.cumsum(n, 1).cpu()), 1)  # (B, M)
+    n = torch.clamp(torch.ceil(seg / st.expand(B)[:, None]), min=1).long().cpu()  # steps per segment and row
+    idx = torch.cat((torch.zeros(B, 1, dtype=torch.long), torch.cumsum(n, 1)), 1)  # (B, M)
     T = int(idx[:, -1].max()) + 1
     t = torch.arange(T)
     j = (torch.searchsorted(idx.contiguous(), t.expand(B, T).contiguous(), right=True) - 1).clamp(0, M - 2)  # segment
     lo = idx.gather(1, j)
-    f = ((t[None] - lo).to(waypoints.dtype) / n.cpu().gather(1, j).to(waypoints.dtype)).clamp(max=1.0)
+    f = ((t[None] - lo).to(waypoints.dtype) / n.gather(1, j).to(waypoints.dtype)).clamp(max=1.0)
     jd, fd = j.to(waypoints.device), f.to(waypoints.device)
     a = waypoints.gather(1, jd[..., None].expand(B, T, 3))
     b = waypoints.gather(1, (jd + 1)[..., None].expand(B, T, 3))
@@ -208,9 +208,8 @@ def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, to
     gave_up = torch.zeros(B, dtype=torch.bool)
     live = None  # the rows tracked (None: all)
     term = envs is not None and bool(use.any())
-    every, env_rows = torch.arange(B), None  # all rows; with the term everywhere, their environments
-    if term and bool(use.all()):
-        env_rows = list(envs)
+    everywhere = term and bool(use.all())  # the term on every row (the tracked ones need no selection)
+    every = torch.arange(B)
     for i in range(1, path.shape[1]):
         ql, tl, Jl, pl = (q, tip, J, path[:, i]) if live is None else (q[live], tip[live], J[live], path[live, i])
         ids = every if live is None else live
@@ -218,8 +217,8 @@ def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, to
                                 q0_tip_jacobian=(tl, Jl), return_fk=term)
         qn, tip_n = res.q, res.tip
         if term:
-            if live is None and env_rows is not None:  # every row, with the term
-                k, r, ek, fkk = every, every, env_rows, fk[0]
+            if live is None and everywhere:
+                k, r, ek, fkk = every, every, envs, fk[0]
             else:
                 k = use[ids].nonzero()[:, 0]  # the rows with the clearance term, among those tracked
                 r = ids[k]
@@ -459,9 +458,7 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
                                              else [environment] * B)
     if envs is not None and len(envs) != B:
         raise ValueError(f"environment: expected one surface or {B}, got {len(envs)}")
-    if not step > 0:
-        raise ValueError(f"step: must be > 0 (m), got {step!r}")
-    path, wsteps = motion_path(W, step)
+    path, wsteps = motion_path(W, step)  # checks step
     if envs is not None and follow_surface:
         fine = torch.full((B,), float(step), dtype=torch.float64)  # per row: its own finer steps
         surf = surface_path(path, wsteps, envs, fine)

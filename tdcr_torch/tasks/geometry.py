@@ -528,26 +528,20 @@ class TriangleMesh(Surface):
         return torch.cat(out)
 
     def _follow_native(self, p: Tensor, seed0: Tensor, normals: bool = True):
-        """:meth:`Surface.follow` in C (``None`` where the kernel is unavailable): by the leaves of
-        :attr:`_follow_clusters` where that kernel is built (the same foot points and triangles,
-        visiting only the leaves near each seed), else over every triangle."""
-        fc_ = _kernel("tdcr_follow_clustered")
-        fn = _kernel("tdcr_follow")
+        """:meth:`Surface.follow` in C (``None`` where the kernels are unavailable), by the leaves
+        of :attr:`_follow_clusters`: the foot points and triangles of the walk over every
+        triangle (``tdcr_follow``, the kernels' reference), visiting only the leaves near each seed."""
+        fn = _kernel("tdcr_follow_clustered")
         if fn is None or p.device.type != "cpu":
             return None
         P = p.reshape(-1, 3).to(torch.float64).contiguous()
         s0 = seed0.to(torch.float64).contiguous()
         q = torch.empty_like(P)
         fi = torch.empty(len(P), dtype=torch.int64)
-        if fc_ is not None:
-            order, start, a, b, c, lc, lr, cen, rad = self._follow_clusters
-            fc_(P.shape[0], self.faces.shape[0], P.data_ptr(), s0.data_ptr(), ctypes.c_double(1e-4), a.data_ptr(),
-                b.data_ptr(), c.data_ptr(), lr.shape[0], start.data_ptr(), lc.data_ptr(), lr.data_ptr(), cen.data_ptr(),
-                rad.data_ptr(), order.data_ptr(), q.data_ptr(), fi.data_ptr())
-        else:
-            a, b, c = self._corners_soa
-            fn(len(P), len(self.faces), P.data_ptr(), s0.data_ptr(), ctypes.c_double(1e-4), a.data_ptr(), b.data_ptr(),
-               c.data_ptr(), self._centers_soa.data_ptr(), self._radii.data_ptr(), q.data_ptr(), fi.data_ptr())
+        order, start, a, b, c, lc, lr, cen, rad = self._follow_clusters
+        fn(P.shape[0], self.faces.shape[0], P.data_ptr(), s0.data_ptr(), ctypes.c_double(1e-4), a.data_ptr(),
+           b.data_ptr(), c.data_ptr(), lr.shape[0], start.data_ptr(), lc.data_ptr(), lr.data_ptr(), cen.data_ptr(),
+           rad.data_ptr(), order.data_ptr(), q.data_ptr(), fi.data_ptr())
         return q.to(p), (self.smooth_normal(q, fi).to(p) if normals else None)
 
     @property

@@ -142,19 +142,29 @@ void tdcr_closest_point_near(int64_t P, int64_t F, const double *restrict p, con
 
 /* Follow a polyline along the surface: point i is projected near the foot point of point i - 1
  * (within twice its distance from it, plus 1e-4 m), point 0 near seed0 within r0. Sequential. */
+/* The seed of the walk's point i (the previous foot point, seed0 for the first) and its search
+ * radius (twice the point's distance from it plus 1e-4 m; r0 for the first). */
+static inline const double *walk_seed(int64_t i, const double *restrict p, const double *restrict q,
+                                      const double *restrict seed0, double r0, double *restrict ri)
+{
+    if (!i) {
+        *ri = r0;
+        return seed0;
+    }
+    const double *s = q + 3 * (i - 1);
+    const double e0 = p[3 * i] - s[0], e1 = p[3 * i + 1] - s[1], e2 = p[3 * i + 2] - s[2];
+    *ri = 2 * sqrt(e0 * e0 + e1 * e1 + e2 * e2) + 1e-4;
+    return s;
+}
+
 void tdcr_follow(int64_t P, int64_t F, const double *restrict p, const double *restrict seed0, double r0,
                  const double *restrict a, const double *restrict b, const double *restrict c,
                  const double *restrict fc, const double *restrict fr, double *restrict q, int64_t *restrict idx)
 {
     for (int64_t i = 0; i < P; ++i) {
-        const double *s = i ? q + 3 * (i - 1) : seed0;
-        const double x0 = p[3 * i], x1 = p[3 * i + 1], x2 = p[3 * i + 2];
-        double ri = r0;
-        if (i) {
-            const double e0 = x0 - s[0], e1 = x1 - s[1], e2 = x2 - s[2];
-            ri = 2 * sqrt(e0 * e0 + e1 * e1 + e2 * e2) + 1e-4;
-        }
-        idx[i] = near_one(F, x0, x1, x2, s[0], s[1], s[2], ri, a, b, c, fc, fr, q + 3 * i);
+        double ri;
+        const double *s = walk_seed(i, p, q, seed0, r0, &ri);
+        idx[i] = near_one(F, p[3 * i], p[3 * i + 1], p[3 * i + 2], s[0], s[1], s[2], ri, a, b, c, fc, fr, q + 3 * i);
     }
 }
 
@@ -207,15 +217,10 @@ void tdcr_follow_clustered(int64_t P, int64_t F, const double *restrict p, const
                            double *restrict q, int64_t *restrict idx)
 {
     for (int64_t i = 0; i < P; ++i) {
-        const double *s = i ? q + 3 * (i - 1) : seed0;
-        const double x0 = p[3 * i], x1 = p[3 * i + 1], x2 = p[3 * i + 2];
-        double ri = r0;
-        if (i) {
-            const double e0 = x0 - s[0], e1 = x1 - s[1], e2 = x2 - s[2];
-            ri = 2 * sqrt(e0 * e0 + e1 * e1 + e2 * e2) + 1e-4;
-        }
-        idx[i] = near_one_clustered(F, x0, x1, x2, s[0], s[1], s[2], ri, a, b, c, L, start, lc, lr, fc, fr, order,
-                                    q + 3 * i);
+        double ri;
+        const double *s = walk_seed(i, p, q, seed0, r0, &ri);
+        idx[i] = near_one_clustered(F, p[3 * i], p[3 * i + 1], p[3 * i + 2], s[0], s[1], s[2], ri, a, b, c, L, start,
+                                    lc, lr, fc, fr, order, q + 3 * i);
     }
 }
 
