@@ -7,7 +7,8 @@ demonstrations' recorded configurations are checked too. Per task: the motion's 
 to the ideal curve and to the held-out demonstration's recorded path, its largest distance off
 the surface, the largest tip step, the body's penetration (centerline and tube; the first 1 cm
 past the base and the last 5 mm before the tip not checked) and the share of the motion above
-0.5 mm. Prints JSON; ``--out`` writes it (``docs/bench/motion_body.json``).
+0.5 mm. With ``--mesh`` (a pleural mesh, demonstrations only) the task chooses its start on it,
+as ``tdcr generate --mesh`` does. Prints JSON; ``--out`` writes it (``docs/bench/motion_body.json``).
 
     python scripts/motion_body.py [--tasks eight,double_sphere,pleural] [--seed 0] [--mesh FILE]
 """
@@ -57,7 +58,7 @@ def _motion_rows(task, ctx, motion, demos) -> dict:
 
 
 def measure(task_name: str, seed: int, data_root: Path, mesh: str | None) -> dict:
-    over = {"mesh": mesh} if mesh else {}
+    over = {"mesh": mesh, "start_point": None} if mesh else {}  # as `tdcr ... --mesh`: the task picks the start
     task = load_task(task_name, **over)
     out = data_root / f"{task_name}_seed{seed}"
     if not (out / "dataset.json").exists():

@@ -229,3 +229,44 @@ def test_demonstrator_keeps_the_body_out_where_it_can(plane):
     a, b = (ScriptedDemonstrator(eight, plane, DemonstratorConfig(clearance_barrier=v, **FAST)).demonstrate(
         ke, [11], progress=False)[0] for v in (0.0, 2e-4))
     assert torch.equal(a.q, b.q)
+
+
+def test_a_demonstration_in_the_tissue_is_traced_again_from_the_next_start(plane, monkeypatch):
+    """With the clearance term, a demonstration whose body still enters the tissue is traced
+    again from its next clearest start (up to START_CANDIDATES in all): the first clear trace is
+    kept as soon as it is found, else the least penetrating one; a start that misses the first
+    target ends the search for that row; rows that are clear are traced once. The traces are
+    stubbed: a recording's q holds its rank and seed, each (seed, rank) has a set depth."""
+    import tdcr_torch.tasks.clearance as clearance
+    from tdcr_torch.demos.demonstrator import START_CANDIDATES, Recording
+
+    assert START_CANDIDATES == 4
+    depth = {1: [0.0], 2: [2e-3, 1e-4], 3: [3e-3, 2e-3, None], 4: [4e-3, 5e-3, 3e-3, 6e-3]}  # m per rank
+    calls = []
+
+    def trace(self, contexts, seeds, personas, plans, rank, progress):
+        calls.append((rank, list(seeds)))
+        for j, s in enumerate(seeds):
+            if depth[s][rank] is None:  # this rank's start misses the first target
+                yield j, None
+                continue
+            q = torch.zeros(3, plane.n_q, dtype=torch.float64)
+            q[:, 0], q[:, 1] = rank, s
+            yield j, Recording(t=torch.zeros(3), q=q, tip=torch.zeros(3, 3), target=torch.zeros(3, 3),
+                               error=torch.zeros(3), context=contexts[j], seed=s)
+
+    class Pen:
+        def __init__(self, q):
+            self.centerline = torch.tensor([depth[int(q[0, 1])][int(q[0, 0])]])
+
+    monkeypatch.setattr(ScriptedDemonstrator, "_trace", trace)
+    monkeypatch.setattr(clearance, "body_penetration", lambda robot, q, env: Pen(q))
+    task = load_task("eight")
+    k = task.sample_contexts(4, torch.Generator().manual_seed(0))
+    dem = ScriptedDemonstrator(task, plane, DemonstratorConfig(clearance_barrier=1e-3, **FAST))
+    kept = {r.seed: int(r.q[0, 0]) for r in dem.demonstrate_iter(k, [1, 2, 3, 4], progress=False)}
+    assert kept == {1: 0, 2: 1, 3: 1, 4: 2}  # the rank each kept recording was traced from
+    assert calls == [(0, [1, 2, 3, 4]), (1, [2, 3, 4]), (2, [3, 4]), (3, [4])]
+    calls.clear()  # without the term: one trace from the plain start
+    plain = ScriptedDemonstrator(task, plane, DemonstratorConfig(**FAST))
+    assert [r.seed for r in plain.demonstrate_iter(k[:1], [1], progress=False)] == [1] and calls == [(0, [1])]

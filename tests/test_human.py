@@ -294,6 +294,15 @@ def test_real_mesh_demonstrations_are_continuous_and_frame_invariant(tmp_path):
     assert max(max_step(r.tip) for r in r1) <= 3e-3  # a path a hand could trace
     for x, y in zip(r1, r2):
         assert x.tip.shape == y.tip.shape and float((x.tip - y.tip).abs().max()) < 1e-5
+    # the config's clearance term keeps the body in the cavity (issue 19), from the start the task
+    # chose for its clearance
+    from tdcr_torch.robot import TendonRobot
+    from tdcr_torch.tasks.clearance import PENETRATION_LIMIT, body_penetration
+
+    assert t1.config["demonstrator"]["clearance_barrier"] == 2e-3
+    robot = TendonRobot(t1.robot)
+    for r, k in zip(r1, k1):
+        assert float(body_penetration(robot, r.q, t1.environment(k)).centerline.max()) <= PENETRATION_LIMIT
 
 
 def test_generate_records_the_persona_and_show_reports_per_persona(tmp_path):

@@ -209,8 +209,8 @@ def test_mesh_scale_and_transform(tmp_path):
 
 
 def test_real_segmented_mesh_works():
-    """The lab's patient pleural mesh (open, metres, robot frame): loads, a reachable start is
-    chosen automatically, and diamonds lie on the surface and are reached by IK."""
+    """The lab's patient pleural mesh (open, metres, robot frame): loads, a start is chosen
+    automatically where the body stays inside, and diamonds lie on the surface and are reached by IK."""
     path = shared_file("data/pleural_env_mesh.stl")
     task = load_task("pleural", mesh=str(path), start_point=None)
     assert isinstance(task, PleuralTask) and task.start_point is None
@@ -223,6 +223,16 @@ def test_real_segmented_mesh_works():
         assert task.environment(kk).distance(task.ideal_curve(kk, 100)).max() < 1e-9
     err = _reach(task, k, 13)
     assert err.max() < 1e-4, err.max(1).values
+    # the start is one the robot reaches with its body inside the cavity (choose_start scores the
+    # body's clearance), not only with its tip
+    from tdcr_torch.robot import TendonRobot
+    from tdcr_torch.robot.ik import solve_ik
+    from tdcr_torch.tasks.clearance import ClearanceSettings, body_depths, clearest_start
+
+    robot, st = TendonRobot(task.robot), ClearanceSettings(barrier=0.0)
+    r0 = solve_ik(robot, p0[None], restarts=2)
+    q = clearest_start(robot, p0[None], r0.q, r0.error, [task.mesh], st, 1e-5, 16, 0)
+    assert float(body_depths(robot, q, [task.mesh], st)[2]) < -1e-3  # at least 1 mm inside
 
 
 @pytest.mark.parametrize("mutate, field", [

@@ -30,7 +30,7 @@ its start configurations and, every step, the redundancy moves the body out of t
 (:func:`~tdcr_torch.tasks.clearance.keep_clear`, querying the environment only where a
 :class:`~tdcr_torch.tasks.clearance.DepthBound` cannot tell the body is clear) while the tip
 stays. 0 (off) in the dataclass; the task configs set it where the body can reach the tissue
-(``configs/tasks/double_sphere.yaml``: 1 mm; ``pleural.yaml`` leaves it off, see there).
+(``configs/tasks/double_sphere.yaml``: 1 mm, ``pleural.yaml``: 2 mm).
 
 Tracking is a local IK solve from the previous configuration (continuous motion); where that
 gets stuck more than ``10 ik_tol`` away (a local minimum or a tension bound), the step is solved
@@ -64,13 +64,17 @@ from ..tasks.base import Task, resample_polyline
 from ..utils.threads import threads_for
 from .human import PERSONAS, Persona, persona, power_law_timing, track
 
-__all__ = ["DemonstratorConfig", "Recording", "ScriptedDemonstrator", "DEFAULT_MIX"]
+__all__ = ["DemonstratorConfig", "Recording", "ScriptedDemonstrator", "DEFAULT_MIX", "START_CANDIDATES"]
 
 DEFAULT_MIX = {"careful": 1.0, "average": 1.0, "hasty": 1.0}
 _FINE_DT = 0.01  # s: the hand's path is computed at 100 Hz
 #: null-space rounds of the clearance term per step (a person corrects until the body is clear; with
 #: the motion's 3, one double-sphere demonstration of the seed-0 protocol kept 0.9 mm in a sphere, 0.3 with 8)
 _CLEARANCE_ROUNDS = 8
+#: start configurations a demonstration with the clearance term is traced from at most, clearest
+#: first, while its body stays in the tissue (on the patient mesh, 3 of the seed-0 protocol's 30 left
+#: the cavity from the clearest start alone)
+START_CANDIDATES = 4
 
 
 @dataclass(frozen=True)
@@ -386,13 +390,56 @@ class ScriptedDemonstrator:
 
     def demonstrate_iter(self, contexts: Tensor, seeds: list[int], progress: bool = True) -> Iterator[Recording]:
         """Like :meth:`demonstrate`, but yields each demonstration as soon as its own trace is
-        finished (shorter ones first), so a caller can save it before the batch ends."""
+        finished (shorter ones first), so a caller can save it before the batch ends.
+
+        With ``clearance_barrier`` a demonstration whose body still reaches more than
+        :data:`~tdcr_torch.tasks.clearance.PENETRATION_LIMIT` into the tissue is traced again
+        from the next clearest of its start configurations (up to :data:`START_CANDIDATES` in
+        all; the clearest trace is kept, the first clear one as soon as it is found): the
+        redundancy at one start can lead the body into the wall later on the path, where a
+        surgeon would have set out differently. Each row's candidates depend on its own target
+        only, so a demonstration stays the same whatever else shares the batch."""
         contexts = self.task.check_context(contexts)
         if contexts.ndim != 2 or len(seeds) != contexts.shape[0]:
             raise ValueError("contexts: expected (B, k) with one seed per context")
-        robot, c = self.robot, self.config
         personas = [self.persona_for(s) for s in seeds]
         plans = [self.targets(k, s, p) for k, s, p in zip(contexts, seeds, personas)]
+        if not self.config.clearance_barrier > 0:
+            for _, rec in self._trace(contexts, seeds, personas, plans, 0, progress):
+                yield rec
+            return
+        from ..tasks.clearance import PENETRATION_LIMIT, body_penetration
+
+        envs = [self.task.environment(k) for k in contexts]
+        rows = list(range(len(seeds)))
+        best: dict[int, tuple[float, Recording]] = {}
+        for rank in range(START_CANDIDATES):
+            again = []
+            sub = torch.tensor(rows)
+            for j, rec in self._trace(contexts[sub], [seeds[b] for b in rows], [personas[b] for b in rows],
+                                      [plans[b] for b in rows], rank, progress):
+                b = rows[j]
+                if rec is None:  # no other start reaches the target: keep the best so far
+                    yield best.pop(b)[1]
+                    continue
+                pen = float(body_penetration(self.robot, rec.q.to(self.robot.dtype), envs[b]).centerline.max())
+                if b not in best or pen < best[b][0]:
+                    best[b] = (pen, rec)
+                if best[b][0] <= PENETRATION_LIMIT or rank == START_CANDIDATES - 1:
+                    yield best.pop(b)[1]
+                else:
+                    again.append(b)
+            rows = sorted(again)
+            if not rows:
+                return
+
+    def _trace(self, contexts: Tensor, seeds: list[int], personas: list, plans: list, rank: int,
+               progress: bool) -> Iterator[tuple[int, Recording | None]]:
+        """Track the targets ``plans`` of these rows by IK from the start configuration of this
+        ``rank`` (0: the clearest of the start's solutions, with ``clearance_barrier``; the
+        plain start solve without); yields ``(row, Recording)`` as each row's trace ends, or
+        ``(row, None)`` where the start of this rank does not reach the first target."""
+        robot, c = self.robot, self.config
         # the joint-rate limit (per step), for personas on the haptic device; beta's step is wrapped
         span = (robot.q_upper - robot.q_lower).to(robot.dtype)
         step_lim = c.joint_rate * span / (c.rate_hz * c.time_scale)
@@ -406,16 +453,22 @@ class ScriptedDemonstrator:
         start = solve_ik(robot, X[:, 0], robot.home((X.shape[0],)), tol=c.ik_tol, restarts=16)
         q = start.q
         envs = settings = None
+        done = [False] * len(seeds)
         if c.clearance_barrier > 0:  # a surgeon who sees the scene keeps the body out of the tissue
             from ..tasks.clearance import ClearanceSettings, DepthBound, clearest_start, keep_clear
 
             envs = [self.task.environment(k) for k in contexts]
             settings = ClearanceSettings(barrier=c.clearance_barrier, iterations=_CLEARANCE_ROUNDS)
-            q = clearest_start(robot, X[:, 0], q, start.error, envs, settings, c.ik_tol, 16, 0)
+            q = clearest_start(robot, X[:, 0], q, start.error, envs, settings, c.ik_tol, 16, 0, k=rank + 1)
+            q = q[:, min(rank, q.shape[1] - 1)]
             bound = DepthBound(len(seeds))  # the environments' queries only where the body may be near
             q = keep_clear(robot, q, X[:, 0], envs, settings, c.ik_tol, step_lim, bound)
             start.q, start.tip = q, robot.fk(q).tip
             start.error = torch.linalg.vector_norm(start.tip - X[:, 0], dim=-1)
+            if rank > 0:  # a start that misses the first target is no candidate
+                for b in (start.error > 10 * c.ik_tol).nonzero()[:, 0].tolist():
+                    done[b] = True
+                    yield b, None
         Q, TIP, ERR = [q], [start.tip], [start.error]
 
         def record(b: int) -> Recording:
@@ -424,8 +477,8 @@ class ScriptedDemonstrator:
             return Recording(t=plans[b][0], q=col(Q), tip=col(TIP), target=X[b, :T].double(), error=col(ERR),
                              context=contexts[b], seed=int(seeds[b]), persona=personas[b].name)
 
-        bar = tqdm(total=Tmax - 1, desc=f"demos {self.task.name} x{len(seeds)}", file=sys.stderr, leave=False,
-                   disable=not progress)
+        bar = tqdm(total=Tmax - 1, desc=f"demos {self.task.name} x{len(seeds)}" + (f" (start {rank + 1})" if rank else ""),
+                   file=sys.stderr, leave=False, disable=not progress)
         for i in range(1, Tmax):
             # a person moves continuously: local solve from the previous configuration only
             res = solve_ik(robot, X[:, i], q, tol=c.ik_tol, max_iter=c.ik_max_iter, restarts=0)
@@ -465,6 +518,10 @@ class ScriptedDemonstrator:
             ERR.append(res.error)
             bar.update()
             for b in range(len(plans)):
-                if lengths[b] == i + 1:
-                    yield record(b)
+                if lengths[b] == i + 1 and not done[b]:
+                    yield b, record(b)
         bar.close()
+        if Tmax == 1:
+            for b in range(len(plans)):
+                if not done[b]:
+                    yield b, record(b)

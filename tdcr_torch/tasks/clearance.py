@@ -254,9 +254,10 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
     ``−barrier`` (the tip stays to first order; the redundancy moves the body), each step's
     change at most ``step_lim (n_q,)`` (0: unlimited), then their tips are re-solved (``settings.ik_iterations``,
     ``tol`` m, no restarts). Up to ``settings.iterations`` rounds; where the redundancy cannot
-    clear the body the configuration stays as close as the steps got; a step after which the tip
-    cannot be re-solved within ``10 tol`` is not taken (the tip comes first) and the row's next
-    round tries a quarter of it; a variable on a bound that the step would push outwards is held
+    clear the body the configuration stays as close as the steps got. The term is monotone: a
+    step after which the tip cannot be re-solved within ``10 tol`` (the tip comes first), or after
+    which the body's largest depth is not smaller (it can move to another node), is not taken,
+    and the row's next round tries a quarter of it; a variable on a bound that the step would push outwards is held
     (the null space of the remaining ones is used); a row whose last full step gained less than
     1 µm of depth is left as it is. With a ``bound``
     (a :class:`DepthBound` over the tracking's rows; ``rows (B,)``: which of them ``q`` holds,
@@ -266,24 +267,19 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
     from ..robot.ik import solve_ik
     from ..robot.sensitivity import tip_jacobian_sensitivity
 
-    frac = None  # set up when a row is near the tissue (most calls of a tracking IK find none)
+    with torch.no_grad():  # the rows near the tissue, without a graph (most rows are clear)
+        a, top, worst = _near_rows(robot, q, envs, settings, bound, rows, fk)
+    if a.numel() == 0:  # most calls of a tracking IK: nothing near, nothing to set up
+        return q
+    span = robot.q_span
+    step_lim = torch.where(step_lim > 0, step_lim, torch.full_like(step_lim, torch.inf))  # 0: no limit
+    frac = torch.ones(q.shape[0], dtype=q.dtype, device=q.device)  # per row: the step's share (backtracking)
+    eye = 1e-12 * torch.eye(3, dtype=q.dtype, device=q.device)
+    radius = settings.tube_radius(robot)
+    ids = torch.arange(q.shape[0]) if rows is None else rows.cpu()
     for _ in range(settings.iterations):
-        with torch.no_grad():  # the rows near the tissue, without a graph (most rows are clear)
-            a, top, worst = _near_rows(robot, q, envs, settings, bound, rows, fk)
-        fk = None  # q changes from here on
-        if a.numel() == 0:
-            break
-        if frac is None:
-            span = robot.q_span
-            step_lim = torch.where(step_lim > 0, step_lim, torch.full_like(step_lim, torch.inf))  # 0: no limit
-            frac = torch.ones(q.shape[0], dtype=q.dtype, device=q.device)  # per row: the step's share (backtracking)
-            last = torch.full((q.shape[0],), torch.inf, dtype=q.dtype, device=q.device)  # the row's depth last round
-            eye = 1e-12 * torch.eye(3, dtype=q.dtype, device=q.device)
-        stalled = top > last[a] - 1e-6  # a taken step that gained less than a micrometre: done for now
-        frac[a[stalled & (frac[a] == 1)]] = 0.0
-        last[a] = top
         go = frac[a] > 1e-3
-        a, worst = a[go], worst[go]
+        a, top, worst = a[go], top[go], worst[go]
         if a.numel() == 0:
             break
         qg = q[a].detach().requires_grad_(True)
@@ -293,7 +289,7 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
             for js in env_groups([envs[i] for i in a.tolist()]):
                 jt = torch.tensor(js)
                 top_a = top_a.index_put((jt,), envs[int(a[js[0]])].signed_depth(at[jt]).to(top_a))
-            top_a = (top_a + settings.tube_radius(robot)).to(q)
+            top_a = (top_a + radius).to(q)
             (g,) = torch.autograd.grad(top_a.sum(), qg)
         g = g * span  # (A, n_q), span-scaled
         _, J = tip_jacobian_sensitivity(robot, q[a])
@@ -310,13 +306,33 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
         scale = (dq.abs() / step_lim).amax(-1).clamp_min(1.0)
         qa = robot.wrap_q(q[a] + dq / scale[:, None])
         qa = torch.maximum(torch.minimum(qa, robot.q_upper), robot.q_lower)
-        res = solve_ik(robot, x[a], qa, tol=tol, max_iter=settings.ik_iterations, restarts=0)
-        keep = res.error <= 10 * tol  # the tip comes first: a step that loses it is not taken ...
-        frac[a[~keep]] *= 0.25  # ... but a shorter one is tried in the next round
-        last[a[~keep]] = torch.inf
-        if bool(keep.any()):
+        res, fk_a = solve_ik(robot, x[a], qa, tol=tol, max_iter=settings.ik_iterations, restarts=0, return_fk=True)
+        keep = (res.error <= 10 * tol).nonzero()[:, 0]  # the tip comes first: a step that loses it is not taken
+        # ... nor one that takes the body deeper (the largest depth can move to another node)
+        new_top = torch.full((len(a),), -torch.inf, dtype=q.dtype, device=q.device)
+        new_worst = worst.clone()
+        if keep.numel():
+            kl = keep.tolist()
+            fk_k = fk_a if len(kl) == len(a) else fk_a.index(keep)
+            with torch.no_grad():
+                n_i, n_top, n_worst = _near_rows(robot, res.q[keep], [envs[int(a[i])] for i in kl], settings, bound,
+                                                 ids[a[keep].cpu()], fk_k)
+            new_top[keep[n_i]] = n_top
+            new_worst[keep[n_i]] = n_worst
+        taken = torch.zeros(len(a), dtype=torch.bool, device=q.device)
+        taken[keep] = True
+        taken &= new_top < top
+        frac[a[~taken]] *= 0.25  # a shorter step is tried in the next round
+        if bool(taken.any()):
+            t = taken.nonzero()[:, 0]
             q = q.clone()
-            q[a[keep]] = res.q[keep]
+            q[a[t]] = res.q[t]
+            full = frac[a[t]] == 1
+            frac[a[t[full & (new_top[t] > top[t] - 1e-6)]]] = 0.0  # a full step that gained < 1 µm: done
+        top = torch.where(taken, new_top, top)
+        worst = torch.where(taken, new_worst, worst)
+        near = top > -settings.barrier  # the rows still within the barrier
+        a, top, worst = a[near], top[near], worst[near]
     return q
 
 

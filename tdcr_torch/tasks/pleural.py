@@ -205,33 +205,63 @@ class PleuralTask(Task):
         a, b = self.half_diagonals
         return torch.stack((p + a * e1 + b * e2, p + 2 * a * e1, p + a * e1 - b * e2))
 
-    def choose_start(self, n_candidates: int = 96, seed: int = 0) -> torch.Tensor:
-        """A reachable nominal start on the (unscaled) mesh: IK from rest to a spread of
-        surface points (face centroids, inward side); among those reached to 1e-4 m whose
-        :meth:`start_probes` (the diamond's corners) are reached too, the one nearest the centroid of the reached set."""
+    def choose_start(self, n_candidates: int = 96, seed: int = 0, restarts: int = 6, shortlist: int = 8) -> torch.Tensor:
+        """A nominal start on the (unscaled) mesh that the robot reaches with its body inside the
+        cavity. IK from rest to a spread of surface points (``n_candidates`` face centroids); of
+        those reached to 1e-4 m whose :meth:`start_probes` (the diamond's corners) are reached
+        too, each start and its corners are solved again from ``restarts`` random configurations
+        and scored by the body's largest depth in the tissue over them, each point's clearest
+        solution (:func:`~tdcr_torch.tasks.clearance.clearest_start`); the ``shortlist`` best at
+        ``s = 1`` are scored at the ends of ``scale_range`` too, and the start whose worst score
+        over the three scales is lowest is taken (the one nearest the reached points' centroid
+        among equals). A person choosing where to work on a scan picks a site the instrument
+        reaches without pushing its body through the wall."""
         from ..robot import TendonRobot
         from ..robot.ik import solve_ik
+        from .clearance import ClearanceSettings, body_depths, clearest_start
 
         robot = TendonRobot(self.robot)
         m = self.mesh
         g = torch.Generator().manual_seed(seed)
         idx = torch.randperm(len(m.faces), generator=g)[:n_candidates]
         cand = m.triangles[idx].mean(1)
-        print(f"[pleural] choosing a reachable start among {len(cand)} surface points ...", file=sys.stderr)
+        print(f"[pleural] choosing a start among {len(cand)} surface points (reach, then the body's clearance) ...",
+              file=sys.stderr)
         res = solve_ik(robot, cand, restarts=2, seed=seed)
         ok = res.error < 1e-4
         if not bool(ok.any()):
             raise ValueError(f"mesh: no reachable surface point found for robot {self.robot!r} on {m.name}; "
                              "give start_point in the task config or check mesh_scale/mesh_transform")
-        pts = cand[ok]
-        good = []
-        for p, q0 in zip(pts, res.q[ok]):
-            _, n, e1, e2 = self._frame(m, p)
-            corners = m.project(self.start_probes(p, e1, e2))
-            r2 = solve_ik(robot, corners, q0, restarts=1, seed=seed)
-            good.append(bool((r2.error < 1e-4).all()))
-        good = torch.tensor(good)
+        pts, q_ok = cand[ok], res.q[ok]
+        frames = [self._frame(m, p) for p in pts]
+        corners = m.project(torch.stack([self.start_probes(p, e1, e2) for p, (_, _, e1, e2) in zip(pts, frames)])
+                            .reshape(-1, 3)).reshape(len(pts), -1, 3)
+        C, K = corners.shape[:2]
+        r2 = solve_ik(robot, corners.reshape(-1, 3), q_ok.repeat_interleave(K, 0), restarts=1, seed=seed)
+        good = (r2.error < 1e-4).reshape(C, K).all(1)
         if bool(good.any()):
-            pts = pts[good]
-        c = pts.mean(0)
-        return pts[(pts - c).norm(dim=-1).argmin()]
+            pts, corners, q_ok = pts[good], corners[good], q_ok[good]
+        centre = pts.mean(0)
+        probe = torch.cat((pts[:, None], corners), 1)  # (C, 1 + K, 3): the start and its corners
+        settings = ClearanceSettings(barrier=0.0)
+
+        def worst_depth(rows: torch.Tensor, s: float) -> torch.Tensor:
+            """(R,): the largest, over each row's points, of the clearest body depth reaching it at scale s."""
+            env = self.anatomy(s)
+            x = (s * probe[rows]).reshape(-1, 3)
+            r0 = solve_ik(robot, x, q_ok[rows].repeat_interleave(probe.shape[1], 0), restarts=0)
+            q = clearest_start(robot, x, r0.q, r0.error, [env] * len(x), settings, 1e-5, restarts, seed)
+            _, _, top = body_depths(robot, q, [env] * len(x), settings)
+            err = torch.linalg.vector_norm(robot.fk(q).tip - x, dim=-1)
+            top = torch.where(err < 1e-4, top, torch.full_like(top, torch.inf))
+            return top.reshape(len(rows), -1).amax(1)
+
+        every = torch.arange(len(pts))
+        score = worst_depth(every, 1.0)
+        near_first = (pts - centre).norm(dim=-1).argsort(stable=True)  # ties go to the centroid's side
+        order = near_first[score[near_first].argsort(stable=True)]
+        short = order[:shortlist]
+        worst = score[short]
+        for s in sorted({float(v) for v in self.scale_range} - {1.0}):
+            worst = torch.maximum(worst, worst_depth(short, s))
+        return pts[short[worst.argsort(stable=True)[0]]]

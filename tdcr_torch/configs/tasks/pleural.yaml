@@ -16,8 +16,6 @@ half_diagonals: [0.015, 0.012]
 # demonstrators are drawn from this persona mix (tdcr_torch/demos/human.py); other fields: see
 # tdcr_torch/demos/demonstrator.py (DemonstratorConfig)
 # clearance_barrier (m): > 0 makes the demonstrator keep the body that far from the cavity wall
-# where the redundancy allows (tdcr_torch/tasks/clearance.py). Off here: with 0.002 the seed-0
-# protocol's 30 demonstrations and the real mesh's 10 stay inside (without it 1 of 30 leaves by
-# 1.6 mm), but the real-mesh demonstrations are then frame-invariant to 1.1e-4 m only, not the
-# 1e-5 m of tests/test_human.py (the thresholded term amplifies rounding); see the README
-demonstrator: {personas: {careful: 1, average: 1, hasty: 1}, clearance_barrier: 0.0}
+# where the redundancy allows (tdcr_torch/tasks/clearance.py): a surgeon does not push the
+# instrument's body through the wall to place its tip
+demonstrator: {personas: {careful: 1, average: 1, hasty: 1}, clearance_barrier: 0.002}
