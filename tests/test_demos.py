@@ -270,3 +270,36 @@ def test_a_demonstration_in_the_tissue_is_traced_again_from_the_next_start(plane
     calls.clear()  # without the term: one trace from the plain start
     plain = ScriptedDemonstrator(task, plane, DemonstratorConfig(**FAST))
     assert [r.seed for r in plain.demonstrate_iter(k[:1], [1], progress=False)] == [1] and calls == [(0, [1])]
+
+
+def test_generate_after_an_interrupted_batch_adds_the_missing_demonstrations(tmp_path, monkeypatch):
+    """A batch is saved as its traces end, shorter ones first (and, with the clearance term, the
+    ones traced again last), so Ctrl-C can leave any of its demonstrations: running the same
+    command again adds exactly the seeds not saved yet, with their own contexts."""
+    from tdcr_torch.demos import generate
+    from tdcr_torch.demos.generate import context_stream
+
+    task = load_task("eight", demonstrator={"time_scale": 0.3, "rate_hz": 12})
+    real = ScriptedDemonstrator.demonstrate_iter
+    state = {"calls": 0}
+
+    def interrupted(self, contexts, seeds, progress=True):  # yields the 2nd and 4th, then Ctrl-C
+        state["calls"] += 1
+        recs = sorted(real(self, contexts, seeds, progress=False), key=lambda r: r.seed)
+        if state["calls"] == 1:
+            yield recs[1]
+            yield recs[3]
+            raise KeyboardInterrupt
+        yield from recs
+
+    monkeypatch.setattr(ScriptedDemonstrator, "demonstrate_iter", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        generate(task, n=5, seed=2, out=tmp_path / "d", progress=False)
+    assert sorted(d.meta["seed"] for d in load_dataset(tmp_path / "d")) == [2_000_007, 2_000_009]
+    generate(task, n=3, seed=2, out=tmp_path / "d", progress=False)  # the same command: 5 in all
+    ds = load_dataset(tmp_path / "d")
+    base = 2 * 1_000_003
+    assert sorted(d.meta["seed"] - base for d in ds) == [0, 1, 2, 3, 4]
+    want = context_stream(task, 5, 2, "train")
+    for d in ds:
+        assert torch.equal(d.context, want[d.meta["seed"] - base])

@@ -68,10 +68,13 @@ def generate(task: Task | str, n: int | None = None, seed: int = 0, out: str | P
         for sp, count in plan:
             if count <= 0:
                 continue
-            have = len(existing.split(sp))
-            contexts = context_stream(task, have + count, seed, sp)[have:]
-            seeds = [int(seed) * 1_000_003 + {"train": 0, "val": 500_000, "test": 900_000}[sp] + have + i
-                     for i in range(count)]
+            # the first ``count`` of this seed's stream not saved yet: a batch is saved as its traces
+            # end (shorter first), so an interrupted one may have left any of its demonstrations
+            base = int(seed) * 1_000_003 + {"train": 0, "val": 500_000, "test": 900_000}[sp]
+            saved = {int(d.meta["seed"]) - base for d in existing.split(sp) if d.meta.get("seed") is not None}
+            todo = [i for i in range(len(saved) + count) if i not in saved][:count]
+            contexts = context_stream(task, todo[-1] + 1, seed, sp)[todo]
+            seeds = [base + i for i in todo]
             for b0 in range(0, count, batch):
                 # each demonstration is saved (atomically) the moment its own trace ends
                 for r in demo.demonstrate_iter(contexts[b0:b0 + batch], seeds[b0:b0 + batch], progress=progress):
