@@ -209,12 +209,14 @@ class PleuralTask(Task):
         """A nominal start on the (unscaled) mesh that the robot reaches with its body inside the
         cavity. IK from rest to a spread of surface points (``n_candidates`` face centroids); of
         those reached to 1e-4 m whose :meth:`start_probes` (the diamond's corners) are reached
-        too, each start and its corners are solved again from ``restarts`` random configurations
-        and scored by the body's largest depth in the tissue over them, each point's clearest
-        solution (:func:`~tdcr_torch.tasks.clearance.clearest_start`); the ``shortlist`` best at
-        ``s = 1`` are scored at the ends of ``scale_range`` too, and the start whose worst score
-        over the three scales is lowest is taken (the one nearest the reached points' centroid
-        among equals). A person choosing where to work on a scan picks a site the instrument
+        too, those whose start and corners the tip reaches at the ends of ``scale_range`` too (or
+        that miss the fewest there) are kept; each start and its corners are solved again from ``restarts`` random configurations
+        and scored by how many of them the robot misses and then by the body's largest depth in
+        the tissue over the ones it reaches, each point's clearest solution
+        (:func:`~tdcr_torch.tasks.clearance.clearest_start`); the ``shortlist`` best at ``s = 1``
+        are scored at the ends of ``scale_range`` too, and the start with the fewest misses over
+        the three scales and then the clearest worst depth is taken (the one nearest the reached
+        points' centroid among equals). A person choosing where to work on a scan picks a site the instrument
         reaches without pushing its body through the wall."""
         from ..robot import TendonRobot
         from ..robot.ik import solve_ik
@@ -245,23 +247,36 @@ class PleuralTask(Task):
         probe = torch.cat((pts[:, None], corners), 1)  # (C, 1 + K, 3): the start and its corners
         settings = ClearanceSettings(barrier=0.0)
 
-        def worst_depth(rows: torch.Tensor, s: float) -> torch.Tensor:
-            """(R,): the largest, over each row's points, of the clearest body depth reaching it at scale s."""
+        def readings(rows: torch.Tensor, s: float) -> tuple[torch.Tensor, torch.Tensor]:
+            """(R,) each: how many of each row's points the robot misses (1e-4 m) at scale s, and
+            the largest, over the points it reaches, of the clearest body depth reaching them."""
             env = self.anatomy(s)
             x = (s * probe[rows]).reshape(-1, 3)
             r0 = solve_ik(robot, x, q_ok[rows].repeat_interleave(probe.shape[1], 0), restarts=0)
             q = clearest_start(robot, x, r0.q, r0.error, [env] * len(x), settings, 1e-5, restarts, seed)
             _, _, top = body_depths(robot, q, [env] * len(x), settings)
-            err = torch.linalg.vector_norm(robot.fk(q).tip - x, dim=-1)
-            top = torch.where(err < 1e-4, top, torch.full_like(top, torch.inf))
-            return top.reshape(len(rows), -1).amax(1)
+            miss = (torch.linalg.vector_norm(robot.fk(q).tip - x, dim=-1) >= 1e-4).reshape(len(rows), -1)
+            top = torch.where(miss, torch.full_like(top.reshape(miss.shape), -torch.inf), top.reshape(miss.shape))
+            return miss.sum(1), top.amax(1)
 
+        def rank(misses: torch.Tensor, worst: torch.Tensor) -> torch.Tensor:  # fewest misses, then clearest
+            return misses.to(worst) * 1e3 + worst.clamp(-1.0, 1.0)
+
+        scales = sorted({float(v) for v in self.scale_range} - {1.0})
+        missed = torch.zeros(len(pts), dtype=torch.long)  # first the tip alone: reached at the other scales?
+        for s in scales:
+            r = solve_ik(robot, (s * probe).reshape(-1, 3), q_ok.repeat_interleave(probe.shape[1], 0), restarts=restarts,
+                         seed=seed)
+            missed += (r.error >= 1e-4).reshape(len(pts), -1).sum(1)
+        every = (missed == missed.min()).nonzero()[:, 0]
+        pts, probe, q_ok = pts[every], probe[every], q_ok[every]
         every = torch.arange(len(pts))
-        score = worst_depth(every, 1.0)
+        misses, worst = readings(every, 1.0)
         near_first = (pts - centre).norm(dim=-1).argsort(stable=True)  # ties go to the centroid's side
-        order = near_first[score[near_first].argsort(stable=True)]
+        order = near_first[rank(misses, worst)[near_first].argsort(stable=True)]
         short = order[:shortlist]
-        worst = score[short]
-        for s in sorted({float(v) for v in self.scale_range} - {1.0}):
-            worst = torch.maximum(worst, worst_depth(short, s))
-        return pts[short[worst.argsort(stable=True)[0]]]
+        misses, worst = misses[short], worst[short]
+        for s in scales:
+            m, w = readings(short, s)
+            misses, worst = misses + m, torch.maximum(worst, w)
+        return pts[short[rank(misses, worst).argsort(stable=True)[0]]]
