@@ -56,9 +56,10 @@ DEVIATIONS = [
      "in the first layout the robot could not reach the curve without the last 2–3.5 cm of its body inside sphere 2 "
      "(best of 40 IK solutions per point 3–10 mm deep); in this one its body can clear both spheres along the whole "
      "curve at every corner of the context box"),
-    ("demonstrator", "a person who sees the scene", "the scripted demonstrator of the double sphere keeps the body "
-     "1 mm out of the spheres where the redundancy allows (`demonstrator.clearance_barrier` in its task config; "
-     "off for the eight, whose plane the body never reaches, and the anatomy, see its config)", "a surgeon does not "
+    ("demonstrator", "a person who sees the scene", "the scripted demonstrator keeps the body 1 mm out of the double "
+     "sphere's spheres and 2 mm inside the anatomy's wall where the redundancy allows (`demonstrator.clearance_barrier` "
+     "in its task config; off for the eight, whose plane the body never reaches), and traces a demonstration whose "
+     "body still enters the tissue again from its next clearest start (up to 4)", "a surgeon does not "
      "push the instrument's body through tissue to place its tip"),
     ("anatomy", "a patient pleural mesh", "the stand-in anatomy (the real mesh works with `--mesh`, not used here)",
      "patient data is not shipped with the project"),
