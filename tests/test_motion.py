@@ -252,8 +252,8 @@ def test_candidates_in_rounds_choose_as_all_tracked_at_once():
 
 def test_the_last_round_tracks_the_other_random_starts():
     """A double-sphere plan (the shipped network's waypoints for a sampled context, rounded to the
-    micrometre) whose given start and its four clearest random starts all keep the node 1 cm
-    before the tip 2.2 mm inside a sphere (tracked one rank at a time): the last round tracks the
+    micrometre) whose given start and its four clearest starts (the given one among them) all keep
+    the node 1 cm before the tip 2.2 mm inside a sphere (tracked one rank at a time): the last round tracks the
     other random starts that reach the first waypoint (each given up as soon as it lags), and one
     follows the path with the body out."""
     from tdcr_torch.planning import motion as mo
@@ -281,9 +281,15 @@ def test_the_last_round_tracks_the_other_random_starts():
         m = execute_motion(robot, W, q0, environment=env, tol=1e-5)
     finally:
         mo._track = real
-    # the given motion, the same start without the term, the four clearest random starts one rank
-    # at a time (none clears the body), then the last round, the other starts that reach the waypoint
-    assert len(calls) == 7 and calls[:6] == [1] * 6 and calls[6] >= 1, calls
+    # the given motion, the same start without the term, the four clearest starts one rank at a
+    # time (none clears the body; one of them is the given start, whose motion is the given one,
+    # not tracked again), then the last round, the other starts that reach the waypoint
+    from tdcr_torch.tasks.clearance import ClearanceSettings as CS, clearest_start
+
+    first = mo.solve_ik(robot, m.target[:, 0], robot.wrap_q(q0), tol=1e-5, max_iter=20, restarts=0)
+    ranks = clearest_start(robot, m.target[:, 0], first.q, first.error, [env], CS(), 1e-5, 16, 0, k=4)[0]
+    assert int((ranks == first.q).all(-1).sum()) == 1
+    assert len(calls) == 6 and calls[:5] == [1] * 5 and calls[5] >= 1, calls
     assert float(m.penetration.max()) <= 5e-4 and float(m.error.max()) <= 1e-4, (m.penetration.max(), m.error.max())
 
 
@@ -379,3 +385,46 @@ def test_only_the_segments_longer_on_the_surface_are_made_finer():
     chord0 = float(torch.linalg.vector_norm(W[0, 1] - W[0, 0]))
     assert n[0] >= math.ceil(float(arc[0]) / 1e-3) > math.ceil(chord0 / 1e-3)  # the deep chord: refined
     assert n[1] == math.ceil(float(torch.linalg.vector_norm(W[0, 2] - W[0, 1])) / 1e-3)  # the short one: as it was
+
+
+def test_where_both_given_starts_are_deep_the_first_random_rank_is_tracked_first():
+    """An anatomy plan (the shipped network, the first of the task's contexts drawn with seed 1)
+    whose given start keeps the body 6.9 mm outside the cavity and 3.5 mm after the clearance
+    term has moved it: neither given motion can be clear, so the first random rank is tracked
+    first, and it follows the path clear. The motion is the one the full search keeps (given
+    motion, the start without the term, then that rank), to the last bit, with one motion
+    tracked instead of three."""
+    from tdcr_torch.planning import load_planner
+    from tdcr_torch.planning import motion as mo
+    from tdcr_torch.planning.execute import execute_waypoints
+    from tdcr_torch.tasks.clearance import body_depths
+
+    pl = load_planner(ROOT / "checkpoints" / "pleural_mlp.ckpt")
+    task = pl.task_model()
+    k = task.sample_contexts(1, torch.Generator().manual_seed(1))
+    W = pl.model(k).double()
+    q, _, _ = execute_waypoints(pl.robot, W)
+    env = task.environment(k[0])
+    settings = ClearanceSettings()
+    assert float(body_depths(pl.robot, q[:, 0], [env], settings)[0]) > 5e-3
+    calls = []
+    real = mo._track
+
+    def counted(*a, **kw):
+        calls.append(int(a[2].shape[0]))
+        return real(*a, **kw)
+
+    mo._track = counted
+    try:
+        fast = execute_motion(pl.robot, W, q[:, 0], environment=env)
+        n_fast = len(calls)
+        deep, mo.DEEP = mo.DEEP, float("inf")  # no start is deep: the full search
+        try:
+            full = execute_motion(pl.robot, W, q[:, 0], environment=env)
+        finally:
+            mo.DEEP = deep
+    finally:
+        mo._track = real
+    assert n_fast == 1 and len(calls) - n_fast == 3, calls
+    assert torch.equal(fast.q, full.q) and torch.equal(fast.penetration, full.penetration)
+    assert float(fast.penetration.max()) == 0.0 and float(fast.error.max()) <= 1e-4

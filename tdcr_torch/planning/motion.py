@@ -29,7 +29,10 @@ path through the waypoints:
   while another follows; where still none follows the path with the body at most 0.5 mm in the
   tissue, the other random starts. Per trajectory the one with the body clearest among those
   that follow the path within ``10 tol`` is kept (the given motion first of equals), else the
-  one that lags least: the clearance term never costs tracking;
+  one that lags least: the clearance term never costs tracking. Where the given start keeps the
+  body in the tissue both as given and moved clear, neither given motion can be kept over a
+  clear one, so the first random rank is tracked first, and where it follows clear it is the
+  motion, without tracking the others (:func:`_deep_starts`: the same choice);
 * **tracking**: every step a local IK solve warm-started from the previous step's configuration
   (no random restarts mid-motion: the configuration stays on its branch), then the step's
   joint change limited to ``max_joint_step`` of each joint's range and its tip's move to
@@ -54,8 +57,8 @@ from torch import Tensor
 from ..robot import TendonRobot
 from ..robot.ik import solve_ik, warm_step
 from ..robot.sensitivity import tip_jacobian_sensitivity
-from ..tasks.clearance import (PENETRATION_LIMIT, ClearanceSettings, DepthBound, clearest_start, env_groups,
-                               keep_clear)
+from ..tasks.clearance import (PENETRATION_LIMIT, ClearanceSettings, DepthBound, body_depths, clearest_start,
+                               env_groups, keep_clear)
 
 __all__ = ["ClearanceSettings", "Motion", "motion_path", "surface_path", "surface_motion_path", "execute_motion"]  # ClearanceSettings: tasks.clearance
 
@@ -387,7 +390,8 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
     term never costs tracking. The candidates are tracked in rounds, the random starts one rank
     at a time (clearest first) and only for a trajectory whose clearest so far still touches the
     tissue or lags (a candidate that follows the path clear of it is the first of the clearest:
-    no later one could be kept), and a candidate that lags is given up while another of its
+    no later one could be kept; a rank that is the given start is not tracked again: its motion
+    is the given motion, which comes first), and a candidate that lags is given up while another of its
     trajectory follows the path (it could not be kept); a given motion that was given up is tracked to the end where the motion
     without the term lags too. Where after those no candidate follows the path with the body at most
     :data:`~tdcr_torch.tasks.clearance.PENETRATION_LIMIT` in the tissue, the other random starts
@@ -455,7 +459,10 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
                                start_restarts, seed, k=start_restarts + 1)  # all of them, clearest first
         rows = rest
         for j in range(start_tracks):  # one rank at a time, for the trajectories not yet clear
-            track(rows, [cands[torch.searchsorted(rest, rows), j]])
+            cj = cands[torch.searchsorted(rest, rows), j]
+            new = ~(cj == q[need[rows]]).all(-1)  # the given start again: the given motion again, not tracked
+            if bool(new.any()):
+                track(rows[new], [cj[new]])
             pick, score = best()
             rows = rows[score[rows] > 0]
             if rows.numel() == 0:  # a clear follower: the clearest there can be, and the first
@@ -481,6 +488,57 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
         x[need] = torch.stack([b[i] for b in blocks])[pick, ar]
         out.append(x)
     return tuple(out)
+
+
+#: a start whose body is deeper than this (m, centerline) in the tissue is certainly in it: above
+#: the rounding of one FK against another of a different batch
+DEEP = 1e-9
+
+
+def _deep_starts(robot, path: Tensor, q: Tensor, q_clear: Tensor, err0: Tensor, envs: list,
+                 settings: ClearanceSettings, tol: float, max_iter: int, step_lim: Tensor, tip_lim: float,
+                 start_restarts: int, seed: int) -> tuple[Tensor, tuple]:
+    """The trajectories whose motion is the clearest random start's, known before the given
+    motions are tracked: where the given start moved clear (``q_clear (B, n_q)``) and the given
+    start ``q (B, n_q)`` both keep the body's centerline more than :data:`DEEP` in the tissue,
+    neither given motion can have the body clear (a motion's reading includes its start), so
+    the candidate search of :func:`_candidates` is certain to run and to keep its first random
+    rank wherever that one follows the path with the body clear (no candidate before it scores
+    0). That rank is tracked first here, as there (the same start moved clear, the clearance
+    term, given up as soon as it lags): the rows where it follows clear are done, with exactly
+    the motion the full search keeps, and the two given motions are never tracked (where the
+    given start itself ranks first, nothing is tracked here). Returns
+    ``done (B,)`` bool and the done rows' ``(Q (D, T, n_q), clipped (D, T))``; the other rows
+    are searched as before (their first rank tracked again there)."""
+    B = q.shape[0]
+    none = (torch.zeros(B, dtype=torch.bool), ())
+    cen = body_depths(robot, q_clear, envs, settings)[0]
+    deep = (cen > DEEP).cpu()
+    if not bool(deep.any()):
+        return none
+    d = deep.nonzero()[:, 0]
+    deep[d] = (body_depths(robot, q[d], [envs[j] for j in d.tolist()], settings)[0] > DEEP).cpu()
+    d = deep.nonzero()[:, 0]
+    if d.numel() == 0:
+        return none
+    start = clearest_start(robot, path[d, 0], q[d], err0[d], [envs[j] for j in d.tolist()], settings, tol,
+                           start_restarts, seed, k=1)[:, 0]
+    other = ~(start == q[d]).all(-1)  # the given start ranks first: its motion is the given one, not clear
+    d, start = d[other.cpu()], start[other]
+    if d.numel() == 0:
+        return none
+    ev = [envs[j] for j in d.tolist()]
+    pd = path[d]
+    start = keep_clear(robot, start, pd[:, 0], ev, settings, tol, step_lim)
+    n = len(d)
+    Q, clipped, gone = _track(robot, pd, start, ev, settings, tol, max_iter, step_lim, torch.ones(n, dtype=torch.bool),
+                              tip_lim, torch.arange(n), torch.ones(n, dtype=torch.bool))
+    err = torch.linalg.vector_norm(robot.fk(Q, check_bounds=False).tip - pd, dim=-1).amax(-1)
+    pen, _ = _readings(robot, Q, ev, settings)
+    clear = (err <= 10 * tol) & (pen.amax(-1) == 0) & ~gone.to(err.device)
+    done = torch.zeros(B, dtype=torch.bool)
+    done[d[clear.cpu()]] = True
+    return done, (Q[clear], clipped[clear])
 
 
 @torch.no_grad()
@@ -540,11 +598,23 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
     first = solve_ik(robot, path[:, 0], q, tol=tol, max_iter=max_iter, restarts=0)
     q = first.q
     term = envs is not None and settings.iterations > 0
+    done = torch.zeros(B, dtype=torch.bool)
     if term:  # from the start moved clear, with the clearance term; given up where it lags the path
         q_clear = keep_clear(robot, q, path[:, 0], envs, settings, tol, step_lim)
-        Qs, clipped, gone = _track(robot, path, q_clear, envs, settings, tol, max_iter, step_lim,
-                                   torch.ones(B, dtype=torch.bool), max_tip_step, torch.arange(B),
-                                   torch.ones(B, dtype=torch.bool))
+        if start_restarts > 0 and start_tracks > 0:
+            done, early = _deep_starts(robot, path, q, q_clear, first.error, envs, settings, tol, max_iter, step_lim,
+                                       max_tip_step, start_restarts, seed)
+        rows = (~done).nonzero()[:, 0]
+        Qs = q.new_zeros(B, path.shape[1], q.shape[-1])
+        clipped = torch.zeros(B, path.shape[1], dtype=torch.bool)
+        gone = torch.zeros(B, dtype=torch.bool)
+        if bool(done.any()):
+            Qs[done], clipped[done] = early[0], early[1]
+        if rows.numel():
+            Qs[rows], clipped[rows], gone[rows] = _track(
+                robot, path[rows], q_clear[rows], [envs[j] for j in rows.tolist()], settings, tol, max_iter,
+                step_lim, torch.ones(len(rows), dtype=torch.bool), max_tip_step, torch.arange(len(rows)),
+                torch.ones(len(rows), dtype=torch.bool))
     else:
         Qs, clipped, gone = _track(robot, path, q, None, settings, tol, max_iter, step_lim, None, max_tip_step)
     tip = robot.fk(Qs, check_bounds=False).tip
@@ -553,7 +623,7 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
     if envs is not None:
         pen, tube = _readings(robot, Qs, envs, settings)
     if term:
-        need = ((tube.amax(-1) > 0) | (err.amax(-1) > 10 * tol) | gone).nonzero()[:, 0]
+        need = (((tube.amax(-1) > 0) | (err.amax(-1) > 10 * tol) | gone) & ~done).nonzero()[:, 0]
         if need.numel():
             # the body touches the tissue, or the motion lags the path (its branch ends at a bound):
             # more candidate motions, the best of which is kept per trajectory
