@@ -15,8 +15,9 @@
   one IK solve from a warm start (a target 1 mm away, 50 targets), one teleop tick (the eight's
   session, the handle moved 0.5 mm per tick, 100 ticks) and one step of the planner's continuous
   motion (``planning.motion.execute_motion`` of a 9-waypoint plan, 1 mm steps, no environment),
-  each split into the native FK (+ Jacobian) calls, the LM steps (on host floats) and the rest
-  (Python and torch around them);
+  each split into the native FK (+ Jacobian) calls, the native LM solves (``native.lm_one``: one
+  call per single-target solve, its trials' FK and steps inside), the LM steps on host floats
+  (the Python loop, where the native solve declines) and the rest (Python and torch around them);
 * ``closest_point_ms``: closest point on the default pleural mesh for 84 and 1000 query points, the C
   kernel against the torch form (the reference), with the largest difference of the points.
 """
@@ -175,6 +176,7 @@ def _latency() -> dict:
             run()  # warm up
             tm = _Timer()
             tm.wrap(native, "fk_forward", "native_fk_and_jacobian")
+            tm.wrap(native, "lm_one", "native_lm_solve")
             tm.wrap(ikmod, "_lm_step_host", "lm_step")
             try:
                 t = time.perf_counter()

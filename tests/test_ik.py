@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from conftest import random_q
+from tdcr_torch.robot import TendonRobot
 from tdcr_torch.robot.ik import ik_unrolled, project_q, solve_ik, solve_ik_trajectory, tip_jacobian
 from tdcr_torch.robot.sensitivity import _simpson_weights, tip_jacobian_sensitivity
 
@@ -272,6 +273,55 @@ def test_single_target_solve_equals_the_batched_loop(which, plane, pleural):
         assert int(a.iterations) == int(b.iterations) and bool(a.converged) == bool(b.converged)
         assert robot.q_difference(a.q, b.q).abs().max() < 1e-9
         assert abs(float(a.error) - float(b.error)) < 1e-12
+
+
+@pytest.mark.parametrize("name", ["paper_plane", "paper_pleural", "rao2021_two_segment"])
+def test_native_single_target_solve_is_the_host_loop_to_the_last_bit(name):
+    """One float64 target's solve runs in one native call (``csrc/lm.c``, through
+    ``Backend.lm_one``): the host loop of ik._lm_one and its step ik._lm_step_host in C. Warm
+    (with the start's tip and Jacobian) and cold, near and far, with variables on their bounds
+    and β wrapped: the same q, tip, Jacobian, error, trials and FK at the solution as the host
+    loop, bit for bit; an exactly singular step (a zero Jacobian whose damping floor underflows)
+    declines to the host loop, whose tensor step reports it."""
+    from tdcr_torch.robot.ik import _lm_one
+    from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+
+    robot = TendonRobot(name)
+    g = torch.Generator().manual_seed(7)
+    n = 24
+    q0 = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(n, robot.n_q, generator=g, dtype=torch.float64)
+    q0[::4, 0] = robot.q_lower[0]  # slack tendons
+    q0[1::4, 1] = robot.q_upper[1]
+    dq = (torch.rand(n, robot.n_q, generator=g, dtype=torch.float64) - 0.5) * robot.q_span
+    dq[::2] *= 0.05
+    with torch.no_grad():
+        x = robot.fk(torch.maximum(torch.minimum(q0 + dq, robot.q_upper), robot.q_lower)).tip
+    fields = ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length", "residual",
+              "converged")
+    native_fk = 0
+    for i in range(n):
+        starts = [None, tip_jacobian_sensitivity(robot, q0[i:i + 1])]
+        for start in starts:
+            a = _lm_one(robot, x[i:i + 1], q0[i:i + 1], 1e-5, 20, 1e-2, None, start)
+            robot._lm_one_native = lambda *args, **kw: None  # the host loop
+            try:
+                b = _lm_one(robot, x[i:i + 1], q0[i:i + 1], 1e-5, 20, 1e-2, None, start)
+            finally:
+                del robot._lm_one_native
+            for u, v in zip(a[:6], b[:6]):
+                assert torch.equal(u, v), (i, u, v)
+            assert (a[6] is None) == (b[6] is None)
+            if a[6] is not None:
+                native_fk += 1
+                assert all(torch.equal(getattr(a[6], f), getattr(b[6], f)) for f in fields)
+                assert a[6].iterations == b[6].iterations
+    assert native_fk >= n  # the cold solves' FK at least
+    # the native call itself (not the host loop) answered: a solve on a robot without it differs in time only
+    assert robot._lm_one_native(x[:1], q0[:1], None, 1e-5, 20, 1e-2, None) is not None
+    # a zero Jacobian and a damping whose floor underflows: the system is exactly zero, declined
+    zero = (x[:1], torch.zeros(1, 3, robot.n_q, dtype=torch.float64))
+    assert robot._lm_one_native(x[:1] + 0.01, q0[:1], zero, 1e-5, 20, 1e-2, None) is not None
+    assert robot._lm_one_native(x[:1] + 0.01, q0[:1], zero, 1e-5, 20, 1e-300, None) is None
 
 
 @pytest.mark.parametrize("which", ["plane", "pleural"])

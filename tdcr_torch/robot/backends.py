@@ -100,6 +100,14 @@ class Backend:
         points each on: by work size (:func:`tdcr_torch.utils.threads.thread_count`)."""
         return thread_count(batch * points)
 
+    def lm_one(self, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool, fk_tol: float,
+               fk_max_iter: int, x: Tensor, q: Tensor, start, lo: Tensor, hi: Tensor, rotation: bool, tol: float,
+               max_iter: int, lam0: float) -> tuple | None:
+        """One float64 target's LM solve in one call on :meth:`fk_forward`'s plan
+        (:func:`tdcr_torch.robot._fused.native.lm_one`: its arguments and returns), for backends
+        that have it; ``None``: the caller runs :func:`tdcr_torch.robot.ik._lm_one`'s own loop."""
+        return None
+
     def routing(self, theta_c: Tensor, dist_c: Tensor, sigma: Tensor) -> list[Tensor]:
         """Routing components ``[r_x, r_y, ṙ_x, ṙ_y]``, each ``(N, B, P)``, at material arc
         lengths ``sigma (B, P)`` (m), differentiable in ``sigma``."""
@@ -245,6 +253,15 @@ class CBackend(Backend):
         on (``scripts/bench_fk_threads.py``: at B = 32-144 two threads take 0.57-0.76x the time of
         one on a quiet machine, 1.01-1.07x with the other core busy)."""
         return max(1, min(torch.get_num_threads(), -(-int(batch) // FK_BLOCK)))
+
+    def lm_one(self, layout, consts, n_tendons, n_nodes, insertion, fk_tol, fk_max_iter, x, q, start, lo, hi, rotation,
+               tol, max_iter, lam0):
+        """``csrc/lm.c``: the loop and its host step in C, every trial's FK and Jacobian one
+        ``fk_block`` (no torch operation between the trials)."""
+        from ._fused import native
+
+        return native.lm_one(layout, consts, n_tendons, n_nodes, insertion, fk_tol, fk_max_iter, x, q, start, lo, hi,
+                             rotation, tol, max_iter, lam0)
 
     def routing(self, theta_c, dist_c, sigma):
         from ._fused import ops  # noqa: F401  (registers torch.ops.tdcr)

@@ -608,6 +608,13 @@ class TendonRobot(nn.Module):
                                             self._backend.fk_threads(B, 2 * S - 1), jacobian))
         tip = out.pop()  # the tip as an output of its own (recording a graph), else None: the last node's view
         J = out.pop()
+        return self._fused_result(out, tip, J, batch, B, S, s_c, sig_c, jacobian)
+
+    def _fused_result(self, out: list, tip, J, batch: tuple, B: int, S: int, s_c: Tensor, sig_c: Tensor,
+                      jacobian: bool):
+        """The :class:`FKResult` (and with ``jacobian`` the Jacobian) of a one-call forward's
+        outputs ``out`` (rotations to the most Newton iterations, :meth:`Backend.fk_forward`)."""
+        ins = self.spec.insertion
         if not ins:
             out[7:9] = (s_c, sig_c) if B == 1 else (s_c.expand(B, S), sig_c.expand(B, S))
         if len(batch) != 1:
@@ -621,6 +628,30 @@ class TendonRobot(nn.Module):
         if jacobian:
             return res, (J if len(batch) == 1 else J.reshape(tuple(batch) + J.shape[1:]))
         return res
+
+    def _lm_one_native(self, x: Tensor, q: Tensor, start, tol: float, max_iter: int, lam0: float, n_nodes):
+        """One target's LM solve in one native call (:meth:`Backend.lm_one`), for
+        :func:`tdcr_torch.robot.ik._lm_one`: its returns (``q, tip, err, iters, J, fresh, fk``),
+        or ``None`` where the backend has none, the robot is not float64 on the CPU, or the call
+        declined (an exactly singular step: the caller's loop reports it)."""
+        if not self._backend.fused or self.dtype != torch.float64 or self.device.type != "cpu":
+            return None
+        S, nc, fk_tol = self._discretization(n_nodes, None, None)
+        plan = self._plans.get((S, nc))
+        if plan is None:
+            plan = self._plans[(S, nc)] = self._fused_plan(S, nc)
+        layout, consts, s_c, sig_c = plan
+        box = self._box.get("tensor")
+        if box is None:
+            box = self._box["tensor"] = (self.q_lower.contiguous(), self.q_upper.contiguous())
+        out = self._backend.lm_one(layout, consts, self.n_tendons, S, self.spec.insertion, fk_tol, 30, x, q, start,
+                                   box[0], box[1], self.spec.rotation, tol, max_iter, lam0)
+        if out is None:
+            return None
+        q, tip, J, err, iters, fk = out
+        if fk is not None:
+            fk = self._fused_result(list(fk), None, None, (1,), 1, S, s_c, sig_c, False)
+        return q, tip, err, iters, J, torch.ones(1, dtype=torch.bool), fk
 
     def fk_and_tip_jacobian(self, q: Tensor, *, n_nodes: int | None = None) -> tuple[FKResult, Tensor] | None:
         """FK of ``q (..., n_q)`` and its tip Jacobian by forward sensitivities

@@ -16,7 +16,9 @@ operators of :mod:`tdcr_torch.robot._fused.ops`:
   output layout;
 * :func:`fk_forward` — the whole FK forward in one call: these stages, the linear guess, the
   interpolation to the node grid and the quadrature of the lengths, segment by segment, per
-  block of configurations (``csrc/fk.c``, which includes the sources of the others).
+  block of configurations (``csrc/fk.c``, which includes the sources of the others);
+* :func:`lm_one` — one target's damped least-squares IK solve (float64) in one call: the loop
+  of :func:`tdcr_torch.robot.ik._lm_one` on that forward (``csrc/lm.c``, included by ``fk.c``).
 
 They compute what :mod:`tdcr_torch.robot._fused.inductor` (TorchInductor) computes; tests check both
 against the eager FK. Why C: a Newton step that keeps its 21 Jacobian entries in registers is one
@@ -62,12 +64,14 @@ _SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
                             ctypes.c_int],
     "fk_forward": [_I64, _P, _P, _P, ctypes.c_double, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
     "fk_backward": [_I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
+    "lm_one": [_P, _P, ctypes.c_double, _I64, _P, _P, _P, _P, ctypes.c_int, _P, _P, ctypes.c_int, ctypes.c_double,
+               _I64, ctypes.c_double, _P, _P, _P, _P, _P, _P, _P, _P],
 }
-_RESTYPES = {"fk_forward": ctypes.c_int64, "fk_backward": ctypes.c_int64}  # the others return nothing
+_RESTYPES = {"fk_forward": ctypes.c_int64, "fk_backward": ctypes.c_int64, "lm_one": ctypes.c_int64}  # the others: none
 _SOURCES = {"pose_chain": "pose_chain.c", "newton_solve": "strain_local.c", "strain_tangents": "strain_local.c",
             "tendon_speeds": "strain_local.c", "routing": "routing.c", "strain_adjoint": "strain_local.c",
             "pose_chain_backward": "pose_chain.c", "tendon_speeds_backward": "strain_local.c",
-            "routing_backward": "routing.c", "fk_forward": "fk.c", "fk_backward": "fk.c"}
+            "routing_backward": "routing.c", "fk_forward": "fk.c", "fk_backward": "fk.c", "lm_one": "fk.c"}
 
 
 @functools.lru_cache(maxsize=None)
@@ -393,3 +397,51 @@ def fk_backward(q: Tensor, layout: Tensor, consts: Tensor, xs: Tensor, Rs: Tenso
     if rc < 0:
         raise MemoryError("native fk_backward: could not allocate its work arrays")
     return gq
+
+
+def lm_one(layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool, fk_tol: float,
+           fk_max_iter: int, x: Tensor, q: Tensor, start: tuple[Tensor, Tensor] | None, lo: Tensor, hi: Tensor,
+           rotation: bool, tol: float, max_iter: int, lam0: float) -> tuple | None:
+    """One target's LM solve in one C call (``csrc/lm.c``): the iteration of
+    :func:`tdcr_torch.robot.ik._lm_one` with its host step :func:`tdcr_torch.robot.ik._lm_step_host`
+    (the same operations in the same order, float64), every trial's FK and tip Jacobian from
+    ``fk.c``. ``x (1, 3)``, ``q (1, n_q)`` float64 CPU; ``start``: ``(tip (1, 3), J (1, 3, n_q))``
+    at ``q`` or ``None`` (then computed); ``lo, hi (n_q,)`` the bounds.
+
+    Returns ``q (1, n_q)``, ``tip (1, 3)``, ``J (1, 3, n_q)`` at the solution, ``err (1,)``,
+    ``iters (1,)`` (trials) and the FK outputs at the solution as :func:`fk_forward` orders them
+    (rotations to ``sig_out`` with a batch of one, then the most Newton iterations), or ``None``
+    for them where a start was given and no trial was accepted; ``None`` in all where a step's
+    system was exactly singular (the caller's own loop then takes the tensor step, which reports
+    it) or ``n_q`` exceeds the kernel's 16."""
+    S, N, n = n_nodes, n_tendons, q.shape[-1]
+    dt = torch.float64
+    size = 20 * S + N + 2
+    sets = torch.empty(2, size, dtype=dt)
+    conv = torch.empty(2, dtype=torch.bool)
+    its = torch.zeros(2, dtype=torch.int64)
+    qo = q.to(dt).contiguous().clone()
+    if start is None:
+        tip, J = torch.empty(1, 3, dtype=dt), torch.empty(1, 3, n, dtype=dt)
+    else:
+        tip, J = start[0].to(dt).contiguous().clone(), start[1].to(dt).contiguous().clone()
+    x = x.to(dt).contiguous()
+    err = torch.empty(1, dtype=dt)
+    iters = torch.empty(1, dtype=torch.int64)
+    at = _lib("lm_one", "double", N)(
+        layout.data_ptr(), consts.data_ptr(), float(fk_tol), int(fk_max_iter), x.data_ptr(), qo.data_ptr(),
+        tip.data_ptr(), J.data_ptr(), int(start is not None), lo.data_ptr(), hi.data_ptr(), int(rotation), float(tol),
+        int(max_iter), float(lam0), sets[0].data_ptr(), sets[1].data_ptr(), conv[0:].data_ptr(), conv[1:].data_ptr(),
+        its[0:].data_ptr(), its[1:].data_ptr(), err.data_ptr(), iters.data_ptr())
+    if at == -2:
+        raise MemoryError("native lm_one: could not allocate its work arrays")
+    if at < 0:
+        return None
+    fk = None
+    if at < 2:
+        v = sets[at]
+        o = [9 * S, 3 * S, 6 * S, N, 1, 1, S, S]
+        Rs, ps, xo, lengths, bb, step, s_out, sig_out = v.split(o)
+        fk = (Rs.view(1, S, 3, 3), ps.view(1, S, 3), xo.view(1, S, 6), lengths.view(1, N), bb, step, conv[at:at + 1],
+              s_out.view(1, S) if insertion else None, sig_out.view(1, S) if insertion else None, int(its[at]))
+    return qo, tip, J, err, iters, fk

@@ -707,3 +707,5 @@ int64_t tdcr_fk_backward(int64_t B, const REAL *q, const int64_t *lay, const REA
     }
     return failed ? -1 : 0;
 }
+
+#include "lm.c"
