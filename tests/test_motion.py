@@ -428,3 +428,33 @@ def test_where_both_given_starts_are_deep_the_first_random_rank_is_tracked_first
     assert n_fast == 1 and len(calls) - n_fast == 3, calls
     assert torch.equal(fast.q, full.q) and torch.equal(fast.penetration, full.penetration)
     assert float(fast.penetration.max()) == 0.0 and float(fast.error.max()) <= 1e-4
+
+
+def test_a_path_no_candidate_clears_is_laid_off_the_surface():
+    """A double-sphere plan (the shipped network, the 29th of 32 contexts drawn with seed 1) whose
+    every candidate motion on the surface path keeps the body 0.92 mm inside a sphere (its
+    waypoints leave the robot no way around it): the path is laid 0.5 mm off the surface (the
+    first of ``STANDOFFS`` that keeps the body out), and the motion follows it with the body
+    within 0.5 mm, its steps still at most 1 mm; with ``standoffs=()`` the motion on the
+    surface, as before."""
+    from tdcr_torch.planning import load_planner
+    from tdcr_torch.planning import motion as mo
+    from tdcr_torch.planning.execute import execute_waypoints
+
+    pl = load_planner(ROOT / "checkpoints" / "double_sphere_mlp.ckpt")
+    task = pl.task_model()
+    k = task.sample_contexts(32, torch.Generator().manual_seed(1))[28:29]
+    W = pl.model(k).double()
+    q, _, _ = execute_waypoints(pl.robot, W)
+    env = task.environment(k[0])
+    flat = execute_motion(pl.robot, W, q[:, 0], environment=env, standoffs=())
+    assert float(flat.penetration.max()) > 8e-4 and float(flat.error.max()) <= 1e-4
+    assert float(flat.standoff[0]) == 0.0
+    m = execute_motion(pl.robot, W, q[:, 0], environment=env)
+    assert float(m.standoff[0]) == mo.STANDOFFS[0] == 5e-4
+    assert float(m.penetration.max()) <= 5e-4 and float(m.error.max()) <= 1e-4, (m.penetration.max(), m.error.max())
+    steps = torch.linalg.vector_norm(m.target[0, 1:] - m.target[0, :-1], dim=-1)
+    assert float(steps.max()) <= 1e-3 + 1e-12
+    off = env.distance(m.target[0])  # the path: half a millimetre off the spheres (less near their crease)
+    assert float(off.max()) <= 5e-4 + 1e-9 and float(off.median()) >= 5e-4 - 1e-9, (off.min(), off.median(), off.max())
+    assert float(env.distance(m.tip[0]).max()) <= 5e-4 + 1e-4

@@ -33,6 +33,12 @@ path through the waypoints:
   body in the tissue both as given and moved clear, neither given motion can be kept over a
   clear one, so the first random rank is tracked first, and where it follows clear it is the
   motion, without tracking the others (:func:`_deep_starts`: the same choice);
+* **the standoff**: where the body of every candidate that follows the path stays deeper than
+  0.5 mm in the tissue (a model's waypoints can leave the robot no way around an obstacle), the
+  whole motion is planned again, candidates included, on the surface offset to the robot's side
+  by the first of :data:`STANDOFFS` (0.5, 1, 2 mm) at which one keeps the body out: the tip
+  hovers that far above the tissue (:attr:`Motion.standoff`) instead of the body entering it;
+  where none does, the motion on the surface is kept (and ``tdcr plan`` reports it);
 * **tracking**: every step a local IK solve warm-started from the previous step's configuration
   (no random restarts mid-motion: the configuration stays on its branch), then the step's
   joint change limited to ``max_joint_step`` of each joint's range and its tip's move to
@@ -78,6 +84,9 @@ class Motion:
         penetration: the body's largest penetration at each step, centerline ``(..., T)`` (m),
             ``None`` without an environment; ``tube``: the same for the collision tube.
         clipped: steps whose joint change was limited ``(..., T)`` bool.
+        standoff: how far off the tissue's surface the path was laid ``(...)`` (m): 0, or the
+            :data:`STANDOFFS` entry of a path that had to be lifted to keep the body out
+            (``None`` without an environment).
     """
 
     t: Tensor
@@ -89,6 +98,7 @@ class Motion:
     penetration: Tensor | None = None
     tube: Tensor | None = None
     clipped: Tensor | None = None
+    standoff: Tensor | None = None
 
     @property
     def max_tip_step(self) -> Tensor:
@@ -100,7 +110,8 @@ class Motion:
         e = int(self.waypoint_steps[i, -1]) + 1
         pick = lambda x: None if x is None else x[i, :e]  # noqa: E731
         return Motion(self.t[i, :e], self.q[i, :e], self.tip[i, :e], self.target[i, :e], self.error[i, :e],
-                      self.waypoint_steps[i], pick(self.penetration), pick(self.tube), pick(self.clipped))
+                      self.waypoint_steps[i], pick(self.penetration), pick(self.tube), pick(self.clipped),
+                      None if self.standoff is None else self.standoff[i])
 
     def to_dict(self) -> dict:
         """Plain types (SI units) for JSON."""
@@ -110,6 +121,8 @@ class Motion:
         if self.penetration is not None:
             out["penetration"] = self.penetration.tolist()
             out["tube_penetration"] = self.tube.tolist()
+        if self.standoff is not None:
+            out["standoff"] = self.standoff.tolist()
         return out
 
 
@@ -149,6 +162,28 @@ BRIDGE_ROUNDS = 8  # surface_path: how often a bridged segment is projected onto
 BRIDGE_SETTLED = 0.01  # surface_path: ... until no point moves farther than this fraction of the step
 TIP_HALVINGS = 6  # _track: halvings of a step whose tip would move farther than the tip-step limit
 REFINE_ROUNDS = 4  # surface_motion_path: finer base paths until no step on the surface is longer than ``step``
+#: m: where no candidate motion keeps the body within PENETRATION_LIMIT of the tissue on the
+#: surface path, the path is laid this far off the surface instead (the first that does)
+STANDOFFS = (5e-4, 1e-3, 2e-3)
+
+
+class _Standoff:
+    """The surface of ``env`` offset by ``d`` (m) to the robot's side, for the path only:
+    :meth:`follow` gives ``env``'s foot points moved ``d`` along the normal out of the tissue;
+    every other query (the depth, the distance) is ``env``'s own."""
+
+    def __init__(self, env, d: float):
+        self.env, self.d = env, float(d)
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def follow(self, p: Tensor, normals: bool = True):
+        feet, n = self.env.follow(p, normals=True)
+        n = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp_min(1e-300)
+        inward = self.env.signed_depth(feet + 1e-5 * n) > 0  # the normal's side: out of the tissue
+        n = torch.where(inward[..., None], -n, n)
+        return feet + self.d * n, (n if normals else None)
 
 
 def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float | Tensor) -> Tensor:
@@ -546,7 +581,8 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
                    tol: float = 1e-5, max_iter: int = 20, max_joint_step: float = 0.05, max_tip_step: float | None = None,
                    clearance: ClearanceSettings | None = ClearanceSettings(), start_restarts: int = 16,
                    start_tracks: int = 4, seed: int = 0,
-                   joint_rate: float = 0.4, max_tip_speed: float = 0.05, follow_surface: bool = True) -> Motion:
+                   joint_rate: float = 0.4, max_tip_speed: float = 0.05, follow_surface: bool = True,
+                   standoffs: tuple = STANDOFFS) -> Motion:
     """Execute ``waypoints (B, M, 3)`` as a continuous motion from ``q_start (B, n_q)`` (the
     configuration at the first waypoint).
 
@@ -569,6 +605,12 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
             m/s), the demonstrator's defaults.
         follow_surface: with an environment, the path lies on its surface (:func:`surface_path`);
             ``False``: the straight polyline through the waypoints themselves.
+        standoffs: with the clearance term on a surface path, the offsets (m, increasing) the
+            path of a trajectory is laid at, off the surface to the robot's side, where no
+            candidate motion keeps the body within
+            :data:`~tdcr_torch.tasks.clearance.PENETRATION_LIMIT` of the tissue while following
+            the path: the first at which one does is kept (the tip then hovers that far above
+            the tissue; :attr:`Motion.standoff`), else the motion on the surface. ``()``: never.
 
     Returns:
         :class:`Motion` (batch ``B``).
@@ -630,9 +672,41 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
             Qs, clipped, tip, err, pen, tube = _candidates(
                 robot, path, q, first.error, need, (Qs, clipped, tip, err, pen, tube), gone, q_clear, envs, settings,
                 tol, max_iter, step_lim, max_tip_step, start_restarts, start_tracks, seed)
+    standoff = None if envs is None else torch.zeros(B, dtype=robot.dtype, device=robot.device)
+    if term and follow_surface and len(standoffs):
+        # the body stays in the tissue on every candidate that follows the path: the same motion
+        # planned on the surface lifted off the tissue, at the smallest standoff that keeps it out
+        rows = ((pen.amax(-1) > PENETRATION_LIMIT) & (err.amax(-1) <= 10 * tol)).nonzero()[:, 0]
+        for d in standoffs:
+            if rows.numel() == 0:
+                break
+            sub = execute_motion(robot, W[rows], q_start[rows], environment=[_Standoff(envs[j], d) for j in rows.tolist()],
+                                 step=step, tol=tol, max_iter=max_iter, max_joint_step=max_joint_step,
+                                 max_tip_step=max_tip_step, clearance=clearance, start_restarts=start_restarts,
+                                 start_tracks=start_tracks, seed=seed, joint_rate=joint_rate,
+                                 max_tip_speed=max_tip_speed, standoffs=())
+            ok = (sub.penetration.amax(-1) <= PENETRATION_LIMIT) & (sub.error.amax(-1) <= 10 * tol)
+            if bool(ok.any()):
+                T = max(Qs.shape[1], sub.q.shape[1])
+                Qs, clipped, tip, path, err, pen, tube = (_hold(x, T) for x in (Qs, clipped, tip, path, err, pen, tube))
+                fields = (sub.q, sub.clipped, sub.tip, sub.target, sub.error, sub.penetration, sub.tube)
+                r, o = rows[ok.cpu()], ok.nonzero()[:, 0]
+                for x, v in zip((Qs, clipped, tip, path, err, pen, tube), fields):
+                    x[r.to(x.device)] = _hold(v[o.to(v.device)], T)
+                wsteps = wsteps.clone()
+                wsteps[r] = sub.waypoint_steps[o.cpu()]
+                standoff[r] = d
+            rows = rows[~ok.cpu()]
     # time: the slower of the joint-rate and tip-speed limits, per step
     dqs = robot.q_difference(Qs[:, 1:], Qs[:, :-1]).abs() / (joint_rate * span)
     dts = torch.maximum(dqs.amax(-1), torch.linalg.vector_norm(tip[:, 1:] - tip[:, :-1], dim=-1) / max_tip_speed)
     t = torch.cat((torch.zeros(B, 1, dtype=tip.dtype, device=tip.device), torch.cumsum(dts, -1)), -1)
     return Motion(t=t, q=Qs, tip=tip, target=path, error=err, waypoint_steps=wsteps, penetration=pen, tube=tube,
-                  clipped=clipped)
+                  clipped=clipped, standoff=standoff)
+
+
+def _hold(x: Tensor, T: int) -> Tensor:
+    """``x (B, T0, ...)`` held at its last step until ``T`` steps (a copy when longer)."""
+    if x.shape[1] >= T:
+        return x
+    return torch.cat((x, x[:, -1:].expand(x.shape[0], T - x.shape[1], *x.shape[2:])), 1)
