@@ -1,9 +1,9 @@
 /* One target's damped least-squares solve in one call (tdcr_lm_one): the loop of
  * tdcr_torch.robot.ik._lm_one with its step tdcr_torch.robot.ik._lm_step_host, on the FK and tip
- * Jacobian of fk.c's fk_block, with no return to Python between the trials. The same
+ * Jacobian of fk.c's tdcr_fk_forward, with no return to Python between the trials. The same
  * operations in the same order as those host-float functions (IEEE double, no contraction into
  * fused multiply-adds: the pragma below for clang, -std=c11 for GCC), so the solution is theirs
- * to the last bit (tests/test_native.py).
+ * to the last bit (tests/test_ik.py).
  *
  * Included at the end of fk.c (one translation unit, one library); called for REAL = double only
  * (the host step is float64).
