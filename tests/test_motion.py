@@ -458,3 +458,26 @@ def test_a_path_no_candidate_clears_is_laid_off_the_surface():
     off = env.distance(m.target[0])  # the path: half a millimetre off the spheres (less near their crease)
     assert float(off.max()) <= 5e-4 + 1e-9 and float(off.median()) >= 5e-4 - 1e-9, (off.min(), off.median(), off.max())
     assert float(env.distance(m.tip[0]).max()) <= 5e-4 + 1e-4
+
+
+def test_the_standoff_surface_keeps_its_offset_at_a_crease():
+    """``motion._Standoff`` of two overlapping spheres, points over the crease where they meet and
+    through the tissue: no point of the offset path is nearer the tissue than the standoff (the
+    union's signed distance, to 1e-6), most are that far (lifted from the crease itself, a point
+    can be farther), and on a single sphere it is the sphere of the radius plus the standoff."""
+    from tdcr_torch.planning.motion import _Standoff
+    from tdcr_torch.tasks.geometry import Sphere, SphereUnion
+
+    a, b = Sphere([0.0, 0.0, 0.0], 0.013), Sphere([0.0, 0.0, 0.02], 0.013)
+    union = SphereUnion([a, b])
+    t = torch.linspace(-0.5, 1.5, 81, **D)[:, None]
+    for x in (0.016, 0.012, 0.006):  # outside, then through the spheres, over the crease at z = 0.01
+        p = torch.cat((x * torch.ones_like(t), torch.zeros_like(t), 0.02 * t), -1)
+        for d in (5e-4, 2e-3):
+            out, _ = _Standoff(union, d).follow(p)
+            depth = union.signed_depth(out)
+            assert float(depth.max()) <= -d + 1e-6, (x, d, depth.max())  # never nearer than the standoff
+            assert float((depth + d).abs().median()) < 1e-6, (x, d)  # and that far, but at the crease
+    for d in (5e-4, 2e-3):
+        one, _ = _Standoff(a, d).follow(p[:20])
+        assert torch.allclose(torch.linalg.vector_norm(one, dim=-1), torch.full((20,), 0.013 + d, **D), atol=1e-12)

@@ -169,8 +169,13 @@ STANDOFFS = (5e-4, 1e-3, 2e-3)
 
 class _Standoff:
     """The surface of ``env`` offset by ``d`` (m) to the robot's side, for the path only:
-    :meth:`follow` gives ``env``'s foot points moved ``d`` along the normal out of the tissue;
-    every other query (the depth, the distance) is ``env``'s own."""
+    :meth:`follow` gives ``env``'s foot points moved ``d`` along the normal out of the tissue,
+    then, where another part of the tissue is nearer than ``d`` (the crease between two spheres,
+    a fold of a mesh), moved along the depth's gradient until it is ``d`` away (Newton steps on
+    the signed distance, at most :attr:`ROUNDS`); every other query (the depth, the distance) is
+    ``env``'s own."""
+
+    ROUNDS = 32
 
     def __init__(self, env, d: float):
         self.env, self.d = env, float(d)
@@ -183,7 +188,18 @@ class _Standoff:
         n = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp_min(1e-300)
         inward = self.env.signed_depth(feet + 1e-5 * n) > 0  # the normal's side: out of the tissue
         n = torch.where(inward[..., None], -n, n)
-        return feet + self.d * n, (n if normals else None)
+        out = feet + self.d * n
+        for _ in range(self.ROUNDS):  # nearer than d to the tissue somewhere else: out to d
+            with torch.enable_grad():
+                x = out.detach().requires_grad_(True)
+                depth = self.env.signed_depth(x)
+                (g,) = torch.autograd.grad(depth.sum(), x)
+            near = (depth.detach() > -self.d * (1 - 1e-3)).nonzero()[:, 0]
+            if near.numel() == 0:
+                break
+            out = out.clone()
+            out[near] = out[near] - (depth.detach()[near] + self.d)[:, None] * g[near]
+        return out, (n if normals else None)
 
 
 def surface_path(path: Tensor, waypoint_steps: Tensor, envs: list, step: float | Tensor) -> Tensor:
