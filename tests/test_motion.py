@@ -266,7 +266,7 @@ def test_the_last_round_tracks_the_other_random_starts():
                        [0.103045, -0.021969, 0.121595], [0.103965, -0.015359, 0.131289]]], **D)
     q0 = torch.tensor([[10.604448, 18.139582, 0.0, 0.0, 7.536108]], **D)
     env = task.environment(ctx)
-    m = execute_motion(robot, W, q0, environment=env, tol=1e-5, start_restarts=0)  # the given start only
+    m = execute_motion(robot, W, q0, environment=env, tol=1e-5, start_restarts=0, standoffs=())  # the given start only
     assert float(m.penetration.max()) > 2e-3 and float(m.error.max()) <= 1e-4
     calls = []
     real = mo._track
