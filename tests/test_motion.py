@@ -481,3 +481,12 @@ def test_the_standoff_surface_keeps_its_offset_at_a_crease():
     for d in (5e-4, 2e-3):
         one, _ = _Standoff(a, d).follow(p[:20])
         assert torch.allclose(torch.linalg.vector_norm(one, dim=-1), torch.full((20,), 0.013 + d, **D), atol=1e-12)
+
+
+def test_bad_standoffs_are_named():
+    """``execute_motion(standoffs=...)``: numbers > 0 in increasing order, else one line naming it."""
+    robot = TendonRobot("paper_plane")
+    W = robot.fk(torch.tensor([[6.0, 0.0, 0.0, 3.0, 0.0]], **D)).tip[:, None].repeat(1, 2, 1)
+    for bad in ((-1e-3,), (2e-3, 1e-3), ("x",)):
+        with pytest.raises(ValueError, match="standoffs"):
+            execute_motion(robot, W, torch.tensor([[6.0, 0.0, 0.0, 3.0, 0.0]], **D), standoffs=bad)

@@ -651,6 +651,9 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
         raise ValueError(f"max_tip_step: must be > 0 (m), got {max_tip_step!r}")
     if start_tracks < 0 or start_restarts < 0:
         raise ValueError(f"start_tracks, start_restarts: must be >= 0, got {start_tracks}, {start_restarts}")
+    standoffs = tuple(standoffs)
+    if not all(isinstance(d, (int, float)) and d > 0 for d in standoffs) or list(standoffs) != sorted(standoffs):
+        raise ValueError(f"standoffs: expected increasing numbers > 0 (m), got {standoffs!r}")
     settings = clearance if clearance is not None else ClearanceSettings(iterations=0)
     q = robot.wrap_q(q_start.detach().to(dtype=robot.dtype, device=robot.device))
     first = solve_ik(robot, path[:, 0], q, tol=tol, max_iter=max_iter, restarts=0)
@@ -663,16 +666,18 @@ def execute_motion(robot: TendonRobot, waypoints: Tensor, q_start: Tensor, *, en
             done, early = _deep_starts(robot, path, q, q_clear, first.error, envs, settings, tol, max_iter, step_lim,
                                        max_tip_step, start_restarts, seed)
         rows = (~done).nonzero()[:, 0]
-        Qs = q.new_zeros(B, path.shape[1], q.shape[-1])
-        clipped = torch.zeros(B, path.shape[1], dtype=torch.bool)
-        gone = torch.zeros(B, dtype=torch.bool)
-        if bool(done.any()):
+        given = lambda r: _track(robot, path[r], q_clear[r], [envs[j] for j in r.tolist()], settings, tol,  # noqa: E731
+                                 max_iter, step_lim, torch.ones(len(r), dtype=torch.bool), max_tip_step,
+                                 torch.arange(len(r)), torch.ones(len(r), dtype=torch.bool))
+        if not bool(done.any()):  # most plans: every row's given motion
+            Qs, clipped, gone = given(rows)
+        else:
+            Qs = q.new_zeros(B, path.shape[1], q.shape[-1])
+            clipped = torch.zeros(B, path.shape[1], dtype=torch.bool)
+            gone = torch.zeros(B, dtype=torch.bool)
             Qs[done], clipped[done] = early[0], early[1]
-        if rows.numel():
-            Qs[rows], clipped[rows], gone[rows] = _track(
-                robot, path[rows], q_clear[rows], [envs[j] for j in rows.tolist()], settings, tol, max_iter,
-                step_lim, torch.ones(len(rows), dtype=torch.bool), max_tip_step, torch.arange(len(rows)),
-                torch.ones(len(rows), dtype=torch.bool))
+            if rows.numel():
+                Qs[rows], clipped[rows], gone[rows] = given(rows)
     else:
         Qs, clipped, gone = _track(robot, path, q, None, settings, tol, max_iter, step_lim, None, max_tip_step)
     tip = robot.fk(Qs, check_bounds=False).tip

@@ -269,10 +269,9 @@ def _lm_one(robot, x, q, tol, max_iter, lam0, n_nodes, start):
     (:meth:`~tdcr_torch.robot.backends.Backend.lm_one`, ``csrc/lm.c``: these operations in this
     order, the same result to the last bit); the Python loop below is its reference, the
     float32 path and the fallback. Tests check it against :func:`_lm` on the batched path."""
-    if robot.dtype == torch.float64:  # the loop below in one native call, where the backend has it
-        out = robot._lm_one_native(x, q, start, tol, max_iter, lam0, n_nodes)
-        if out is not None:
-            return out
+    out = robot._lm_one_native(x, q, start, tol, max_iter, lam0, n_nodes)  # the loop below in one call (float64)
+    if out is not None:
+        return out
     fk = None  # the FK at q
     if start is not None:
         tip, J = start[0].clone(), start[1].clone()

@@ -641,11 +641,8 @@ class TendonRobot(nn.Module):
         if plan is None:
             plan = self._plans[(S, nc)] = self._fused_plan(S, nc)
         layout, consts, s_c, sig_c = plan
-        box = self._box.get("tensor")
-        if box is None:
-            box = self._box["tensor"] = (self.q_lower.contiguous(), self.q_upper.contiguous())
         out = self._backend.lm_one(layout, consts, self.n_tendons, S, self.spec.insertion, fk_tol, 30, x, q, start,
-                                   box[0], box[1], self.spec.rotation, tol, max_iter, lam0)
+                                   self.q_lower, self.q_upper, self.spec.rotation, tol, max_iter, lam0)
         if out is None:
             return None
         q, tip, J, err, iters, fk = out

@@ -425,7 +425,7 @@ def lm_one(layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, inserti
         tip, J = torch.empty(1, 3, dtype=dt), torch.empty(1, 3, n, dtype=dt)
     else:
         tip, J = start[0].to(dt).contiguous().clone(), start[1].to(dt).contiguous().clone()
-    x = x.to(dt).contiguous()
+    x, lo, hi = x.to(dt).contiguous(), lo.to(dt).contiguous(), hi.to(dt).contiguous()
     err = torch.empty(1, dtype=dt)
     iters = torch.empty(1, dtype=torch.int64)
     at = _lib("lm_one", "double", N)(
