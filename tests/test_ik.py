@@ -324,6 +324,113 @@ def test_native_single_target_solve_is_the_host_loop_to_the_last_bit(name):
     assert robot._lm_one_native(x[:1] + 0.01, q0[:1], zero, 1e-5, 20, 1e-300, None) is None
 
 
+def _lockstep_host(robot, x, q, start, tol, max_iter, lam0, keep):
+    """The reference of the native batched solve: ik._lm's lockstep loop with each row's step
+    ik._lm_step_host and its error on host floats, each iteration's trials (the active rows in
+    batch order) one fk_and_tip_jacobian call."""
+    import math
+
+    from tdcr_torch.robot.ik import _lm_step_host
+
+    B = x.shape[0]
+    q = [list(r) for r in q.tolist()]
+    if start is None:
+        fk, J = robot.fk_and_tip_jacobian(torch.tensor(q, dtype=torch.float64))
+        tip, J = fk.tip.tolist(), [r for r in J.unbind(0)]
+        fks = [fk.index(torch.tensor([b])) for b in range(B)] if keep else None
+    else:
+        tip, J, fks = start[0].tolist(), [r for r in start[1].unbind(0)], [None] * B
+    xl = x.tolist()
+
+    def error(b, t):
+        e = [xl[b][0] - t[0], xl[b][1] - t[1], xl[b][2] - t[2]]
+        return math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), e
+
+    err = [error(b, tip[b])[0] for b in range(B)]
+    lam, iters = [float(lam0)] * B, [0] * B
+    active = [e > tol for e in err]
+    for _ in range(max_iter):
+        idx = [b for b in range(B) if active[b]]
+        if not idx:
+            break
+        steps = [_lm_step_host(robot, q[b], J[b].tolist(), error(b, tip[b])[1], lam[b]) for b in idx]
+        res, Jt = robot.fk_and_tip_jacobian(torch.tensor(steps, dtype=torch.float64))
+        tt = res.tip.tolist()
+        for k, b in enumerate(idx):
+            e_try = error(b, tt[k])[0]
+            iters[b] += 1
+            if e_try < err[b]:
+                q[b], tip[b], err[b], J[b] = steps[k], tt[k], e_try, Jt[k]
+                if keep:
+                    fks[b] = res.index(torch.tensor([k]))
+                lam[b] = max(lam[b] / 3, 1e-9)
+            else:
+                lam[b] = lam[b] * 4
+            active[b] = err[b] > tol and lam[b] < 1e8
+    rest = [b for b in range(B) if keep and fks[b] is None]
+    if rest:
+        with torch.no_grad():
+            res = robot.fk(torch.tensor([q[b] for b in rest], dtype=torch.float64), check_bounds=False)
+        for k, b in enumerate(rest):
+            fks[b] = res.index(torch.tensor([k]))
+    return (torch.tensor(q, dtype=torch.float64), torch.tensor(tip, dtype=torch.float64),
+            torch.tensor(err, dtype=torch.float64), torch.tensor(iters), torch.stack(J), fks)
+
+
+@pytest.mark.parametrize("name", ["paper_plane", "paper_pleural", "rao2021_two_segment"])
+def test_native_batched_solve_is_the_lockstep_host_loop_to_the_last_bit(name):
+    """A float64 batch's solve runs in one native call (``csrc/lm.c``, ``Backend.lm_batch``):
+    ik._lm's lockstep loop, each row's step ik._lm_step_host, each iteration's trials one forward
+    call. Against that loop written out on host floats over the same forward calls: the same q,
+    tip, Jacobian (the one at every returned q), error, trials per row and FK at the solutions,
+    bit for bit, cold and warm (rows already within tolerance at their start among them), with
+    variables on their bounds and β wrapped. Within 1e-9 in q of the torch loop, with its
+    iterations; an exactly singular step declines to that loop."""
+    from tdcr_torch.robot.ik import _lm
+    from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+
+    robot = TendonRobot(name)
+    g = torch.Generator().manual_seed(11)
+    n = 40
+    q0 = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(n, robot.n_q, generator=g, dtype=torch.float64)
+    q0[::4, 0] = robot.q_lower[0]  # slack tendons
+    q0[1::4, 1] = robot.q_upper[1]
+    dq = (torch.rand(n, robot.n_q, generator=g, dtype=torch.float64) - 0.5) * robot.q_span
+    dq[::2] *= 0.05
+    dq[3::8] = 0.0  # targets at their starts: inactive from the first iteration
+    with torch.no_grad():
+        x = robot.fk(torch.maximum(torch.minimum(q0 + dq, robot.q_upper), robot.q_lower)).tip
+    fields = ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length", "residual",
+              "converged")
+    start = tip_jacobian_sensitivity(robot, q0)
+    for st in (None, start):
+        for keep in (False, True):
+            a = robot._lm_batch_native(x, q0, st, 1e-5, 20, 1e-2, None, keep)
+            b = _lockstep_host(robot, x, q0, st, 1e-5, 20, 1e-2, keep)
+            for name_, u, v in zip(("q", "tip", "err", "iters", "J"), a[:5], b[:5]):
+                assert torch.equal(u, v), (name_, st is None, keep, (u - v).abs().max())
+            assert bool(a[5].all())  # the Jacobian is the one at every returned q
+            assert (a[6] is not None) == keep
+            if keep:
+                for f in fields:
+                    want = torch.cat([getattr(r, f) for r in b[5]])
+                    assert torch.equal(getattr(a[6], f), want), f
+    assert int(a[3].max()) > 2 and int((a[3] == 0).sum()) >= n // 8  # far rows iterate, the rows at their targets do not
+    # _lm takes it; the torch loop agrees to rounding
+    out = _lm(robot, x, q0.clone(), 1e-5, 20, 1e-2, None, "sensitivity", None, True, True)
+    assert torch.equal(out[0], robot._lm_batch_native(x, q0, None, 1e-5, 20, 1e-2, None, True)[0])
+    robot._lm_batch_native = lambda *args, **kw: None
+    try:
+        ref = _lm(robot, x, q0.clone(), 1e-5, 20, 1e-2, None, "sensitivity", None, True, True)
+    finally:
+        del robot._lm_batch_native
+    assert torch.equal(out[3], ref[3])
+    assert robot.q_difference(out[0], ref[0]).abs().max() < 1e-9
+    # an exactly zero system in one row: declined, nothing returned
+    zero = (x, torch.zeros(n, 3, robot.n_q, dtype=torch.float64))
+    assert robot._lm_batch_native(x + 0.01, q0, zero, 1e-5, 20, 1e-300, None, False) is None
+
+
 @pytest.mark.parametrize("which", ["plane", "pleural"])
 def test_return_fk_is_the_fk_at_the_solution(which, plane, pleural):
     """solve_ik(return_fk=True) returns the FK at the solutions: the one the single-target solve

@@ -108,6 +108,14 @@ class Backend:
         that have it; ``None``: the caller runs :func:`tdcr_torch.robot.ik._lm_one`'s own loop."""
         return None
 
+    def lm_batch(self, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool, fk_tol: float,
+                 fk_max_iter: int, x: Tensor, q: Tensor, start, lo: Tensor, hi: Tensor, rotation: bool, tol: float,
+                 max_iter: int, lam0: float, keep: bool) -> tuple | None:
+        """A batch of float64 targets' LM solves in one call on :meth:`fk_forward`'s plan
+        (:func:`tdcr_torch.robot._fused.native.lm_batch`: its arguments and returns), for backends
+        that have it; ``None``: the caller runs :func:`tdcr_torch.robot.ik._lm`'s own loop."""
+        return None
+
     def routing(self, theta_c: Tensor, dist_c: Tensor, sigma: Tensor) -> list[Tensor]:
         """Routing components ``[r_x, r_y, ṙ_x, ṙ_y]``, each ``(N, B, P)``, at material arc
         lengths ``sigma (B, P)`` (m), differentiable in ``sigma``."""
@@ -262,6 +270,15 @@ class CBackend(Backend):
 
         return native.lm_one(layout, consts, n_tendons, n_nodes, insertion, fk_tol, fk_max_iter, x, q, start, lo, hi,
                              rotation, tol, max_iter, lam0)
+
+    def lm_batch(self, layout, consts, n_tendons, n_nodes, insertion, fk_tol, fk_max_iter, x, q, start, lo, hi,
+                 rotation, tol, max_iter, lam0, keep):
+        """``csrc/lm.c``: the lockstep loop and its host steps in C, each iteration's trials one
+        forward call on :meth:`fk_threads` of them (no torch operation between the iterations)."""
+        from ._fused import native
+
+        return native.lm_batch(layout, consts, n_tendons, n_nodes, insertion, fk_tol, fk_max_iter, x, q, start, lo, hi,
+                               rotation, tol, max_iter, lam0, keep, torch.get_num_threads())
 
     def routing(self, theta_c, dist_c, sigma):
         from ._fused import ops  # noqa: F401  (registers torch.ops.tdcr)

@@ -148,12 +148,23 @@ def _lm(robot, x, q, tol, max_iter, lam0, n_nodes, jacobian="sensitivity", start
     returned ``q`` where the loop evaluated it (:func:`_lm_one`; with ``want_fk`` on a backend
     with a one-call forward, the trials' results kept for the rows they moved, and one FK for
     the rows no trial moved from a given ``start``), else ``None``.
+
+    With forward sensitivities in float64 on a backend that has it (``"c"``) the loop is one
+    native call (:meth:`~tdcr_torch.robot.backends.Backend.lm_batch`, ``csrc/lm.c``): this
+    lockstep loop with each row's step :func:`_lm_step_host` (not the tensor step, so it agrees
+    with the loop below to rounding, not to the bit), each iteration's trials one forward call,
+    and every accepted trial's Jacobian kept (``fresh`` all true). The loop below is the float32
+    path, the other backends' and the fallback where a step is exactly singular.
     """
     sens = JacobianMode.resolve(jacobian, "jacobian") is JacobianMode.SENSITIVITY
     B = x.shape[0]
     if B == 1 and sens and robot.backend.fused:
         return _lm_one(robot, x, q, tol, max_iter, lam0, n_nodes, start)
     keep = want_fk and sens and robot.backend.fused  # the FK at the returned q, from the trials
+    if sens:  # the loop below in one native call (float64, a backend that has it)
+        out = robot._lm_batch_native(x, q, start, tol, max_iter, lam0, n_nodes, keep)
+        if out is not None:
+            return out
     fk, known = None, torch.zeros(B, dtype=torch.bool, device=robot.device)
     lam = torch.full((B,), lam0, dtype=robot.dtype, device=robot.device)
     iters = torch.zeros(B, dtype=torch.long, device=robot.device)

@@ -634,13 +634,10 @@ class TendonRobot(nn.Module):
         :func:`tdcr_torch.robot.ik._lm_one`: its returns (``q, tip, err, iters, J, fresh, fk``),
         or ``None`` where the backend has none, the robot is not float64 on the CPU, or the call
         declined (an exactly singular step: the caller's loop reports it)."""
-        if not self._backend.fused or self.dtype != torch.float64 or self.device.type != "cpu":
-            return None
-        S, nc, fk_tol = self._discretization(n_nodes, None, None)
-        plan = self._plans.get((S, nc))
+        plan = self._lm_plan(n_nodes)
         if plan is None:
-            plan = self._plans[(S, nc)] = self._fused_plan(S, nc)
-        layout, consts, s_c, sig_c = plan
+            return None
+        layout, consts, s_c, sig_c, S, fk_tol = plan
         out = self._backend.lm_one(layout, consts, self.n_tendons, S, self.spec.insertion, fk_tol, 30, x, q, start,
                                    self.q_lower, self.q_upper, self.spec.rotation, tol, max_iter, lam0)
         if out is None:
@@ -649,6 +646,39 @@ class TendonRobot(nn.Module):
         if fk is not None:
             fk = self._fused_result(list(fk), None, None, (1,), 1, S, s_c, sig_c, False)
         return q, tip, err, iters, J, torch.ones(1, dtype=torch.bool), fk
+
+    def _lm_batch_native(self, x: Tensor, q: Tensor, start, tol: float, max_iter: int, lam0: float, n_nodes,
+                         keep: bool):
+        """A batch of targets' LM solves in one native call (:meth:`Backend.lm_batch`), for
+        :func:`tdcr_torch.robot.ik._lm`: its returns (``q, tip, err, iters, J, fresh, fk``; ``J``
+        is the one at every returned ``q``, ``fk`` the :class:`FKResult` at them with ``keep``,
+        else ``None``), or ``None`` where the backend has none, the robot is not float64 on the
+        CPU, or the call declined (an exactly singular step: the caller's loop reports it)."""
+        plan = self._lm_plan(n_nodes)
+        if plan is None:
+            return None
+        layout, consts, s_c, sig_c, S, fk_tol = plan
+        B = x.shape[0]
+        out = self._backend.lm_batch(layout, consts, self.n_tendons, S, self.spec.insertion, fk_tol, 30, x, q, start,
+                                     self.q_lower, self.q_upper, self.spec.rotation, tol, max_iter, lam0, keep)
+        if out is None:
+            return None
+        q, tip, J, err, iters, fk = out
+        if fk is not None:
+            fk = self._fused_result(fk, None, None, (B,), B, S, s_c, sig_c, False)
+        return q, tip, err, iters, J, torch.ones(B, dtype=torch.bool), fk
+
+    def _lm_plan(self, n_nodes):
+        """The one-call forward's plan, nodes and Newton tolerance for the native LM solves
+        (``layout, consts, s_c, sig_c, S, fk_tol``), or ``None`` where they do not apply (no
+        one-call forward, not float64, not on the CPU)."""
+        if not self._backend.fused or self.dtype != torch.float64 or self.device.type != "cpu":
+            return None
+        S, nc, fk_tol = self._discretization(n_nodes, None, None)
+        plan = self._plans.get((S, nc))
+        if plan is None:
+            plan = self._plans[(S, nc)] = self._fused_plan(S, nc)
+        return (*plan, S, fk_tol)
 
     def fk_and_tip_jacobian(self, q: Tensor, *, n_nodes: int | None = None) -> tuple[FKResult, Tensor] | None:
         """FK of ``q (..., n_q)`` and its tip Jacobian by forward sensitivities

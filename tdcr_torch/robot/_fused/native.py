@@ -19,6 +19,9 @@ operators of :mod:`tdcr_torch.robot._fused.ops`:
   block of configurations (``csrc/fk.c``, which includes the sources of the others);
 * :func:`lm_one` — one target's damped least-squares IK solve (float64) in one call: the loop
   of :func:`tdcr_torch.robot.ik._lm_one` on that forward (``csrc/lm.c``, included by ``fk.c``).
+* :func:`lm_batch` — a batch of targets' solves (float64) in one call: the lockstep loop of
+  :func:`tdcr_torch.robot.ik._lm`, each row's step that host step, each iteration's trials one
+  forward call.
 
 They compute what :mod:`tdcr_torch.robot._fused.inductor` (TorchInductor) computes; tests check both
 against the eager FK. Why C: a Newton step that keeps its 21 Jacobian entries in registers is one
@@ -66,12 +69,17 @@ _SIGNATURES = {  # kernel -> C argument types (see the sources in csrc/)
     "fk_backward": [_I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int],
     "lm_one": [_P, _P, ctypes.c_double, _I64, _P, _P, _P, _P, ctypes.c_int, _P, _P, ctypes.c_int, ctypes.c_double,
                _I64, ctypes.c_double, _P, _P, _P, _P, _P, _P, _P, _P],
+    "lm_batch": [_P, _P, ctypes.c_double, _I64, _I64, _P, _P, _P, _P, ctypes.c_int, _P, _P, ctypes.c_int,
+                 ctypes.c_double, _I64, ctypes.c_double, ctypes.c_int, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P,
+                 ctypes.c_int],
 }
-_RESTYPES = {"fk_forward": ctypes.c_int64, "fk_backward": ctypes.c_int64, "lm_one": ctypes.c_int64}  # the others: none
+_RESTYPES = {"fk_forward": ctypes.c_int64, "fk_backward": ctypes.c_int64, "lm_one": ctypes.c_int64,
+             "lm_batch": ctypes.c_int64}  # the others: none
 _SOURCES = {"pose_chain": "pose_chain.c", "newton_solve": "strain_local.c", "strain_tangents": "strain_local.c",
             "tendon_speeds": "strain_local.c", "routing": "routing.c", "strain_adjoint": "strain_local.c",
             "pose_chain_backward": "pose_chain.c", "tendon_speeds_backward": "strain_local.c",
-            "routing_backward": "routing.c", "fk_forward": "fk.c", "fk_backward": "fk.c", "lm_one": "fk.c"}
+            "routing_backward": "routing.c", "fk_forward": "fk.c", "fk_backward": "fk.c", "lm_one": "fk.c",
+            "lm_batch": "fk.c"}
 
 
 @functools.lru_cache(maxsize=None)
@@ -445,3 +453,46 @@ def lm_one(layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, inserti
         fk = (Rs.view(1, S, 3, 3), ps.view(1, S, 3), xo.view(1, S, 6), lengths.view(1, N), bb, step, conv[at:at + 1],
               s_out.view(1, S) if insertion else None, sig_out.view(1, S) if insertion else None, int(its[at]))
     return qo, tip, J, err, iters, fk
+
+
+def lm_batch(layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool, fk_tol: float,
+             fk_max_iter: int, x: Tensor, q: Tensor, start: tuple[Tensor, Tensor] | None, lo: Tensor, hi: Tensor,
+             rotation: bool, tol: float, max_iter: int, lam0: float, keep: bool, nthreads: int) -> tuple | None:
+    """A batch of targets' LM solves in one C call (``csrc/lm.c``, ``tdcr_lm_batch``): the
+    lockstep loop of :func:`tdcr_torch.robot.ik._lm`, each row's step the host step of
+    :func:`lm_one` with its own damping, each iteration's trials (the rows still active, in batch
+    order) one :func:`fk_forward` call with the tip Jacobian on up to ``nthreads`` threads.
+    ``x (B, 3)``, ``q (B, n_q)`` float64 CPU; ``start``: ``(tip (B, 3), J (B, 3, n_q))`` at ``q``
+    or ``None`` (then computed); ``lo, hi (n_q,)`` the bounds.
+
+    Returns ``q (B, n_q)``, ``tip (B, 3)``, ``J (B, 3, n_q)`` at the solutions (the Jacobian of
+    every accepted trial is kept), ``err (B,)``, ``iters (B,)`` (trials per row) and, with
+    ``keep``, the FK outputs at the solutions as :func:`fk_forward` orders them (rotations to
+    ``sig_out``, then the most Newton iterations), else ``None``; ``None`` in all where a step's
+    system was exactly singular or ``n_q`` exceeds the kernel's 16 (the caller runs its own
+    loop)."""
+    S, N, B, n = n_nodes, n_tendons, q.shape[0], q.shape[-1]
+    dt = torch.float64
+    qo = q.to(dt).contiguous().clone()
+    if start is None:
+        tip, J = torch.empty(B, 3, dtype=dt), torch.empty(B, 3, n, dtype=dt)
+    else:
+        tip, J = start[0].to(dt).contiguous().clone(), start[1].to(dt).contiguous().clone()
+    x, lo, hi = x.to(dt).contiguous(), lo.to(dt).contiguous(), hi.to(dt).contiguous()
+    err, iters = torch.empty(B, dtype=dt), torch.empty(B, dtype=torch.int64)
+    fk = [None] * 9
+    if keep:
+        fk = [torch.empty(B, S, 3, 3, dtype=dt), torch.empty(B, S, 3, dtype=dt), torch.empty(B, S, 6, dtype=dt),
+              torch.empty(B, N, dtype=dt), torch.empty(B, dtype=dt), torch.empty(B, dtype=dt),
+              torch.empty(B, dtype=torch.bool), torch.empty(B, S, dtype=dt) if insertion else None,
+              torch.empty(B, S, dtype=dt) if insertion else None]
+    rc = _lib("lm_batch", "double", N)(
+        layout.data_ptr(), consts.data_ptr(), float(fk_tol), int(fk_max_iter), B, x.data_ptr(), qo.data_ptr(),
+        tip.data_ptr(), J.data_ptr(), int(start is not None), lo.data_ptr(), hi.data_ptr(), int(rotation), float(tol),
+        int(max_iter), float(lam0), int(keep), *(None if t is None else t.data_ptr() for t in fk), err.data_ptr(),
+        iters.data_ptr(), int(nthreads))
+    if rc == -2:
+        raise MemoryError("native lm_batch: could not allocate its work arrays")
+    if rc < 0:
+        return None
+    return qo, tip, J, err, iters, (fk + [int(rc)] if keep else None)

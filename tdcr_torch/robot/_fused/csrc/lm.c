@@ -183,3 +183,177 @@ int64_t tdcr_lm_one(const int64_t *lay, const REAL *cst, REAL fk_tol, int64_t fk
     *iters_out = iters;
     return cur;
 }
+
+/* A batch of targets' damped least-squares solves in one call (tdcr_lm_batch): the loop of
+ * tdcr_torch.robot.ik._lm in lockstep, each row's step the host step above (lm_step) with its own
+ * damping, and every iteration's trials, the rows still active in their batch order, one
+ * tdcr_fk_forward call with the tip Jacobian (the same call, on the same configurations in the
+ * same order, that the loop in Python makes). A row is active while its error exceeds tol and its
+ * damping is below 1e8; an accepted trial's Jacobian is always kept, so J is the one at every
+ * returned q.
+ *
+ * Arguments (row-major):
+ *   lay, cst, fk_tol, fk_max_iter   the FK plan and its Newton settings (as tdcr_fk_forward)
+ *   B              the targets
+ *   x (B, 3)       the targets (m)
+ *   q (B, NQ)      in: the starts; out: the solutions
+ *   tip (B, 3), J (B, 3, NQ)  in: at the starts when have_start (else computed); out: at the solutions
+ *   lo, hi, rot, tol, max_iter, lam0   as tdcr_lm_one
+ *   keep           write the FK at the solutions: Rs (B, S, 3, 3), ps (B, S, 3), xo (B, S, 6),
+ *                  len (B, N), bb, step (B), conv (B bytes), s, sig (B, S; with insertion);
+ *                  NULL all when not keep
+ *   err (B), iters (B)   out: the errors at the solutions (m) and the trials each row took
+ *   nthreads       the most threads a trial batch runs on (one per block of BC rows at most,
+ *                  as tdcr_torch.robot.backends.CBackend.fk_threads)
+ * Returns the most Newton iterations of the FK results written (0 without keep), -1 when a step's
+ * system was exactly singular (nothing written: the caller runs its own loop), -2 when a work
+ * array could not be allocated, -3 when NQ exceeds LM_MAXQ. */
+static int lm_threads(int64_t rows, int nthreads)
+{
+    const int64_t blocks = (rows + BC - 1) / BC;
+    return (int)(blocks < nthreads ? (blocks < 1 ? 1 : blocks) : (nthreads < 1 ? 1 : nthreads));
+}
+
+/* row k of a set of FK outputs (trial layout: Bt rows) to row b of the output set */
+static void lm_copy_fk(int64_t S, int64_t N, int ins, int64_t k, int64_t b, const REAL *tRs, const REAL *tps,
+                       const REAL *txo, const REAL *tlen, const REAL *tbb, const REAL *tstep, const unsigned char *tconv,
+                       const REAL *ts, const REAL *tsig, REAL *Rs, REAL *ps, REAL *xo, REAL *len, REAL *bb, REAL *step,
+                       unsigned char *conv, REAL *s, REAL *sig)
+{
+    memcpy(Rs + b * 9 * S, tRs + k * 9 * S, sizeof(REAL) * 9 * S);
+    memcpy(ps + b * 3 * S, tps + k * 3 * S, sizeof(REAL) * 3 * S);
+    memcpy(xo + b * 6 * S, txo + k * 6 * S, sizeof(REAL) * 6 * S);
+    memcpy(len + b * N, tlen + k * N, sizeof(REAL) * N);
+    bb[b] = tbb[k];
+    step[b] = tstep[k];
+    conv[b] = tconv[k];
+    if (ins) {
+        memcpy(s + b * S, ts + k * S, sizeof(REAL) * S);
+        memcpy(sig + b * S, tsig + k * S, sizeof(REAL) * S);
+    }
+}
+
+int64_t tdcr_lm_batch(const int64_t *lay, const REAL *cst, REAL fk_tol, int64_t fk_max_iter, int64_t B, const REAL *x,
+                      REAL *q, REAL *tip, REAL *J, int have_start, const REAL *lo, const REAL *hi, int rot, REAL tol,
+                      int64_t max_iter, REAL lam0, int keep, REAL *Rs, REAL *ps, REAL *xo, REAL *len, REAL *bb,
+                      REAL *step, unsigned char *conv, REAL *s, REAL *sig, REAL *err, int64_t *iters, int nthreads)
+{
+    const int64_t n = lay[L_NQ], S = lay[L_S], N = lay[L_N];
+    const int ins = (int)lay[L_INS];
+    if (n > LM_MAXQ) return -3;
+    if (B < 1) return 0;
+    /* work: the trial batch's configurations and FK outputs, the rows' damping, state and the
+     * copies of q, tip, J the loop updates (the inputs stay as given until the loop succeeds) */
+    const int64_t per = n + 9 * S + 3 * S + 6 * S + N + 2 + (ins ? 2 * S : 0) + 3 * n; /* REALs per trial row */
+    const int64_t nreal = B * per + B + B * n + 3 * B + 3 * B * n;
+    const size_t reals = (sizeof(REAL) * (size_t)nreal + 7) & ~(size_t)7; /* the int64 rows after them, aligned */
+    char *mem = malloc(reals + sizeof(int64_t) * B + 3 * B);
+    if (!mem) return -2;
+    REAL *qt = (REAL *)mem, *tRs = qt + B * n, *tps = tRs + B * 9 * S, *txo = tps + B * 3 * S, *tlen = txo + B * 6 * S;
+    REAL *tbb = tlen + B * N, *tstep = tbb + B, *ts = tstep + B, *tsig = ts + (ins ? B * S : 0);
+    REAL *tJ = tsig + (ins ? B * S : 0), *lam = tJ + B * 3 * n, *qc = lam + B, *tc = qc + B * n, *Jc = tc + 3 * B;
+    int64_t *idx = (int64_t *)(mem + reals);
+    unsigned char *tconv = (unsigned char *)(idx + B), *act = tconv + B, *known = act + B;
+    memcpy(qc, q, sizeof(REAL) * B * n);
+    int64_t fk_iters = 0;
+    if (have_start) {
+        memcpy(tc, tip, sizeof(REAL) * 3 * B);
+        memcpy(Jc, J, sizeof(REAL) * 3 * B * n);
+        memset(known, 0, B);
+    } else { /* the FK and Jacobian at the starts, one call */
+        const int64_t it = lm_fk_forward(B, qc, lay, cst, fk_tol, fk_max_iter, tRs, tps, txo, tlen, tbb, tstep, tconv,
+                                         ins ? ts : NULL, ins ? tsig : NULL, Jc, NULL, lm_threads(B, nthreads));
+        if (it < 0) {
+            free(mem);
+            return -2;
+        }
+        for (int64_t b = 0; b < B; ++b)
+            for (int c = 0; c < 3; ++c) tc[3 * b + c] = tps[b * 3 * S + 3 * (S - 1) + c];
+        if (keep) {
+            for (int64_t b = 0; b < B; ++b)
+                lm_copy_fk(S, N, ins, b, b, tRs, tps, txo, tlen, tbb, tstep, tconv, ts, tsig, Rs, ps, xo, len, bb, step,
+                           conv, s, sig);
+            fk_iters = it;
+        }
+        memset(known, 1, B);
+    }
+    for (int64_t b = 0; b < B; ++b) {
+        REAL e[3];
+        err[b] = lm_error(x + 3 * b, tc + 3 * b, e);
+        act[b] = err[b] > tol;
+        lam[b] = lam0;
+        iters[b] = 0;
+    }
+    for (int64_t t = 0; t < max_iter; ++t) {
+        int64_t na = 0;
+        for (int64_t b = 0; b < B; ++b)
+            if (act[b]) idx[na++] = b;
+        if (na == 0) break;
+        for (int64_t k = 0; k < na; ++k) {
+            const int64_t b = idx[k];
+            REAL e[3];
+            lm_error(x + 3 * b, tc + 3 * b, e);
+            if (lm_step(n, qc + b * n, Jc + b * 3 * n, e, lam[b], lo, hi, rot, qt + k * n)) {
+                free(mem);
+                return -1;
+            }
+        }
+        const int64_t it = lm_fk_forward(na, qt, lay, cst, fk_tol, fk_max_iter, tRs, tps, txo, tlen, tbb, tstep, tconv,
+                                         ins ? ts : NULL, ins ? tsig : NULL, tJ, NULL, lm_threads(na, nthreads));
+        if (it < 0) {
+            free(mem);
+            return -2;
+        }
+        int any = 0;
+        for (int64_t k = 0; k < na; ++k) {
+            const int64_t b = idx[k];
+            const REAL *tt = tps + k * 3 * S + 3 * (S - 1);
+            REAL et[3];
+            const REAL err_try = lm_error(x + 3 * b, tt, et);
+            iters[b] += 1;
+            if (err_try < err[b]) {
+                memcpy(qc + b * n, qt + k * n, sizeof(REAL) * n);
+                memcpy(Jc + b * 3 * n, tJ + k * 3 * n, sizeof(REAL) * 3 * n);
+                for (int c = 0; c < 3; ++c) tc[3 * b + c] = tt[c];
+                err[b] = err_try;
+                lam[b] = (1e-9 > lam[b] / 3) ? 1e-9 : lam[b] / 3;
+                if (keep) {
+                    lm_copy_fk(S, N, ins, k, b, tRs, tps, txo, tlen, tbb, tstep, tconv, ts, tsig, Rs, ps, xo, len, bb,
+                               step, conv, s, sig);
+                    known[b] = 1;
+                }
+                any = 1;
+            } else {
+                lam[b] = lam[b] * 4;
+            }
+            act[b] = err[b] > tol && lam[b] < 1e8;
+        }
+        if (keep && any && it > fk_iters) fk_iters = it;
+    }
+    if (keep) { /* the rows no trial moved from a given start: their FK, one call */
+        int64_t na = 0;
+        for (int64_t b = 0; b < B; ++b)
+            if (!known[b]) {
+                memcpy(qt + na * n, qc + b * n, sizeof(REAL) * n);
+                idx[na++] = b;
+            }
+        if (na) {
+            const int64_t it = lm_fk_forward(na, qt, lay, cst, fk_tol, fk_max_iter, tRs, tps, txo, tlen, tbb, tstep,
+                                             tconv, ins ? ts : NULL, ins ? tsig : NULL, NULL, NULL,
+                                             lm_threads(na, nthreads));
+            if (it < 0) {
+                free(mem);
+                return -2;
+            }
+            for (int64_t k = 0; k < na; ++k)
+                lm_copy_fk(S, N, ins, k, idx[k], tRs, tps, txo, tlen, tbb, tstep, tconv, ts, tsig, Rs, ps, xo, len, bb,
+                           step, conv, s, sig);
+            if (it > fk_iters) fk_iters = it;
+        }
+    }
+    memcpy(q, qc, sizeof(REAL) * B * n);
+    memcpy(tip, tc, sizeof(REAL) * 3 * B);
+    memcpy(J, Jc, sizeof(REAL) * 3 * B * n);
+    free(mem);
+    return fk_iters;
+}
