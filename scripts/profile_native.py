@@ -12,11 +12,14 @@
   wrapping the functions the FK calls); ``fk_one_call_ms``: the same FK as one native call (what
   an FK without a graph runs), its C call and the rest;
 * ``latency_us``: where single-configuration work spends its time, per call, in microseconds:
-  one IK solve from a warm start (a target 1 mm away, 50 targets), one teleop tick (the eight's
+  one IK solve from a warm start (a target 1 mm away, 50 targets), one training step's solve (the
+  implicit IK of 360 targets 0.1 mm from their warm starts, with the starts' tips and Jacobians,
+  as the eight's robot terms, 20 calls), one teleop tick (the eight's
   session, the handle moved 0.5 mm per tick, 100 ticks) and one step of the planner's continuous
   motion (``planning.motion.execute_motion`` of a 9-waypoint plan, 1 mm steps, no environment),
   each split into the native FK (+ Jacobian) calls, the native LM solves (``native.lm_one``: one
-  call per single-target solve, its trials' FK and steps inside), the LM steps on host floats
+  call per single-target solve, its trials' FK and steps inside; ``native.lm_batch``: one call
+  per batched solve), the LM steps on host floats
   (the Python loop, where the native solve declines) and the rest (Python and torch around them);
 * ``closest_point_ms``: closest point on the default pleural mesh for 84 and 1000 query points, the C
   kernel against the torch form (the reference), with the largest difference of the points.
@@ -169,14 +172,24 @@ def _latency() -> dict:
         qa[1] = qa[0] + 0.3 * (qa[1] - qa[0])
         with torch.no_grad():
             ends = robot.fk(torch.stack([qa[0] + (qa[1] - qa[0]) * t for t in torch.linspace(0, 1, 9).tolist()])).tip
+        from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+
+        qb = robot.q_lower + (robot.q_upper - robot.q_lower) * (0.05 + 0.9 * torch.rand(360, robot.n_q, generator=g,
+                                                                                        dtype=torch.float64))
+        tb, Jb = tip_jacobian_sensitivity(robot, qb)
+        db = torch.randn(360, 3, generator=g, dtype=torch.float64)
+        xb = tb + 1e-4 * db / db.norm(dim=-1, keepdim=True)
+        train = dict(tol=1e-5, max_iter=20, restarts=0, q0_tip_jacobian=(tb, Jb))
         for label, run, n in (
                 ("ik_warm_solve", lambda: [ikmod.solve_ik(robot, targets[i], q[i], restarts=0) for i in range(50)], 50),
+                ("training_solve", lambda: [ikmod.implicit_ik(robot, xb, qb, **train) for _ in range(20)], 20),
                 ("teleop_tick", lambda: [(session.set_handle(p), session.tick()) for p in path], 100),
                 ("motion_step", lambda: execute_motion(robot, ends[None], qa[:1], environment=None), None)):
             run()  # warm up
             tm = _Timer()
             tm.wrap(native, "fk_forward", "native_fk_and_jacobian")
             tm.wrap(native, "lm_one", "native_lm_solve")
+            tm.wrap(native, "lm_batch", "native_lm_batch")
             tm.wrap(ikmod, "_lm_step_host", "lm_step")
             try:
                 t = time.perf_counter()
@@ -186,7 +199,8 @@ def _latency() -> dict:
                 tm.restore()
             steps = n if n is not None else int(res.q.shape[1]) - 1
             out[label] = _split(tm, total, steps)
-            out[label]["per"] = "solve" if label == "ik_warm_solve" else "tick" if label == "teleop_tick" else "step"
+            out[label]["per"] = {"ik_warm_solve": "solve", "training_solve": "solve of 360 targets",
+                                 "teleop_tick": "tick"}.get(label, "step")
             out[label]["calls"] = steps
     return out
 

@@ -4,7 +4,10 @@
   bounds handled by projection plus an active set (a variable sitting on a bound whose descent
   direction points outwards is frozen for that step). ``β`` is wrapped to ``[−π, π)``. Targets are
   solved in parallel; each has its own damping and stops on its own. An unreachable target ends
-  at the closest configuration found, with ``converged = False``; never NaN.
+  at the closest configuration found, with ``converged = False``; never NaN. In float64 on the
+  ``"c"`` backend with forward sensitivities a solve is one native call (``csrc/lm.c``: one target's
+  loop, or a batch's lockstep loop whose trials are one forward call per iteration), each step
+  on host floats (:func:`_lm_step_host`); the tensor loop is the float32 and other backends' path.
 * :func:`solve_ik_trajectory` — waypoints solved one after another, each warm-started from the
   previous solution (as the paper executes a plan); a leading batch of trajectories runs in
   parallel.
