@@ -275,6 +275,27 @@ def test_single_target_solve_equals_the_batched_loop(which, plane, pleural):
         assert abs(float(a.error) - float(b.error)) < 1e-12
 
 
+_FK_FIELDS = ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length", "residual",
+              "converged")
+
+
+def _bound_cases(robot, n: int, seed: int, at_start: slice | None = None):
+    """``n`` random starts ``q0`` (every fourth with a slack first tendon, the next ones with the
+    second at its largest tension) and targets ``x`` from them: half near (5 % of each range),
+    half far, the rows ``at_start`` at their starts' own tips."""
+    g = torch.Generator().manual_seed(seed)
+    q0 = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(n, robot.n_q, generator=g, dtype=torch.float64)
+    q0[::4, 0] = robot.q_lower[0]  # slack tendons
+    q0[1::4, 1] = robot.q_upper[1]
+    dq = (torch.rand(n, robot.n_q, generator=g, dtype=torch.float64) - 0.5) * robot.q_span
+    dq[::2] *= 0.05
+    if at_start is not None:
+        dq[at_start] = 0.0
+    with torch.no_grad():
+        x = robot.fk(torch.maximum(torch.minimum(q0 + dq, robot.q_upper), robot.q_lower)).tip
+    return q0, x
+
+
 @pytest.mark.parametrize("name", ["paper_plane", "paper_pleural", "rao2021_two_segment"])
 def test_native_single_target_solve_is_the_host_loop_to_the_last_bit(name):
     """One float64 target's solve runs in one native call (``csrc/lm.c``, through
@@ -287,17 +308,9 @@ def test_native_single_target_solve_is_the_host_loop_to_the_last_bit(name):
     from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
 
     robot = TendonRobot(name)
-    g = torch.Generator().manual_seed(7)
     n = 24
-    q0 = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(n, robot.n_q, generator=g, dtype=torch.float64)
-    q0[::4, 0] = robot.q_lower[0]  # slack tendons
-    q0[1::4, 1] = robot.q_upper[1]
-    dq = (torch.rand(n, robot.n_q, generator=g, dtype=torch.float64) - 0.5) * robot.q_span
-    dq[::2] *= 0.05
-    with torch.no_grad():
-        x = robot.fk(torch.maximum(torch.minimum(q0 + dq, robot.q_upper), robot.q_lower)).tip
-    fields = ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length", "residual",
-              "converged")
+    q0, x = _bound_cases(robot, n, 7)
+    fields = _FK_FIELDS
     native_fk = 0
     for i in range(n):
         starts = [None, tip_jacobian_sensitivity(robot, q0[i:i + 1])]
@@ -390,18 +403,9 @@ def test_native_batched_solve_is_the_lockstep_host_loop_to_the_last_bit(name):
     from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
 
     robot = TendonRobot(name)
-    g = torch.Generator().manual_seed(11)
     n = 40
-    q0 = robot.q_lower + (robot.q_upper - robot.q_lower) * torch.rand(n, robot.n_q, generator=g, dtype=torch.float64)
-    q0[::4, 0] = robot.q_lower[0]  # slack tendons
-    q0[1::4, 1] = robot.q_upper[1]
-    dq = (torch.rand(n, robot.n_q, generator=g, dtype=torch.float64) - 0.5) * robot.q_span
-    dq[::2] *= 0.05
-    dq[3::8] = 0.0  # targets at their starts: inactive from the first iteration
-    with torch.no_grad():
-        x = robot.fk(torch.maximum(torch.minimum(q0 + dq, robot.q_upper), robot.q_lower)).tip
-    fields = ("tip", "positions", "rotations", "s", "sigma", "v", "u", "tendon_lengths", "backbone_length", "residual",
-              "converged")
+    q0, x = _bound_cases(robot, n, 11, at_start=slice(3, None, 8))  # those rows inactive from the first iteration
+    fields = _FK_FIELDS
     start = tip_jacobian_sensitivity(robot, q0)
     for st in (None, start):
         for keep in (False, True):

@@ -344,6 +344,29 @@ def pose_chain(nodes: Tensor, mids: Tensor, h: Tensor, R0: Tensor) -> tuple[Tens
     return Rs, ps
 
 
+def _fk_outputs(B: int, S: int, N: int, insertion: bool, dt: torch.dtype) -> list:
+    """The one-call forward's output arrays for ``B`` configurations, ``S`` nodes, ``N``
+    tendons: rotations, positions, node strains, tendon lengths, backbone length, last
+    correction, convergence and (with insertion, else ``None``) the nodes' ``s`` and ``σ``."""
+    ins = [torch.empty(B, S, dtype=dt), torch.empty(B, S, dtype=dt)] if insertion else [None, None]
+    return [torch.empty(B, S, 3, 3, dtype=dt), torch.empty(B, S, 3, dtype=dt), torch.empty(B, S, 6, dtype=dt),
+            torch.empty(B, N, dtype=dt), torch.empty(B, dtype=dt), torch.empty(B, dtype=dt),
+            torch.empty(B, dtype=torch.bool)] + ins
+
+
+def _lm_inputs(x: Tensor, q: Tensor, start, lo: Tensor, hi: Tensor) -> tuple:
+    """The native LM solves' float64 contiguous inputs: the targets, a copy of ``q`` (the
+    solutions are written into it), the start's tip and Jacobian (copies, or empty arrays to be
+    computed) and the bounds."""
+    dt, B, n = torch.float64, q.shape[0], q.shape[-1]
+    qo = q.to(dt).contiguous().clone()
+    if start is None:
+        tip, J = torch.empty(B, 3, dtype=dt), torch.empty(B, 3, n, dtype=dt)
+    else:
+        tip, J = start[0].to(dt).contiguous().clone(), start[1].to(dt).contiguous().clone()
+    return x.to(dt).contiguous(), qo, tip, J, lo.to(dt).contiguous(), hi.to(dt).contiguous()
+
+
 def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool, tol: float,
                max_iter: int, nthreads: int, jacobian: bool = False, save: bool = False) -> tuple:
     """The FK forward of configurations ``q (B, n_q)`` in one C call
@@ -365,12 +388,7 @@ def fk_forward(q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_node
         raise ValueError(f"native fk_forward: needs float32/float64 CPU configurations and constants of one dtype, "
                          f"got {q.dtype} on {q.device} and {consts.dtype}")
     q = q.contiguous()
-    Rs, ps, xo = torch.empty(B, S, 3, 3, dtype=dt), torch.empty(B, S, 3, dtype=dt), torch.empty(B, S, 6, dtype=dt)
-    lengths, bb, step = torch.empty(B, N, dtype=dt), torch.empty(B, dtype=dt), torch.empty(B, dtype=dt)
-    conv = torch.empty(B, dtype=torch.bool)
-    s_out = sig_out = None
-    if insertion:
-        s_out, sig_out = torch.empty(B, S, dtype=dt), torch.empty(B, S, dtype=dt)
+    Rs, ps, xo, lengths, bb, step, conv, s_out, sig_out = _fk_outputs(B, S, N, insertion, dt)
     J = torch.empty(B, 3, q.shape[1], dtype=dt) if jacobian else None
     xs = torch.empty(B, int(layout[_L_SP]), 6, dtype=dt) if save else None
     iters = _lib("fk_forward", _TYPES[dt], N)(
@@ -422,18 +440,13 @@ def lm_one(layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, inserti
     for them where a start was given and no trial was accepted; ``None`` in all where a step's
     system was exactly singular (the caller's own loop then takes the tensor step, which reports
     it) or ``n_q`` exceeds the kernel's 16."""
-    S, N, n = n_nodes, n_tendons, q.shape[-1]
+    S, N = n_nodes, n_tendons
     dt = torch.float64
     size = 20 * S + N + 2
     sets = torch.empty(2, size, dtype=dt)
     conv = torch.empty(2, dtype=torch.bool)
     its = torch.zeros(2, dtype=torch.int64)
-    qo = q.to(dt).contiguous().clone()
-    if start is None:
-        tip, J = torch.empty(1, 3, dtype=dt), torch.empty(1, 3, n, dtype=dt)
-    else:
-        tip, J = start[0].to(dt).contiguous().clone(), start[1].to(dt).contiguous().clone()
-    x, lo, hi = x.to(dt).contiguous(), lo.to(dt).contiguous(), hi.to(dt).contiguous()
+    x, qo, tip, J, lo, hi = _lm_inputs(x, q, start, lo, hi)
     err = torch.empty(1, dtype=dt)
     iters = torch.empty(1, dtype=torch.int64)
     at = _lib("lm_one", "double", N)(
@@ -471,21 +484,11 @@ def lm_batch(layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, inser
     ``sig_out``, then the most Newton iterations), else ``None``; ``None`` in all where a step's
     system was exactly singular or ``n_q`` exceeds the kernel's 16 (the caller runs its own
     loop)."""
-    S, N, B, n = n_nodes, n_tendons, q.shape[0], q.shape[-1]
+    S, N, B = n_nodes, n_tendons, q.shape[0]
     dt = torch.float64
-    qo = q.to(dt).contiguous().clone()
-    if start is None:
-        tip, J = torch.empty(B, 3, dtype=dt), torch.empty(B, 3, n, dtype=dt)
-    else:
-        tip, J = start[0].to(dt).contiguous().clone(), start[1].to(dt).contiguous().clone()
-    x, lo, hi = x.to(dt).contiguous(), lo.to(dt).contiguous(), hi.to(dt).contiguous()
+    x, qo, tip, J, lo, hi = _lm_inputs(x, q, start, lo, hi)
     err, iters = torch.empty(B, dtype=dt), torch.empty(B, dtype=torch.int64)
-    fk = [None] * 9
-    if keep:
-        fk = [torch.empty(B, S, 3, 3, dtype=dt), torch.empty(B, S, 3, dtype=dt), torch.empty(B, S, 6, dtype=dt),
-              torch.empty(B, N, dtype=dt), torch.empty(B, dtype=dt), torch.empty(B, dtype=dt),
-              torch.empty(B, dtype=torch.bool), torch.empty(B, S, dtype=dt) if insertion else None,
-              torch.empty(B, S, dtype=dt) if insertion else None]
+    fk = _fk_outputs(B, S, N, insertion, dt) if keep else [None] * 9
     rc = _lib("lm_batch", "double", N)(
         layout.data_ptr(), consts.data_ptr(), float(fk_tol), int(fk_max_iter), B, x.data_ptr(), qo.data_ptr(),
         tip.data_ptr(), J.data_ptr(), int(start is not None), lo.data_ptr(), hi.data_ptr(), int(rotation), float(tol),
