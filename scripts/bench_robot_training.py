@@ -27,6 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
+import tdcr_torch  # noqa: E402,F401  (before torch: its OpenMP wait policy, as the `tdcr` command runs)
 
 
 def _fit(config: str, data: str, epochs: int) -> dict:
