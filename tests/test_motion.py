@@ -253,7 +253,7 @@ def test_candidates_in_rounds_choose_as_all_tracked_at_once():
 def test_the_last_round_tracks_the_other_random_starts():
     """A double-sphere plan (the shipped network's waypoints for a sampled context, rounded to the
     micrometre) whose given start and its four clearest starts (the given one among them) all keep
-    the node 1 cm before the tip 2.2 mm inside a sphere (tracked one rank at a time): the last round tracks the
+    the node 1 cm before the tip 2.2 mm inside a sphere (the three random ranks tracked at once): the last round tracks the
     other random starts that reach the first waypoint (each given up as soon as it lags), and one
     follows the path with the body out."""
     from tdcr_torch.planning import motion as mo
@@ -281,15 +281,15 @@ def test_the_last_round_tracks_the_other_random_starts():
         m = execute_motion(robot, W, q0, environment=env, tol=1e-5)
     finally:
         mo._track = real
-    # the given motion, the same start without the term, the four clearest starts one rank at a
-    # time (none clears the body; one of them is the given start, whose motion is the given one,
-    # not tracked again), then the last round, the other starts that reach the waypoint
+    # the given motion, the same start without the term, the four clearest starts in one track
+    # (none clears the body; one of them is the given start, whose motion is the given one, not
+    # tracked again: three rows), then the last round, the other starts that reach the waypoint
     from tdcr_torch.tasks.clearance import ClearanceSettings as CS, clearest_start
 
     first = mo.solve_ik(robot, m.target[:, 0], robot.wrap_q(q0), tol=1e-5, max_iter=20, restarts=0)
     ranks = clearest_start(robot, m.target[:, 0], first.q, first.error, [env], CS(), 1e-5, 16, 0, k=4)[0]
     assert int((ranks == first.q).all(-1).sum()) == 1
-    assert len(calls) == 6 and calls[:5] == [1] * 5 and calls[5] >= 1, calls
+    assert len(calls) == 4 and calls[:3] == [1, 1, 3] and calls[3] >= 1, calls
     assert float(m.penetration.max()) <= 5e-4 and float(m.error.max()) <= 1e-4, (m.penetration.max(), m.error.max())
 
 
@@ -490,3 +490,29 @@ def test_bad_standoffs_are_named():
     for bad in ((-1e-3,), (2e-3, 1e-3), ("x",)):
         with pytest.raises(ValueError, match="standoffs"):
             execute_motion(robot, W, torch.tensor([[6.0, 0.0, 0.0, 3.0, 0.0]], **D), standoffs=bad)
+
+
+def test_keep_clear_with_the_tracking_solves_tips_and_jacobians():
+    """Given the FK and tip Jacobian at ``q`` (as a tracking IK's solve has them), keep_clear moves
+    the same rows to the same configurations as without them, and returns their tips and tip
+    Jacobians (those of the re-solves), equal to a fresh FK and Jacobian at the returned ``q``:
+    the given ones for the rows it left, the re-solves' for the rows it moved."""
+    from tdcr_torch.robot.sensitivity import tip_jacobian_sensitivity
+    from tdcr_torch.tasks.clearance import keep_clear
+
+    robot = TendonRobot("paper_plane")
+    g = torch.Generator().manual_seed(3)
+    near = torch.tensor([[6.0, 0.0, 0.0, 3.0, 0.0]], **D) + 0.2 * torch.rand(4, robot.n_q, generator=g, **D)
+    clear = torch.tensor([[0.0, 0.0, 6.0, 3.0, 0.0]], **D) + 0.2 * torch.rand(4, robot.n_q, generator=g, **D)
+    q = torch.cat((near, clear))
+    fk = robot.fk(q)
+    _, J = tip_jacobian_sensitivity(robot, q)
+    envs, settings, lim = [_wall()] * 8, ClearanceSettings(), 0.05 * robot.q_span
+    plain = keep_clear(robot, q, fk.tip, envs, settings, 1e-5, lim)
+    qn, tip, Jn = keep_clear(robot, q, fk.tip, envs, settings, 1e-5, lim, fk=fk, jacobian=J)
+    moved = (plain != q).any(-1)
+    assert moved[:4].all() and not moved[4:].any(), moved  # the bodies behind the wall moved, the others not
+    assert torch.equal(qn, plain)
+    tip_f, J_f = tip_jacobian_sensitivity(robot, qn)
+    assert torch.allclose(tip, tip_f, atol=1e-13, rtol=0) and torch.allclose(Jn, J_f, atol=1e-12, rtol=0)
+    assert torch.equal(tip[4:], fk.tip[4:]) and torch.equal(Jn[4:], J[4:])

@@ -24,9 +24,10 @@ path through the waypoints:
   else follows), more candidates are tracked: the same start without the term, and, where
   neither follows the path clear of the tissue, the ``start_tracks`` clearest of that start and
   ``start_restarts`` IK solutions to the first waypoint from random configurations (the only
-  random restarts of the motion), one rank at a time, clearest first, each for the trajectories
-  that none has yet followed clear of the tissue, with the term, a candidate that lags given up
-  while another follows; where still none follows the path with the body at most 0.5 mm in the
+  random restarts of the motion), all in one track, with the term (the same choice as one rank
+  at a time, clearest first, for the trajectories none has yet followed clear of the tissue),
+  a candidate that lags given up where an earlier round follows; where still none follows the
+  path with the body at most 0.5 mm in the
   tissue, the other random starts. Per trajectory the one with the body clearest among those
   that follow the path within ``10 tol`` is kept (the given motion first of equals), else the
   one that lags least: the clearance term never costs tracking. Where the given start keeps the
@@ -337,13 +338,13 @@ def _track(robot, path: Tensor, q: Tensor, envs, settings: ClearanceSettings, to
                 r = ids[k]
                 ek, fkk = [envs[j] for j in r.tolist()], (fk[0] if len(k) == len(ids) else fk[0].index(k))
             if len(k):
-                qk = keep_clear(robot, qn[k], pl[k], ek, settings, tol, step_lim, bound, r, fk=fkk)
+                qk, tk, Jk = keep_clear(robot, qn[k], pl[k], ek, settings, tol, step_lim, bound, r, fk=fkk,
+                                        jacobian=Jn[k])
                 moved = (qk != qn[k]).any(-1)
-                if bool(moved.any()):  # the rows the term moved: their tip and Jacobian again
+                if bool(moved.any()):  # the rows the term moved: their tip and Jacobian from its re-solves
                     m = k[moved]
                     qn, tip_n, Jn = qn.clone(), tip_n.clone(), Jn.clone()
-                    qn[m] = qk[moved]
-                    tip_n[m], Jn[m] = tip_jacobian_sensitivity(robot, qn[m])
+                    qn[m], tip_n[m], Jn[m] = qk[moved], tk[moved], Jk[moved]
         dq = robot.q_difference(qn, ql)
         over = (dq.abs() / step_lim).amax(-1)
         cut = over > 1
@@ -438,12 +439,14 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
     (:func:`~tdcr_torch.tasks.clearance.clearest_start`), tracked with the term.
     Per trajectory the candidate with the body clearest among those that follow the path within
     ``10 tol`` is kept (the first of equals, in that order), else the one that lags least: the
-    term never costs tracking. The candidates are tracked in rounds, the random starts one rank
-    at a time (clearest first) and only for a trajectory whose clearest so far still touches the
-    tissue or lags (a candidate that follows the path clear of it is the first of the clearest:
-    no later one could be kept; a rank that is the given start is not tracked again: its motion
-    is the given motion, which comes first), and a candidate that lags is given up while another of its
-    trajectory follows the path (it could not be kept); a given motion that was given up is tracked to the end where the motion
+    term never costs tracking. The candidates are tracked in rounds, the random starts' ranks
+    in one round for every trajectory whose given motions touch the tissue or lag (the choice is
+    that of one rank at a time, clearest first, for the trajectories not yet clear: a candidate
+    that follows the path clear of the tissue is the first of the clearest, so no later rank is
+    kept over it; one round of all ranks takes the steps of one motion; a rank that is the given
+    start is not tracked again: its motion is the given motion, which comes first), and a
+    candidate that lags is given up while a candidate of an earlier round follows its path (it
+    could not be kept); a given motion that was given up is tracked to the end where the motion
     without the term lags too. Where after those no candidate follows the path with the body at most
     :data:`~tdcr_torch.tasks.clearance.PENETRATION_LIMIT` in the tissue, the other random starts
     that reach the first waypoint are tracked too, each given up as soon as it lags (the
@@ -454,28 +457,32 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
     pn = path[need]
     blocks = [tuple(x[need] for x in given) + (~given_gone[need],)]  # (Q, C, X, E, P, T, tracked)
 
-    def track(rows: Tensor, starts: list, term: bool = True, clear_start: bool = True,
-              only_followers: bool = False, into: int | None = None) -> None:
-        # rows: indices into need; one block per start (or the rows of block ``into``); term: with
-        # the clearance term, from starts moved clear first (clear_start); only_followers: every
-        # lagging candidate is given up
-        k = len(starts)
-        qc = torch.cat(starts)
-        env_c = [ev[j] for j in rows.tolist()] * k
-        pc = pn[rows].repeat(k, 1, 1)
+    def track(parts: list, term: bool = True, clear_start: bool = True, only_followers: bool = False,
+              into: int | None = None) -> None:
+        # parts: (rows, starts) pairs, rows indices into need and starts (len(rows), n_q): one
+        # block per pair (or the rows of block ``into``), all tracked at once, each candidate for
+        # itself (a candidate is given up only where one of an earlier block follows its path, as
+        # if the pairs were tracked one after the other); term: with the clearance term, from
+        # starts moved clear first (clear_start); only_followers: every lagging candidate is given up
+        rows_c = torch.cat([r for r, _ in parts])
+        qc = torch.cat([x for _, x in parts])
+        env_c = [ev[j] for j in rows_c.tolist()]
+        pc = pn[rows_c]
         if term and clear_start:
             qc = keep_clear(robot, qc, pc[:, 0], env_c, settings, tol, step_lim)
         follows = torch.full((nb,), only_followers)
         for b in blocks:  # a trajectory with a motion that follows its path can give its lagging candidates up
             follows |= b[6] & (b[3].amax(-1) <= 10 * tol)
-        groups = torch.arange(len(rows)).repeat(k)
+        n = len(rows_c)
         Qc, cc, gone = _track(robot, pc, qc, env_c, settings, tol, max_iter, step_lim,
-                              torch.full((len(qc),), term, dtype=torch.bool), tip_lim, groups, follows[rows])
+                              torch.full((n,), term, dtype=torch.bool), tip_lim, torch.arange(n), follows[rows_c])
         tc = robot.fk(Qc, check_bounds=False).tip
         ec = torch.linalg.vector_norm(tc - pc, dim=-1)
         pc_, tb_ = _readings(robot, Qc, env_c, settings)
-        for j in range(k):
-            sl = slice(j * len(rows), (j + 1) * len(rows))
+        at = 0
+        for rows, _ in parts:
+            sl = slice(at, at + len(rows))
+            at += len(rows)
             if into is None:
                 blk = [x.clone() for x in blocks[0][:6]] + [torch.zeros(nb, dtype=torch.bool)]
             else:
@@ -498,26 +505,28 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
         return pick, score[pick, torch.arange(nb)]
 
     every = torch.arange(nb)
-    track(every, [q[need]], term=False)  # the given start without the term
+    track([(every, q[need])], term=False)  # the given start without the term
     again = (~blocks[0][6] & (blocks[1][3].amax(-1) > 10 * tol)).nonzero()[:, 0]
     if again.numel():  # the given motion was given up where it lagged, but the one without the term lags too
-        track(again, [q_clear[need][again]], clear_start=False, into=0)  # tracked to the end after all
+        track([(again, q_clear[need][again])], clear_start=False, into=0)  # tracked to the end after all
     pick, score = best()
     rest = (score > 0).nonzero()[:, 0]  # still touching (> 0) or lagging (>= 1)
     if rest.numel() and start_restarts > 0 and start_tracks > 0:
         r = need[rest]
         cands = clearest_start(robot, path[r, 0], q[r], err0[r], [ev[j] for j in rest.tolist()], settings, tol,
                                start_restarts, seed, k=start_restarts + 1)  # all of them, clearest first
-        rows = rest
-        for j in range(start_tracks):  # one rank at a time, for the trajectories not yet clear
-            cj = cands[torch.searchsorted(rest, rows), j]
-            new = ~(cj == q[need[rows]]).all(-1)  # the given start again: the given motion again, not tracked
+        # the ranks, all at once: the same choice as one rank at a time, each for the trajectories
+        # not yet clear (a clear follower is the first of the clearest, so a later rank's motion
+        # is never kept over it), with the steps of one motion instead of start_tracks
+        parts = []
+        for j in range(min(start_tracks, cands.shape[1])):
+            cj = cands[:, j]
+            new = ~(cj == q[r]).all(-1)  # the given start again: the given motion again, not tracked
             if bool(new.any()):
-                track(rows[new], [cj[new]])
-            pick, score = best()
-            rows = rows[score[rows] > 0]
-            if rows.numel() == 0:  # a clear follower: the clearest there can be, and the first
-                break
+                parts.append((rest[new], cj[new]))
+        if parts:
+            track(parts)
+        pick, score = best()
         # the last round: where no candidate follows the path with the body out of the tissue (all
         # of them on branches that end at a bound, or deeper than PENETRATION_LIMIT), the other
         # random starts that reach the first waypoint; a lagging one is given up at once (the
@@ -530,7 +539,7 @@ def _candidates(robot, path: Tensor, q: Tensor, err0: Tensor, need: Tensor, give
             again = (score[rest] > PENETRATION_LIMIT) & (reach & fresh).any(-1)
             if bool(again.any()):
                 use = (reach & fresh)[again].any(0)  # the ranks some trajectory can use (the others lag at once)
-                track(rest[again], list(late[again][:, use].unbind(1)), only_followers=True)
+                track([(rest[again], x) for x in late[again][:, use].unbind(1)], only_followers=True)
                 pick, _ = best()
     ar = torch.arange(nb)
     out = []

@@ -246,7 +246,8 @@ def _near_rows(robot, q: Tensor, envs: list, settings: ClearanceSettings, bound:
 
 
 def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSettings, tol: float,
-               step_lim: Tensor, bound: DepthBound | None = None, rows: Tensor | None = None, fk=None) -> Tensor:
+               step_lim: Tensor, bound: DepthBound | None = None, rows: Tensor | None = None, fk=None,
+               jacobian: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor, Tensor]:
     """The clearance term of an IK that tracks tips ``x (B, 3)`` (m) with configurations
     ``q (B, n_q)``: the rows whose body (tube) comes within ``settings.barrier`` of the tissue of
     ``envs`` (one surface per row) are moved in the null space of the tip Jacobian, scaled by each
@@ -263,14 +264,20 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
     (a :class:`DepthBound` over the tracking's rows; ``rows (B,)``: which of them ``q`` holds,
     default all) the environment is queried only where the body may be within the barrier.
     ``fk``: the :class:`~tdcr_torch.robot.FKResult` of ``q`` when known (a tracking IK's solve
-    has it), sparing the first round its FK. Returns the new ``q``."""
+    has it), sparing the first round its FK. Returns the new ``q``; with ``fk`` and ``jacobian``
+    (the tip Jacobian ``(B, 3, n_q)`` at ``q``, as a tracking IK's solve has it too), the new
+    ``q``, its tips ``(B, 3)`` and its tip Jacobians, those of the rows moved from the re-solves
+    (no FK of their own)."""
     from ..robot.ik import solve_ik
     from ..robot.sensitivity import tip_jacobian_sensitivity
 
+    known = fk is not None and jacobian is not None  # the tips and Jacobians kept up to date and returned
     with torch.no_grad():  # the rows near the tissue, without a graph (most rows are clear)
         a, top, worst = _near_rows(robot, q, envs, settings, bound, rows, fk)
     if a.numel() == 0:  # most calls of a tracking IK: nothing near, nothing to set up
-        return q
+        return (q, fk.tip, jacobian) if known else q
+    if known:
+        tip, jac = fk.tip, jacobian
     span = robot.q_span
     step_lim = torch.where(step_lim > 0, step_lim, torch.full_like(step_lim, torch.inf))  # 0: no limit
     frac = torch.ones(q.shape[0], dtype=q.dtype, device=q.device)  # per row: the step's share (backtracking)
@@ -292,7 +299,7 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
             top_a = (top_a + radius).to(q)
             (g,) = torch.autograd.grad(top_a.sum(), qg)
         g = g * span  # (A, n_q), span-scaled
-        _, J = tip_jacobian_sensitivity(robot, q[a])
+        J = jac[a] if known else tip_jacobian_sensitivity(robot, q[a])[1]
         Js = J * span  # (A, 3, n_q)
         lo, hi = q[a] <= robot.q_lower, q[a] >= robot.q_upper
         free = torch.ones_like(g, dtype=torch.bool)
@@ -306,7 +313,8 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
         scale = (dq.abs() / step_lim).amax(-1).clamp_min(1.0)
         qa = robot.wrap_q(q[a] + dq / scale[:, None])
         qa = torch.maximum(torch.minimum(qa, robot.q_upper), robot.q_lower)
-        res, fk_a = solve_ik(robot, x[a], qa, tol=tol, max_iter=settings.ik_iterations, restarts=0, return_fk=True)
+        res, J_a, fk_a = solve_ik(robot, x[a], qa, tol=tol, max_iter=settings.ik_iterations, restarts=0,
+                                  return_jacobian=True, return_fk=True)
         keep = (res.error <= 10 * tol).nonzero()[:, 0]  # the tip comes first: a step that loses it is not taken
         # ... nor one that takes the body deeper (the largest depth can move to another node)
         new_top = torch.full((len(a),), -torch.inf, dtype=q.dtype, device=q.device)
@@ -327,13 +335,16 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
             t = taken.nonzero()[:, 0]
             q = q.clone()
             q[a[t]] = res.q[t]
+            if known:
+                tip, jac = tip.clone(), jac.clone()
+                tip[a[t]], jac[a[t]] = res.tip[t], J_a[t]
             full = frac[a[t]] == 1
             frac[a[t[full & (new_top[t] > top[t] - 1e-6)]]] = 0.0  # a full step that gained < 1 µm: done
         top = torch.where(taken, new_top, top)
         worst = torch.where(taken, new_worst, worst)
         near = top > -settings.barrier  # the rows still within the barrier
         a, top, worst = a[near], top[near], worst[near]
-    return q
+    return (q, tip, jac) if known else q
 
 
 def clearest_start(robot, x: Tensor, q0: Tensor, err0: Tensor, envs: list, settings: ClearanceSettings, tol: float,
