@@ -382,3 +382,38 @@ def test_one_call_backward_equals_the_stages(name):
         assert (ga - gb).abs().max() <= tol * float(gb.abs().max()), kw
     names = graph_names(a.tip)
     assert any("fk_forward" in n for n in names), names
+
+
+@pytest.mark.parametrize("name", ["paper_plane", "paper_pleural", "multi_insertion", "paper_plane_f32"])
+def test_fk_vjp_is_autograd_through_the_operator(name):
+    """TendonRobot.fk_vjp: the FK without a graph and the pullback of its node positions. On the
+    C backend its forward and backward are the operator's own C calls, so the result and the
+    gradient of a random functional of the positions are autograd's through ``robot.fk`` to the
+    last bit; with the backend's one-call forward off (the stages, through autograd) the same
+    to 1e-12 relative (float32: 1e-4); the positions and the pullback keep no graph."""
+    dtype = torch.float32 if name.endswith("f32") else torch.float64
+    robot = _multisegment_with_insertion() if name == "multi_insertion" else TendonRobot(name.removesuffix("_f32"),
+                                                                                        dtype=dtype)
+    for B in (1, 19):
+        q = random_q(robot, B, seed=B, frac=0.5)
+        gp = torch.randn(B, robot.spec.backbone.n_nodes, 3, generator=torch.Generator().manual_seed(B),
+                         dtype=torch.float64).to(dtype)
+        res, pullback = robot.fk_vjp(q)
+        g = pullback(gp)
+        assert not res.positions.requires_grad and not g.requires_grad
+        qa = q.clone().requires_grad_(True)
+        a = robot.fk(qa, check_bounds=False)
+        (ga,) = torch.autograd.grad(a.positions, qa, gp)
+        assert torch.equal(res.positions, a.positions.detach()) and torch.equal(res.tip, a.tip.detach())
+        assert torch.equal(g, ga), (g - ga).abs().max()
+        robot.backend.fused = False
+        try:
+            res_s, pull_s = robot.fk_vjp(q)
+            gs = pull_s(gp)
+        finally:
+            del robot.backend.fused
+        tol = 1e-12 if dtype == torch.float64 else 1e-4
+        assert (gs - g).abs().max() <= tol * float(g.abs().max()), B
+        assert (res_s.positions - res.positions).abs().max() <= (1e-12 if dtype == torch.float64 else 1e-5)
+    with pytest.raises(ValueError, match="q: expected"):
+        robot.fk_vjp(q[0])

@@ -95,6 +95,14 @@ class Backend:
         graph where ``q`` needs none."""
         raise NotImplementedError(f"backend {self.name!r} has no one-call forward")
 
+    def fk_vjp(self, q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool,
+               tol: float, max_iter: int, nthreads: int) -> tuple | None:
+        """:meth:`fk_forward`'s outputs for ``q (B, n_q)`` without a graph (``jacobian`` off, the
+        tip ``None``) and the pullback of its positions, ``gp (B, S, 3) -> (B, n_q)``: the
+        operator's forward (saving what its backward reads) and its backward called eagerly,
+        for backends that have them; ``None``: the caller differentiates through autograd."""
+        return None
+
     def fk_threads(self, batch: int, points: int) -> int:
         """The threads :meth:`fk_forward` runs ``batch`` configurations of ``points`` integration
         points each on: by work size (:func:`tdcr_torch.utils.threads.thread_count`)."""
@@ -253,6 +261,23 @@ class CBackend(Backend):
             return (*out[:11], out[12])
         return (*native.fk_forward(q, layout, consts, n_tendons, n_nodes, insertion, float(tol), int(max_iter),
                                    int(nthreads), bool(jacobian))[:11], None)
+
+    def fk_vjp(self, q, layout, consts, n_tendons, n_nodes, insertion, tol, max_iter, nthreads):
+        """``tdcr::fk_forward`` with ``save`` and ``tdcr::fk_backward`` (the positions' cotangent
+        only), their implementations called as autograd calls them, without its engine (at B = 1
+        the engine and the dispatcher cost several times the two C calls)."""
+        from ._fused import native
+
+        q = q.contiguous()
+        out = native.fk_forward(q, layout, consts, n_tendons, n_nodes, insertion, float(tol), int(max_iter),
+                                int(nthreads), False, True)
+        Rs, ps, xs = out[0], out[1], out[11]
+
+        def pullback(gp: Tensor) -> Tensor:
+            return native.fk_backward(q, layout, consts, xs, Rs, ps, None, gp, None, None, None, None, None,
+                                      int(nthreads))
+
+        return (*out[:11], None), pullback
 
     def fk_threads(self, batch, points):
         """Every thread from two blocks of configurations on: ``csrc/fk.c`` hands out blocks of

@@ -599,10 +599,7 @@ class TendonRobot(nn.Module):
         ``(FKResult, J)``). A single configuration's FK is mostly this function's own overhead:
         it does as few tensor operations as it can."""
         B = qf.shape[0]
-        plan = self._plans.get((S, n_colloc))
-        if plan is None:
-            plan = self._plans[(S, n_colloc)] = self._fused_plan(S, n_colloc)
-        layout, consts, s_c, sig_c = plan
+        layout, consts, s_c, sig_c = self._plan(S, n_colloc)
         ins = self.spec.insertion
         out = list(self._backend.fk_forward(qf, layout, consts, self.n_tendons, S, ins, tol, max_iter,
                                             self._backend.fk_threads(B, 2 * S - 1), jacobian))
@@ -675,10 +672,7 @@ class TendonRobot(nn.Module):
         if not self._backend.fused or self.dtype != torch.float64 or self.device.type != "cpu":
             return None
         S, nc, fk_tol = self._discretization(n_nodes, None, None)
-        plan = self._plans.get((S, nc))
-        if plan is None:
-            plan = self._plans[(S, nc)] = self._fused_plan(S, nc)
-        return (*plan, S, fk_tol)
+        return (*self._plan(S, nc), S, fk_tol)
 
     def fk_and_tip_jacobian(self, q: Tensor, *, n_nodes: int | None = None) -> tuple[FKResult, Tensor] | None:
         """FK of ``q (..., n_q)`` and its tip Jacobian by forward sensitivities
@@ -690,6 +684,46 @@ class TendonRobot(nn.Module):
         S, nc, tol = self._discretization(n_nodes, None, None)
         qf = q if q.ndim == 2 else q.reshape(-1, self.n_q)
         return self._fk_fused(qf.detach(), q.shape[:-1], S, nc, tol, 30, jacobian=True)
+
+    def fk_vjp(self, q: Tensor, *, n_nodes: int | None = None):
+        """FK of ``q (B, n_q)`` and the pullback of its node positions, ``torch.func.vjp``'s form:
+        ``(FKResult, pullback)`` with ``pullback(gp (B, S, 3)) -> (B, n_q)`` the cotangent of ``q``
+        for the positions' cotangent ``gp`` (the gradient of ``Σ gp · positions``). On a backend
+        with the one-call forward (``fused``) its operator's forward and backward are called
+        eagerly, without the autograd engine, the same C calls and so the same gradient to the
+        last bit as autograd through :meth:`fk` (a single configuration's gradient is otherwise
+        mostly the engine's and the dispatcher's overhead); elsewhere through autograd. No bounds
+        check; the result records no graph on the fused path."""
+        if q.ndim != 2 or q.shape[-1] != self.n_q:
+            raise ValueError(f"q: expected (B, {self.n_q}), got {tuple(q.shape)}")
+        q = q.detach().to(dtype=self.dtype, device=self.device)
+        S, nc, tol = self._discretization(n_nodes, None, None)
+        if self._backend.fused:
+            layout, consts, s_c, sig_c = self._plan(S, nc)
+            got = self._backend.fk_vjp(q, layout, consts, self.n_tendons, S, self.spec.insertion, tol, 30,
+                                       self._backend.fk_threads(q.shape[0], 2 * S - 1))
+            if got is not None:
+                out, pullback = got
+                out = list(out)
+                tip = out.pop()
+                out.pop()  # no Jacobian
+                return self._fused_result(out, tip, None, (q.shape[0],), q.shape[0], S, s_c, sig_c, False), pullback
+        qg = q.requires_grad_(True)
+        with torch.enable_grad():
+            res = self.fk(qg, n_nodes=n_nodes, check_bounds=False)
+
+        def pullback(gp: Tensor) -> Tensor:
+            return torch.autograd.grad(res.positions, qg, gp, retain_graph=True)[0]
+
+        return res, pullback
+
+    def _plan(self, S: int, n_colloc: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """:meth:`_fused_plan` for ``S`` nodes and ``n_colloc`` solve points, built on first use and
+        kept for the robot's dtype and device."""
+        plan = self._plans.get((S, n_colloc))
+        if plan is None:
+            plan = self._plans[(S, n_colloc)] = self._fused_plan(S, n_colloc)
+        return plan
 
     def _fused_plan(self, S: int, n_colloc: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """What the one-call forward (``csrc/fk.c``) reads, for ``S`` nodes and ``n_colloc``

@@ -289,16 +289,20 @@ def keep_clear(robot, q: Tensor, x: Tensor, envs: list, settings: ClearanceSetti
         a, top, worst = a[go], top[go], worst[go]
         if a.numel() == 0:
             break
-        qg = q[a].detach().requires_grad_(True)
-        with torch.enable_grad():  # the largest depth's gradient: the query at its node only
-            at = robot.fk(qg, check_bounds=False).positions[torch.arange(len(a)), worst].double()  # (A, 3)
+        # the largest depth's gradient: the query's at its node, pulled back through the FK
+        fk_a, pullback = robot.fk_vjp(q[a])
+        ar = torch.arange(len(a))
+        at = fk_a.positions[ar, worst].detach().double().requires_grad_(True)  # (A, 3)
+        with torch.enable_grad():
             top_a = torch.empty(len(a), dtype=torch.float64)
             for js in env_groups([envs[i] for i in a.tolist()]):
                 jt = torch.tensor(js)
                 top_a = top_a.index_put((jt,), envs[int(a[js[0]])].signed_depth(at[jt]).to(top_a))
-            top_a = (top_a + radius).to(q)
-            (g,) = torch.autograd.grad(top_a.sum(), qg)
-        g = g * span  # (A, n_q), span-scaled
+            (n,) = torch.autograd.grad(top_a.sum(), at)
+        top_a = (top_a.detach() + radius).to(q)
+        gp = torch.zeros_like(fk_a.positions)
+        gp[ar, worst] = n.to(gp)
+        g = pullback(gp) * span  # (A, n_q), span-scaled
         J = jac[a] if known else tip_jacobian_sensitivity(robot, q[a])[1]
         Js = J * span  # (A, 3, n_q)
         lo, hi = q[a] <= robot.q_lower, q[a] >= robot.q_upper
