@@ -97,8 +97,9 @@ class Backend:
 
     def fk_vjp(self, q: Tensor, layout: Tensor, consts: Tensor, n_tendons: int, n_nodes: int, insertion: bool,
                tol: float, max_iter: int, nthreads: int) -> tuple | None:
-        """:meth:`fk_forward`'s outputs for ``q (B, n_q)`` without a graph (``jacobian`` off, the
-        tip ``None``) and the pullback of its positions, ``gp (B, S, 3) -> (B, n_q)``: the
+        """:meth:`fk_forward`'s outputs for ``q (B, n_q)`` without a graph, rotations to the most
+        Newton iterations (no Jacobian, no tip of its own), and the pullback of its positions,
+        ``gp (B, S, 3) -> (B, n_q)``: the
         operator's forward (saving what its backward reads) and its backward called eagerly,
         for backends that have them; ``None``: the caller differentiates through autograd."""
         return None
@@ -277,7 +278,7 @@ class CBackend(Backend):
             return native.fk_backward(q, layout, consts, xs, Rs, ps, None, gp, None, None, None, None, None,
                                       int(nthreads))
 
-        return (*out[:11], None), pullback
+        return list(out[:10]), pullback
 
     def fk_threads(self, batch, points):
         """Every thread from two blocks of configurations on: ``csrc/fk.c`` hands out blocks of

@@ -704,10 +704,7 @@ class TendonRobot(nn.Module):
                                        self._backend.fk_threads(q.shape[0], 2 * S - 1))
             if got is not None:
                 out, pullback = got
-                out = list(out)
-                tip = out.pop()
-                out.pop()  # no Jacobian
-                return self._fused_result(out, tip, None, (q.shape[0],), q.shape[0], S, s_c, sig_c, False), pullback
+                return self._fused_result(out, None, None, (q.shape[0],), q.shape[0], S, s_c, sig_c, False), pullback
         qg = q.requires_grad_(True)
         with torch.enable_grad():
             res = self.fk(qg, n_nodes=n_nodes, check_bounds=False)
